@@ -1,0 +1,30 @@
+# ergoplan — make install | make test | make report
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: install test test-all report bench clean
+
+install: $(STAMP)
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e '.[test]'
+	touch $(STAMP)
+
+test: install
+	$(BIN)/python -m pytest -q
+
+test-all: install
+	$(BIN)/python -m pytest -q -m ''
+
+report: install
+	$(BIN)/ergoplan report problems/paper_4holes.toml --out reports/paper_4holes.pdf
+
+bench: install
+	$(BIN)/python -m ergoplan.bench
+
+clean:
+	rm -rf $(VENV) reports/*.pdf reports/*/ .pytest_cache

@@ -1,0 +1,268 @@
+"""Compiled kernels of the density core (numba, cached on disk).
+
+The ledger keeps S = Σ_{i≤k} Σ_j f_i^j (density units × deposits) and M = N(k+1), so that
+ρ_k = S/M (eq. 4) and φ_k = S/M − ρ* (eq. 5). V_k (eq. 6) is kept *incrementally* and exactly:
+
+    M·V_k/dA = Σ_P (S − M ρ*) + Σ_N (M ρ* − S),   P = {S ≥ M ρ*}, N = the rest,
+
+so with the four sums S_P, R_P = Σ_P ρ*, S_N, R_N the value is (S_P − M R_P + M R_N − S_N)·dA/M.
+A deposit changes S only in its window, where the cells are re-classified directly. Between
+deposits a cell of P with ρ* > 0 leaves P exactly when M exceeds its threshold S/ρ*; those thresholds
+live in an indexed min-heap, so each step costs O(window·N + crossings·log cells), not O(grid).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+# sums[] slots
+SP, RP, SN, RN, OMEGA2 = 0, 1, 2, 3, 4
+
+
+# ---------------------------------------------------------------------------------------------
+# indexed binary min-heap over cells: heap[pos] = cell, hpos[cell] = pos (or -1), key[cell]
+# ---------------------------------------------------------------------------------------------
+@njit(cache=True, nogil=True)
+def _sift_up(heap, hpos, key, pos):
+    cell = heap[pos]
+    k = key[cell]
+    while pos > 0:
+        parent = (pos - 1) >> 1
+        pc = heap[parent]
+        if key[pc] <= k:
+            break
+        heap[pos] = pc
+        hpos[pc] = pos
+        pos = parent
+    heap[pos] = cell
+    hpos[cell] = pos
+
+
+@njit(cache=True, nogil=True)
+def _sift_down(heap, hpos, key, pos, size):
+    cell = heap[pos]
+    k = key[cell]
+    while True:
+        child = 2 * pos + 1
+        if child >= size:
+            break
+        if child + 1 < size and key[heap[child + 1]] < key[heap[child]]:
+            child += 1
+        cc = heap[child]
+        if key[cc] >= k:
+            break
+        heap[pos] = cc
+        hpos[cc] = pos
+        pos = child
+    heap[pos] = cell
+    hpos[cell] = pos
+
+
+@njit(cache=True, nogil=True)
+def _heap_remove(heap, hpos, key, hsize, cell):
+    pos = hpos[cell]
+    size = hsize[0] - 1
+    hsize[0] = size
+    hpos[cell] = -1
+    if pos == size:
+        return
+    last = heap[size]
+    heap[pos] = last
+    hpos[last] = pos
+    _sift_down(heap, hpos, key, pos, size)
+    _sift_up(heap, hpos, key, hpos[last])
+
+
+@njit(cache=True, nogil=True)
+def _heap_set(heap, hpos, key, hsize, cell, value):
+    pos = hpos[cell]
+    if pos < 0:
+        key[cell] = value
+        pos = hsize[0]
+        hsize[0] = pos + 1
+        heap[pos] = cell
+        hpos[cell] = pos
+        _sift_up(heap, hpos, key, pos)
+    else:
+        old = key[cell]
+        key[cell] = value
+        if value < old:
+            _sift_up(heap, hpos, key, pos)
+        else:
+            _sift_down(heap, hpos, key, pos, hsize[0])
+
+
+# ---------------------------------------------------------------------------------------------
+# the deposit kernel f (eq. 2), windowed and normalised to unit mass on the grid
+# ---------------------------------------------------------------------------------------------
+@njit(cache=True, nogil=True)
+def deposit_window(px, py, lx, ly, res, nx, ny, inv, wx, wy, out):
+    """Fill ``out[:, :]`` with f at the window's cells; return (ix0, iy0, nwx, nwy)."""
+    cx = int(math.floor((px - lx) / res))
+    cy = int(math.floor((py - ly) / res))
+    cx = min(max(cx, 0), nx - 1)
+    cy = min(max(cy, 0), ny - 1)
+    ix0, ix1 = max(cx - wx, 0), min(cx + wx, nx - 1)
+    iy0, iy1 = max(cy - wy, 0), min(cy + wy, ny - 1)
+    nwx, nwy = ix1 - ix0 + 1, iy1 - iy0 + 1
+    a, b, d = inv[0, 0], inv[0, 1] + inv[1, 0], inv[1, 1]
+    qmin = np.inf
+    for i in range(nwx):
+        dx = lx + (ix0 + i + 0.5) * res - px
+        for j in range(nwy):
+            dy = ly + (iy0 + j + 0.5) * res - py
+            q = a * dx * dx + b * dx * dy + d * dy * dy
+            out[i, j] = q
+            if q < qmin:
+                qmin = q
+    total = 0.0
+    for i in range(nwx):
+        for j in range(nwy):
+            v = math.exp(-0.5 * (out[i, j] - qmin))  # shifted: the largest value is 1, never 0
+            out[i, j] = v
+            total += v
+    scale = 1.0 / (total * res * res)
+    for i in range(nwx):
+        for j in range(nwy):
+            out[i, j] *= scale
+    return ix0, iy0, nwx, nwy
+
+
+@njit(cache=True, nogil=True)
+def deposit_step(S, rs, positive, heap, hpos, key, hsize, sums, hole_S, mask,
+                 positions, lx, ly, res, nx, ny, inv, wx, wy, M, work):
+    """Add one step's deposits of all agents (M is the count *after* this step) and restore the
+    P/N split for the new M. Returns M·V_k/dA's numerator (S_P − M R_P + M R_N − S_N)."""
+    for j in range(positions.shape[0]):
+        ix0, iy0, nwx, nwy = deposit_window(positions[j, 0], positions[j, 1], lx, ly, res, nx, ny,
+                                            inv, wx, wy, work)
+        for i in range(nwx):
+            base = (ix0 + i) * ny + iy0
+            for jj in range(nwy):
+                c = base + jj
+                f = work[i, jj]
+                s_old = S[c]
+                r = rs[c]
+                if positive[c]:
+                    sums[SP] -= s_old
+                    sums[RP] -= r
+                else:
+                    sums[SN] -= s_old
+                    sums[RN] -= r
+                s_new = s_old + f
+                S[c] = s_new
+                bits = mask[c]
+                if bits != 0:
+                    sums[OMEGA2] += f
+                    h = 0
+                    while bits != 0:
+                        if bits & np.uint64(1):
+                            hole_S[h] += f
+                        bits >>= np.uint64(1)
+                        h += 1
+                if s_new >= M * r:
+                    positive[c] = True
+                    sums[SP] += s_new
+                    sums[RP] += r
+                    if r > 0.0:
+                        _heap_set(heap, hpos, key, hsize, c, s_new / r)
+                else:
+                    positive[c] = False
+                    sums[SN] += s_new
+                    sums[RN] += r
+                    if hpos[c] >= 0:
+                        _heap_remove(heap, hpos, key, hsize, c)
+    # cells whose threshold S/ρ* has been passed by M move from P to N
+    while hsize[0] > 0:
+        c = heap[0]
+        if key[c] >= M:
+            break
+        _heap_remove(heap, hpos, key, hsize, c)
+        positive[c] = False
+        sums[SP] -= S[c]
+        sums[RP] -= rs[c]
+        sums[SN] += S[c]
+        sums[RN] += rs[c]
+    return sums[SP] - M * sums[RP] + M * sums[RN] - sums[SN]
+
+
+# ---------------------------------------------------------------------------------------------
+# point values: bilinear on the cell-centre lattice, gradient from central differences
+# ---------------------------------------------------------------------------------------------
+@njit(cache=True, nogil=True)
+def _lattice(p, l, res, n):
+    u = (p - l) / res - 0.5
+    if n == 1:
+        return 0, 0, 0.0
+    i0 = int(math.floor(u))
+    i0 = min(max(i0, 0), n - 2)
+    t = min(max(u - i0, 0.0), 1.0)
+    return i0, i0 + 1, t
+
+
+@njit(cache=True, nogil=True)
+def _cell_value(S, rs, M, c, which):
+    # which: 0 → ρ_k, 1 → ρ*, 2 → φ_k
+    if which == 0:
+        return S[c] / M
+    if which == 1:
+        return rs[c]
+    return S[c] / M - rs[c]
+
+
+@njit(cache=True, nogil=True)
+def value_at(S, rs, M, px, py, lx, ly, res, nx, ny, which):
+    i0, i1, tx = _lattice(px, lx, res, nx)
+    j0, j1, ty = _lattice(py, ly, res, ny)
+    v00 = _cell_value(S, rs, M, i0 * ny + j0, which)
+    v01 = _cell_value(S, rs, M, i0 * ny + j1, which)
+    v10 = _cell_value(S, rs, M, i1 * ny + j0, which)
+    v11 = _cell_value(S, rs, M, i1 * ny + j1, which)
+    return (1 - tx) * ((1 - ty) * v00 + ty * v01) + tx * ((1 - ty) * v10 + ty * v11)
+
+
+@njit(cache=True, nogil=True)
+def _grad_cell(S, rs, M, i, j, res, nx, ny):
+    im, ip = max(i - 1, 0), min(i + 1, nx - 1)
+    jm, jp = max(j - 1, 0), min(j + 1, ny - 1)
+    gx = 0.0
+    gy = 0.0
+    if ip > im:
+        gx = (_cell_value(S, rs, M, ip * ny + j, 2) - _cell_value(S, rs, M, im * ny + j, 2)) / ((ip - im) * res)
+    if jp > jm:
+        gy = (_cell_value(S, rs, M, i * ny + jp, 2) - _cell_value(S, rs, M, i * ny + jm, 2)) / ((jp - jm) * res)
+    return gx, gy
+
+
+@njit(cache=True, nogil=True)
+def grad_phi_at(S, rs, M, px, py, lx, ly, res, nx, ny):
+    """∇φ_k at a point: central differences at the four surrounding centres, blended bilinearly."""
+    i0, i1, tx = _lattice(px, lx, res, nx)
+    j0, j1, ty = _lattice(py, ly, res, ny)
+    g00 = _grad_cell(S, rs, M, i0, j0, res, nx, ny)
+    g01 = _grad_cell(S, rs, M, i0, j1, res, nx, ny)
+    g10 = _grad_cell(S, rs, M, i1, j0, res, nx, ny)
+    g11 = _grad_cell(S, rs, M, i1, j1, res, nx, ny)
+    gx = (1 - tx) * ((1 - ty) * g00[0] + ty * g01[0]) + tx * ((1 - ty) * g10[0] + ty * g11[0])
+    gy = (1 - tx) * ((1 - ty) * g00[1] + ty * g01[1]) + tx * ((1 - ty) * g10[1] + ty * g11[1])
+    return gx, gy
+
+
+@njit(cache=True, nogil=True)
+def nearest_deficit(S, rs, M, cells, px, py, lx, ly, res, ny):
+    """Nearest cell centre among ``cells`` with φ_k < 0 (eq. 11); (nan, nan) if there is none."""
+    best = np.inf
+    bx = np.nan
+    by = np.nan
+    for c in cells:
+        if S[c] < M * rs[c]:
+            cx = lx + (c // ny + 0.5) * res
+            cy = ly + (c % ny + 0.5) * res
+            d2 = (cx - px) ** 2 + (cy - py) ** 2
+            if d2 < best:
+                best = d2
+                bx = cx
+                by = cy
+    return bx, by

@@ -1,0 +1,164 @@
+"""The DensityLedger: the one mutable accumulator, and the only place mass is deposited.
+
+Schedules and motions read it (or a ``copy()`` to look ahead); only the simulator loop calls
+``deposit``. It never knows who moved.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from . import kernels as K
+from .grid import Grid
+
+
+class DensityLedger:
+    """ρ_k, φ_k and V_k of a team of ``n_agents`` on ``grid``.
+
+    After ``deposit`` has been called k+1 times (positions[0..k]), the ledger holds step k:
+    ρ_k = S/M with M = N(k+1) (eq. 4), φ_k = ρ_k − ρ* (eq. 5), V_k = Σ|φ_k|·dA (eq. 6).
+    Memory is O(grid): S, ρ*, the P/N flags and the threshold heap.
+    """
+
+    def __init__(self, grid: Grid, n_agents: int):
+        if n_agents < 1:
+            raise ValueError(f"n_agents must be >= 1, got {n_agents}")
+        self.grid = grid
+        self.n_agents = int(n_agents)
+        n = grid.n_cells
+        self._rs = grid.rho_star.ravel()
+        self._S = np.zeros(n)
+        # untouched cells: S = 0 ≥ M ρ* only where ρ* = 0, and those never need the heap
+        self._positive = self._rs <= 0.0
+        self._heap = np.zeros(n, dtype=np.int64)
+        self._hpos = np.full(n, -1, dtype=np.int64)
+        self._key = np.zeros(n)
+        self._hsize = np.zeros(1, dtype=np.int64)
+        self._sums = np.zeros(5)
+        self._sums[K.RN] = self._rs[~self._positive].sum()
+        self._hole_S = np.zeros(grid.n_holes)
+        win = grid.window
+        self._work = np.zeros((2 * win[0] + 1, 2 * win[1] + 1))
+        self._M = 0.0
+        self.k = -1
+        self.V = float("nan")
+
+    # -- the one mutator ------------------------------------------------------------------------
+    def deposit(self, positions: np.ndarray) -> float:
+        """Deposit f_{k+1}^j for all agents at ``positions`` (N, 2); advance k; return V_k."""
+        positions = np.ascontiguousarray(positions, dtype=float)
+        if positions.shape != (self.n_agents, 2):
+            raise ValueError(f"positions must have shape ({self.n_agents}, 2), got {positions.shape}")
+        if not np.all(np.isfinite(positions)):
+            raise FloatingPointError(f"non-finite agent position at step {self.k + 1}: {positions.tolist()}")
+        g = self.grid
+        self._M += self.n_agents
+        num = K.deposit_step(self._S, self._rs, self._positive, self._heap, self._hpos, self._key,
+                             self._hsize, self._sums, self._hole_S, g.hole_mask, positions,
+                             g.lower[0], g.lower[1], g.resolution, g.shape[0], g.shape[1],
+                             g.mass_inv_cov, g.window[0], g.window[1], self._M, self._work)
+        self.k += 1
+        # clamp rounding at the ends of the exact range [0, 2]
+        self.V = min(max(num * g.cell_area / self._M, 0.0), 2.0)
+        return self.V
+
+    def copy(self) -> "DensityLedger":
+        """An independent copy (for look-ahead); the grid is shared (it is read-only)."""
+        new = object.__new__(DensityLedger)
+        new.__dict__.update(self.__dict__)
+        for name in ("_S", "_positive", "_heap", "_hpos", "_key", "_hsize", "_sums", "_hole_S", "_work"):
+            setattr(new, name, getattr(self, name).copy())
+        return new
+
+    # -- reading ----------------------------------------------------------------------------------
+    @property
+    def M(self) -> float:
+        """N(k+1): the number of deposits so far."""
+        return self._M
+
+    @property
+    def deposits(self) -> np.ndarray:
+        """(nx, ny) read-only view of S = Σ f (each f has unit mass): ρ_k = S/M."""
+        view = self._S.reshape(self.grid.shape).view()
+        view.setflags(write=False)
+        return view
+
+    @property
+    def rho_star(self) -> np.ndarray:
+        return self.grid.rho_star
+
+    def rho(self) -> np.ndarray:
+        """ρ_k on the grid (eq. 4), a new (nx, ny) array."""
+        self._require()
+        return self._S.reshape(self.grid.shape) / self._M
+
+    def phi(self) -> np.ndarray:
+        """φ_k = ρ_k − ρ* on the grid (eq. 5), a new (nx, ny) array."""
+        return self.rho() - self.grid.rho_star
+
+    def phi_window(self, ix0: int, ix1: int, iy0: int, iy1: int) -> np.ndarray:
+        """φ_k on cells [ix0, ix1) × [iy0, iy1) (clipped to the grid)."""
+        self._require()
+        nx, ny = self.grid.shape
+        ix0, ix1, iy0, iy1 = max(ix0, 0), min(ix1, nx), max(iy0, 0), min(iy1, ny)
+        S = self._S.reshape(self.grid.shape)[ix0:ix1, iy0:iy1]
+        return S / self._M - self.grid.rho_star[ix0:ix1, iy0:iy1]
+
+    def recompute_V(self) -> float:
+        """V_k from the whole grid, O(grid): an independent check of the incremental value."""
+        return float(np.abs(self.phi()).sum() * self.grid.cell_area)
+
+    def omega2_mass(self) -> float:
+        """∫_{Ω2} ρ_k dx (mass): Theorem 1's a."""
+        self._require()
+        return self._sums[K.OMEGA2] * self.grid.cell_area / self._M
+
+    def hole_masses(self) -> np.ndarray:
+        """(m,) ∫_{X_i} ρ_k dx (mass)."""
+        self._require()
+        return self._hole_S * self.grid.cell_area / self._M
+
+    def hole_deficits(self) -> np.ndarray:
+        """(m,) signed deficit ∫_{X_i} (ρ* − ρ_k) dx (mass); > 0 while the hole wants mass."""
+        return self.grid.hole_target - self.hole_masses()
+
+    def region_bound(self) -> float:
+        """Σ over Ω_1 and each (disjointly labelled) hole of |mass(ρ_k) − mass(ρ*)|: a lower bound on V_k."""
+        labels = self.grid.region_labels()
+        rho = self.rho().ravel() * self.grid.cell_area
+        rs = self._rs * self.grid.cell_area
+        m = self.grid.n_holes + 1
+        return float(np.abs(np.bincount(labels, rho, m) - np.bincount(labels, rs, m)).sum())
+
+    # -- point values -------------------------------------------------------------------------------
+    def _points(self, points) -> np.ndarray:
+        self._require()
+        return np.atleast_2d(np.asarray(points, dtype=float))
+
+    def _values(self, points, which: int) -> np.ndarray:
+        g = self.grid
+        pts = self._points(points)
+        return np.array([K.value_at(self._S, self._rs, self._M, p[0], p[1], g.lower[0], g.lower[1],
+                                    g.resolution, g.shape[0], g.shape[1], which) for p in pts])
+
+    def rho_at(self, points) -> np.ndarray:
+        """ρ_k at points (n, 2), bilinear on the cell centres."""
+        return self._values(points, 0)
+
+    def rho_star_at(self, points) -> np.ndarray:
+        """ρ* at points (n, 2), bilinear on the cell centres."""
+        return self._values(points, 1)
+
+    def phi_at(self, points) -> np.ndarray:
+        """φ_k at points (n, 2), bilinear on the cell centres."""
+        return self._values(points, 2)
+
+    def grad_phi_at(self, points) -> np.ndarray:
+        """∇φ_k at points (n, 2): central differences on the grid, blended bilinearly (mass/area²)."""
+        g = self.grid
+        pts = self._points(points)
+        return np.array([K.grad_phi_at(self._S, self._rs, self._M, p[0], p[1], g.lower[0], g.lower[1],
+                                       g.resolution, g.shape[0], g.shape[1]) for p in pts])
+
+    def _require(self) -> None:
+        if self._M == 0:
+            raise RuntimeError("the ledger holds no deposit yet: call deposit(positions) for step 0 first")

@@ -1,0 +1,51 @@
+"""The error hierarchy: every message a user sees names the file, the field, what was found and
+what was expected, on one line.
+
+``ProblemError`` and ``FlagError`` are bad input (exit 2); ``ResourceError`` refuses a request that
+would not fit in memory before anything is allocated (exit 2); ``SolverError`` is a solver that broke
+in a way no fallback covers (exit 1).
+"""
+from __future__ import annotations
+
+
+class ErgoplanError(Exception):
+    """Base of all errors ergoplan raises on purpose."""
+
+    exit_code = 1
+
+
+class ProblemError(ErgoplanError, ValueError):
+    """A problem (or sweep) file that cannot be used.
+
+    ``source`` is the file, ``field`` the dotted path of the offending entry (``components[2].cov``).
+    """
+
+    exit_code = 2
+
+    def __init__(self, source: str, field: str, message: str):
+        self.source = str(source)
+        self.field = field
+        self.message = message
+        super().__init__(f"{self.source}: {field}: {message}" if field else f"{self.source}: {message}")
+
+
+class FlagError(ErgoplanError, ValueError):
+    """A command-line flag with a value that cannot be used."""
+
+    exit_code = 2
+
+    def __init__(self, flag: str, message: str):
+        self.flag = flag
+        super().__init__(f"{flag}: {message}")
+
+
+class ResourceError(ErgoplanError, MemoryError):
+    """A grid, horizon or team too large for the configured limits (refused before allocating)."""
+
+    exit_code = 2
+
+
+class SolverError(ErgoplanError, RuntimeError):
+    """A solver failed and no fallback applies; the message carries a hint."""
+
+    exit_code = 1

@@ -1,0 +1,90 @@
+"""The paper's motion laws (Section V) for the whole team, one compiled step.
+
+- transit: straight at the target hole's mean, step min(v_max, distance) — never past it;
+- in the hole: nearest point (eqs. 10–11, g = nearest centre of a target-hole cell with φ_k < 0),
+  gradient (eq. 12, descent direction −∇φ_k) or combined (eqs. 13–14, r = ρ_k/(ρ_k + ρ*) at the agent),
+  always at v_max as the paper writes them.
+Positions are clipped to the domain, which only shortens a step.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from ..density.kernels import grad_phi_at, nearest_deficit, value_at
+
+LAWS = {"nearest": 0, "gradient": 1, "combined": 2}
+LAW_NEAREST, LAW_GRADIENT, LAW_COMBINED = 0, 1, 2
+
+
+# ---------------------------------------------------------------------------------------------
+@njit(cache=True, nogil=True)
+def paper_step(S, rs, M, positions, in_hole, target_mean, cells, law, v_max,
+               lx, ly, ux, uy, res, nx, ny, out):
+    """Next positions of all agents. In transit: straight at the target mean, step min(v_max, dist).
+    In the hole: the nearest (10–11), gradient (12, descent −∇φ) or combined (13–14) law at v_max."""
+    for j in range(positions.shape[0]):
+        px, py = positions[j, 0], positions[j, 1]
+        sx, sy = 0.0, 0.0
+        if not in_hole[j]:
+            dx, dy = target_mean[0] - px, target_mean[1] - py
+            dist = math.sqrt(dx * dx + dy * dy)
+            if dist > 0.0:
+                step = min(v_max, dist)
+                sx, sy = step * dx / dist, step * dy / dist
+        else:
+            nxd, nyd = 0.0, 0.0
+            if law != LAW_GRADIENT:
+                gx, gy = nearest_deficit(S, rs, M, cells, px, py, lx, ly, res, ny)
+                if math.isnan(gx):  # hole has no deficit left: hold at its centre
+                    gx, gy = target_mean[0], target_mean[1]
+                dx, dy = gx - px, gy - py
+                dist = math.sqrt(dx * dx + dy * dy)
+                if dist > 0.0:
+                    nxd, nyd = dx / dist, dy / dist
+            gxd, gyd = 0.0, 0.0
+            if law != LAW_NEAREST:
+                gx, gy = grad_phi_at(S, rs, M, px, py, lx, ly, res, nx, ny)
+                gn = math.sqrt(gx * gx + gy * gy)
+                if gn > 0.0:
+                    gxd, gyd = -gx / gn, -gy / gn
+            if law == LAW_NEAREST:
+                r = 1.0
+            elif law == LAW_GRADIENT:
+                r = 0.0
+            else:  # eq. 14
+                rho = value_at(S, rs, M, px, py, lx, ly, res, nx, ny, 0)
+                rho_star = value_at(S, rs, M, px, py, lx, ly, res, nx, ny, 1)
+                r = rho / (rho + rho_star) if rho + rho_star > 0.0 else 1.0
+            sx = v_max * (r * nxd + (1.0 - r) * gxd)
+            sy = v_max * (r * nyd + (1.0 - r) * gyd)
+            norm = math.sqrt(sx * sx + sy * sy)
+            if norm > v_max:  # rounding guard: a convex blend of unit vectors
+                sx, sy = sx * v_max / norm, sy * v_max / norm
+        out[j, 0] = min(max(px + sx, lx), ux)
+        out[j, 1] = min(max(py + sy, ly), uy)
+    return out
+
+
+class PaperMotion:
+    """The paper's laws as a motion model: ``step(ledger, positions, in_hole, target)``."""
+
+    name = "paper"
+
+    def __init__(self, grid, v_max: float, law: str = "combined"):
+        if law not in LAWS:
+            raise ValueError(f"law must be one of {', '.join(LAWS)}, got {law!r}")
+        self.grid = grid
+        self.v_max = float(v_max)
+        self.law = law
+        self._law = LAWS[law]
+
+    def step(self, ledger, positions: np.ndarray, in_hole: np.ndarray, target: int) -> np.ndarray:
+        """Next (N, 2) positions; ``in_hole[j]`` says agent j has reached hole ``target`` (1-based)."""
+        g = self.grid
+        out = np.empty_like(positions)
+        return paper_step(ledger._S, ledger._rs, ledger.M, positions, in_hole, g.means[target - 1],
+                          g.hole_cell_indices(target), self._law, self.v_max, g.lower[0], g.lower[1],
+                          g.upper[0], g.upper[1], g.resolution, g.shape[0], g.shape[1], out)

@@ -1,0 +1,392 @@
+"""The problem: a Gaussian-mixture reference density ρ* on a rectangular domain, a team of
+velocity-limited agents, the hole regions and the horizon — loaded from TOML into frozen dataclasses
+that validate themselves on construction.
+
+Units: positions and lengths in grid units (the domain's own unit), time in steps, velocities in grid
+units per step, covariances in grid units².
+"""
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .errors import ProblemError
+
+#: Most holes a problem may have (hole membership is kept as a bit mask per cell).
+MAX_HOLES = 62
+
+
+# ---------------------------------------------------------------------------------------------
+# value checks: each takes the raw TOML value and the field's dotted name
+# ---------------------------------------------------------------------------------------------
+class _Checker:
+    def __init__(self, source: str):
+        self.source = source
+
+    def fail(self, name: str, message: str) -> ProblemError:
+        return ProblemError(self.source, name, message)
+
+    def number(self, value: Any, name: str) -> float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise self.fail(name, f"found {_show(value)}, expected a number")
+        x = float(value)
+        if not math.isfinite(x):
+            raise self.fail(name, f"found {value}, expected a finite number")
+        return x
+
+    def positive(self, value: Any, name: str) -> float:
+        x = self.number(value, name)
+        if x <= 0:
+            raise self.fail(name, f"found {_fmt(x)}, expected a number > 0")
+        return x
+
+    def integer(self, value: Any, name: str, minimum: int) -> int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise self.fail(name, f"found {_show(value)}, expected an integer >= {minimum}")
+        if value < minimum:
+            raise self.fail(name, f"found {value}, expected an integer >= {minimum}")
+        return int(value)
+
+    def vec2(self, value: Any, name: str) -> tuple[float, float]:
+        if not isinstance(value, list) or len(value) != 2:
+            raise self.fail(name, f"found {_show(value)}, expected a 2-vector [x, y]")
+        return (self.number(value[0], f"{name}[0]"), self.number(value[1], f"{name}[1]"))
+
+    def spd(self, value: Any, name: str) -> tuple[tuple[float, float], tuple[float, float]]:
+        if not isinstance(value, list) or len(value) != 2 or not all(
+            isinstance(row, list) and len(row) == 2 for row in value
+        ):
+            raise self.fail(name, f"found {_show(value)}, expected a 2x2 matrix [[a, b], [b, c]]")
+        m = tuple(tuple(self.number(v, f"{name}[{i}][{j}]") for j, v in enumerate(row))
+                  for i, row in enumerate(value))
+        (a, b), (c, d) = m
+        if abs(b - c) > 1e-12 * max(1.0, abs(b), abs(c)):
+            raise self.fail(name, f"found off-diagonal {_fmt(b)} != {_fmt(c)}, expected a symmetric matrix")
+        if not (a > 0 and a * d - b * c > 0):
+            raise self.fail(name, f"found eigenvalues {_eig(a, b, d)}, expected a positive-definite matrix")
+        return ((a, b), (b, d))
+
+    def table(self, doc: dict, key: str, name: str, required: bool = True) -> dict:
+        if key not in doc:
+            if required:
+                raise self.fail(name, "missing, expected a table")
+            return {}
+        value = doc[key]
+        if not isinstance(value, dict):
+            raise self.fail(name, f"found {_show(value)}, expected a table")
+        return value
+
+    def known(self, doc: dict, allowed: set[str], name: str) -> None:
+        for key in doc:
+            if key not in allowed:
+                where = f"{name}.{key}" if name else key
+                raise self.fail(where, f"unknown key, expected one of {', '.join(sorted(allowed))}")
+
+
+def _show(value: Any) -> str:
+    text = repr(value)
+    if isinstance(value, dict):
+        text = "a table"
+    elif isinstance(value, list):
+        text = f"a list of {len(value)}" if len(text) > 40 else text
+    elif isinstance(value, str):
+        text = f"the string {text[:40]}"
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _fmt(x: float) -> str:
+    return f"{x:.6g}"
+
+
+def _eig(a: float, b: float, d: float) -> str:
+    tr, det = a + d, a * d - b * b
+    disc = math.sqrt(max(tr * tr / 4 - det, 0.0))
+    return f"{_fmt(tr / 2 - disc)}, {_fmt(tr / 2 + disc)}"
+
+
+# ---------------------------------------------------------------------------------------------
+# the dataclasses
+# ---------------------------------------------------------------------------------------------
+Vec2 = tuple[float, float]
+Mat22 = tuple[tuple[float, float], tuple[float, float]]
+
+
+@dataclass(frozen=True)
+class Domain:
+    """The rectangle [lower, upper] (grid units), cut into square cells of side ``resolution``
+    (grid units) with values at the cell centres."""
+
+    lower: Vec2
+    upper: Vec2
+    resolution: float
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """Cells along x and y: round((upper − lower)/resolution), at least 1."""
+        return tuple(max(1, int(round((u - l) / self.resolution))) for l, u in zip(self.lower, self.upper))
+
+    @property
+    def cell_area(self) -> float:
+        """dA, grid units²."""
+        return self.resolution * self.resolution
+
+    def contains(self, point) -> bool:
+        return all(l <= p <= u for p, l, u in zip(point, self.lower, self.upper))
+
+
+@dataclass(frozen=True)
+class Component:
+    """One Gaussian of ρ*: weight α_i (dimensionless), mean μ_i (grid units), covariance Σ_i (grid units²)."""
+
+    weight: float
+    mean: Vec2
+    cov: Mat22
+
+
+@dataclass(frozen=True)
+class Agents:
+    """Every listed start (grid units), the speed limit v_max (grid units / step) and the deposit
+    covariance Σ^R (grid units²). ``--agents N`` takes the first N starts."""
+
+    start: tuple[Vec2, ...]
+    v_max: float
+    mass_cov: Mat22
+
+
+@dataclass(frozen=True)
+class Holes:
+    """Hole X_i = {x : (x−μ_i)ᵀΣ_i⁻¹(x−μ_i) ≤ radius²}; ``radius`` in Mahalanobis units."""
+
+    radius: float = 3.0
+
+
+@dataclass(frozen=True)
+class Greedy:
+    """Algorithm 1's departure rule: c_N = beta·exp(−gamma·cycle) (eq. 16, mass units); a visit
+    whose departure condition is not met within ``max_dwell`` steps is cut there and flagged."""
+
+    beta: float = 0.05
+    gamma: float = 0.3
+    max_dwell: int = 2000
+
+
+@dataclass(frozen=True)
+class RunSettings:
+    """Default horizon K (steps) and the seed for anything random."""
+
+    steps: int = 10000
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class SMCSettings:
+    """Spectral multiscale coverage peer: cosine modes per axis."""
+
+    modes: int = 20
+
+
+@dataclass(frozen=True)
+class MPCSettings:
+    """Team MPC: horizon (steps), minimum agent separation (grid units, 0 = off), control penalty
+    weight (dimensionless, relative to the ledger cost), cost-map window half-width (grid units, 0 = auto)."""
+
+    horizon: int = 12
+    separation: float = 0.0
+    control_weight: float = 1e-3
+    window: float = 0.0
+
+
+@dataclass(frozen=True)
+class Problem:
+    """A whole mission problem. ``source`` is the file it came from (for messages)."""
+
+    name: str
+    domain: Domain
+    components: tuple[Component, ...]
+    agents: Agents
+    holes: Holes = field(default_factory=Holes)
+    greedy: Greedy = field(default_factory=Greedy)
+    run: RunSettings = field(default_factory=RunSettings)
+    smc: SMCSettings = field(default_factory=SMCSettings)
+    mpc: MPCSettings = field(default_factory=MPCSettings)
+    source: str = "<memory>"
+
+    @property
+    def n_holes(self) -> int:
+        return len(self.components)
+
+    @property
+    def weights(self) -> np.ndarray:
+        return np.array([c.weight for c in self.components])
+
+    @property
+    def means(self) -> np.ndarray:
+        """(m, 2) hole centres, grid units."""
+        return np.array([c.mean for c in self.components], dtype=float)
+
+    @property
+    def covs(self) -> np.ndarray:
+        """(m, 2, 2) hole covariances, grid units²."""
+        return np.array([c.cov for c in self.components], dtype=float)
+
+    def starts(self, n_agents: int | None = None) -> np.ndarray:
+        """(N, 2) starts of the first N agents (all listed when None)."""
+        starts = np.array(self.agents.start, dtype=float)
+        return starts if n_agents is None else starts[:n_agents]
+
+    def with_source(self, source: str) -> "Problem":
+        return replace(self, source=source)
+
+
+# ---------------------------------------------------------------------------------------------
+# loading
+# ---------------------------------------------------------------------------------------------
+_TOP = {"name", "domain", "components", "agents", "holes", "greedy", "run", "smc", "mpc"}
+
+
+def load_problem(path: str | Path) -> Problem:
+    """Read and validate a problem file; raise ProblemError naming the file and field on any fault."""
+    path = Path(path)
+    source = str(path)
+    try:
+        raw = path.read_bytes()
+    except FileNotFoundError:
+        raise ProblemError(source, "", "no such file") from None
+    except IsADirectoryError:
+        raise ProblemError(source, "", "is a directory, expected a TOML problem file") from None
+    except OSError as exc:
+        raise ProblemError(source, "", f"cannot be read ({exc.strerror})") from None
+    return parse_problem(raw, source)
+
+
+def parse_problem(raw: bytes | str, source: str = "<string>") -> Problem:
+    """Parse TOML text (bytes or str) into a validated Problem."""
+    if isinstance(raw, bytes):
+        try:
+            raw = raw.decode("utf-8")
+        except UnicodeDecodeError as exc:
+            raise ProblemError(source, "", f"not UTF-8 text (byte {exc.start}), expected a TOML file") from None
+    if not raw.strip():
+        raise ProblemError(source, "", "empty file, expected a TOML problem with [domain], [[components]], [agents]")
+    try:
+        doc = tomllib.loads(raw)
+    except tomllib.TOMLDecodeError as exc:
+        raise ProblemError(source, "", f"not valid TOML ({str(exc).splitlines()[0]})") from None
+    return problem_from_dict(doc, source)
+
+
+def problem_from_dict(doc: dict, source: str = "<dict>") -> Problem:
+    """Validate a TOML document (as a dict) into a Problem."""
+    ck = _Checker(source)
+    ck.known(doc, _TOP, "")
+
+    name = doc.get("name", Path(source).stem)
+    if not isinstance(name, str) or not name.strip():
+        raise ck.fail("name", f"found {_show(name)}, expected a non-empty string")
+
+    d = ck.table(doc, "domain", "domain")
+    ck.known(d, {"lower", "upper", "resolution"}, "domain")
+    for key in ("lower", "upper"):
+        if key not in d:
+            raise ck.fail(f"domain.{key}", "missing, expected a 2-vector [x, y]")
+    lower, upper = ck.vec2(d["lower"], "domain.lower"), ck.vec2(d["upper"], "domain.upper")
+    for axis in (0, 1):
+        if not upper[axis] > lower[axis]:
+            raise ck.fail(f"domain.upper[{axis}]",
+                          f"found {_fmt(upper[axis])} <= lower {_fmt(lower[axis])}, expected upper > lower")
+    resolution = ck.positive(d.get("resolution", 1.0), "domain.resolution")
+    domain = Domain(lower, upper, resolution)
+    for axis in (0, 1):
+        if (upper[axis] - lower[axis]) / resolution < 1.0:
+            raise ck.fail("domain.resolution",
+                          f"found {_fmt(resolution)}, expected at most the domain width {_fmt(upper[axis] - lower[axis])}")
+
+    comps_raw = doc.get("components")
+    if comps_raw is None:
+        raise ck.fail("components", "missing, expected one or more [[components]] tables")
+    if not isinstance(comps_raw, list) or not comps_raw or not all(isinstance(c, dict) for c in comps_raw):
+        raise ck.fail("components", f"found {_show(comps_raw)}, expected one or more [[components]] tables")
+    if len(comps_raw) > MAX_HOLES:
+        raise ck.fail("components", f"found {len(comps_raw)} components, expected at most {MAX_HOLES}")
+    components = []
+    for i, c in enumerate(comps_raw):
+        where = f"components[{i + 1}]"
+        ck.known(c, {"weight", "mean", "cov"}, where)
+        for key in ("weight", "mean", "cov"):
+            if key not in c:
+                raise ck.fail(f"{where}.{key}", "missing")
+        w = ck.number(c["weight"], f"{where}.weight")
+        if not 0.0 < w <= 1.0:
+            raise ck.fail(f"{where}.weight", f"found {_fmt(w)}, expected a weight in (0, 1]")
+        mean = ck.vec2(c["mean"], f"{where}.mean")
+        if not domain.contains(mean):
+            raise ck.fail(f"{where}.mean", f"found {list(mean)}, expected a point inside the domain "
+                                           f"{list(lower)}..{list(upper)}")
+        components.append(Component(w, mean, ck.spd(c["cov"], f"{where}.cov")))
+    total = sum(c.weight for c in components)
+    if abs(total - 1.0) > 1e-9:
+        raise ck.fail("components.weight", f"weights sum to {total:.12g}, expected 1 (within 1e-9)")
+
+    a = ck.table(doc, "agents", "agents")
+    ck.known(a, {"start", "v_max", "mass_cov"}, "agents")
+    for key in ("start", "v_max"):
+        if key not in a:
+            raise ck.fail(f"agents.{key}", "missing")
+    starts_raw = a["start"]
+    if not isinstance(starts_raw, list) or not starts_raw:
+        raise ck.fail("agents.start", f"found {_show(starts_raw)}, expected a list of [x, y] starts")
+    starts = []
+    for j, s in enumerate(starts_raw):
+        p = ck.vec2(s, f"agents.start[{j + 1}]")
+        if not domain.contains(p):
+            raise ck.fail(f"agents.start[{j + 1}]", f"found {list(p)}, expected a point inside the domain "
+                                                    f"{list(lower)}..{list(upper)}")
+        starts.append(p)
+    v_max = ck.positive(a["v_max"], "agents.v_max")
+    mass_cov = ck.spd(a.get("mass_cov", [[3.0, 0.0], [0.0, 3.0]]), "agents.mass_cov")
+    agents = Agents(tuple(starts), v_max, mass_cov)
+
+    h = ck.table(doc, "holes", "holes", required=False)
+    ck.known(h, {"radius"}, "holes")
+    holes = Holes(ck.positive(h.get("radius", Holes.radius), "holes.radius"))
+
+    g = ck.table(doc, "greedy", "greedy", required=False)
+    ck.known(g, {"beta", "gamma", "max_dwell"}, "greedy")
+    greedy = Greedy(
+        beta=ck.positive(g.get("beta", Greedy.beta), "greedy.beta"),
+        gamma=_nonnegative(ck, g.get("gamma", Greedy.gamma), "greedy.gamma"),
+        max_dwell=ck.integer(g.get("max_dwell", Greedy.max_dwell), "greedy.max_dwell", 1),
+    )
+
+    r = ck.table(doc, "run", "run", required=False)
+    ck.known(r, {"steps", "seed"}, "run")
+    run = RunSettings(
+        steps=ck.integer(r.get("steps", RunSettings.steps), "run.steps", 1),
+        seed=ck.integer(r.get("seed", RunSettings.seed), "run.seed", 0),
+    )
+
+    s = ck.table(doc, "smc", "smc", required=False)
+    ck.known(s, {"modes"}, "smc")
+    smc = SMCSettings(modes=ck.integer(s.get("modes", SMCSettings.modes), "smc.modes", 1))
+
+    m = ck.table(doc, "mpc", "mpc", required=False)
+    ck.known(m, {"horizon", "separation", "control_weight", "window"}, "mpc")
+    mpc = MPCSettings(
+        horizon=ck.integer(m.get("horizon", MPCSettings.horizon), "mpc.horizon", 1),
+        separation=_nonnegative(ck, m.get("separation", MPCSettings.separation), "mpc.separation"),
+        control_weight=_nonnegative(ck, m.get("control_weight", MPCSettings.control_weight), "mpc.control_weight"),
+        window=_nonnegative(ck, m.get("window", MPCSettings.window), "mpc.window"),
+    )
+    return Problem(name.strip(), domain, tuple(components), agents, holes, greedy, run, smc, mpc, source)
+
+
+def _nonnegative(ck: _Checker, value: Any, name: str) -> float:
+    x = ck.number(value, name)
+    if x < 0:
+        raise ck.fail(name, f"found {_fmt(x)}, expected a number >= 0")
+    return x

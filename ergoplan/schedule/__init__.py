@@ -1,0 +1,1 @@
+"""Schedules: which hole the team targets and when it leaves."""

@@ -1,0 +1,108 @@
+"""Visit bookkeeping shared by every schedule: transit and dwell steps per agent, arrival, and
+Theorem 1 (eq. 9) measured on the ledger.
+
+Counting (deposit steps, unit time step): a visit starts at the step k_s at which the team decides to
+leave the previous hole (k_s = 0 for the first visit). Agent j's deposits at k_s+1 … arrive^j−1 are its
+transit steps h^j (outside the target hole), those from arrive^j (first step inside the target ellipse)
+to the departure step are its dwell steps h'^j. Theorem 1 uses the team means h = (1/N)Σh^j,
+h' = (1/N)Σh'^j and a = ∫_{Ω2} ρ_{k_s} dx: it holds when h' > a/(1−a)·h.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+
+def theorem1_bound(a: float, h: float) -> float:
+    """a/(1−a)·h (eq. 9), steps; infinite when a ≥ 1."""
+    return float("inf") if a >= 1.0 else a / (1.0 - a) * h
+
+
+@dataclass
+class Visit:
+    """One visit of the team to a hole (steps are deposit indices k)."""
+
+    hole: int                     # 1-based
+    cycle: int                    # 0 for the first pass through the tour
+    start: int                    # step at which the team left for this hole
+    arrive: int | None            # step at which the last agent entered the hole
+    depart: int | None            # step at which the team decided to leave (None while visiting)
+    transit_steps: float          # h, team mean (steps)
+    dwell_steps: float            # h', team mean (steps)
+    a: float                      # ∫_{Ω2} ρ_k at the start (mass)
+    theorem1_bound: float         # a/(1−a)·h (steps)
+    theorem1_ok: bool             # h' > bound
+    capped: bool = False          # left at the dwell cap before its departure rule held
+    complete: bool = True         # False for the visit the horizon cut short
+
+    def to_json(self) -> dict:
+        d = asdict(self)
+        if not np.isfinite(d["theorem1_bound"]):
+            d["theorem1_bound"] = None
+        return d
+
+
+class VisitTracker:
+    """Per-agent phase (transit → in hole) and the visit list for one run."""
+
+    def __init__(self, grid, n_agents: int):
+        self.grid = grid
+        self.n = n_agents
+        self.visits: list[Visit] = []
+        self.target = 0
+        self.cycle = 0
+        self.start = 0
+        self.a = 0.0
+        self.in_hole = np.zeros(n_agents, dtype=bool)
+        self.arrive_j = np.full(n_agents, -1, dtype=np.int64)
+
+    def begin(self, k: int, hole: int, cycle: int, a: float, positions: np.ndarray) -> None:
+        """Start a visit to ``hole`` at step k (the team's decision step), with Theorem 1's a."""
+        self.target, self.cycle, self.start, self.a = hole, cycle, k, float(a)
+        self.in_hole[:] = False
+        self.arrive_j[:] = -1
+        if k == 0:  # starts already inside the first hole count as arrived at step 0
+            self.observe(0, positions)
+
+    def observe(self, k: int, positions: np.ndarray) -> None:
+        """Classify the deposits of step k: agents first found inside the target hole arrive now."""
+        new = ~self.in_hole & self.grid.in_hole(positions, self.target)
+        if new.any():
+            self.in_hole |= new
+            self.arrive_j[new] = k
+
+    @property
+    def all_arrived(self) -> bool:
+        return bool(self.in_hole.all())
+
+    @property
+    def team_arrive(self) -> int | None:
+        return int(self.arrive_j.max()) if self.all_arrived else None
+
+    def transit_steps(self, k: int) -> float:
+        """h at step k: mean transit deposits so far (final once every agent has arrived)."""
+        h = np.where(self.in_hole, self.arrive_j - self.start - 1, k - self.start)
+        return float(np.maximum(h, 0).mean())
+
+    def dwell_steps(self, k: int) -> float:
+        """h' at step k: mean in-hole deposits so far, the arrival step included."""
+        return float(np.where(self.in_hole, k - self.arrive_j + 1, 0).mean())
+
+    def bound(self, k: int) -> float:
+        return theorem1_bound(self.a, self.transit_steps(k))
+
+    def theorem1_holds(self, k: int) -> bool:
+        """Every agent arrived and h' > a/(1−a)·h at step k."""
+        return self.all_arrived and self.dwell_steps(k) > self.bound(k)
+
+    def close(self, k: int, *, capped: bool = False, complete: bool = True) -> Visit:
+        """End the current visit at step k and record it."""
+        h, hp = self.transit_steps(k), self.dwell_steps(k)
+        bound = theorem1_bound(self.a, h)
+        visit = Visit(hole=self.target, cycle=self.cycle, start=self.start, arrive=self.team_arrive,
+                      depart=k if complete else None, transit_steps=h, dwell_steps=hp, a=self.a,
+                      theorem1_bound=bound, theorem1_ok=bool(self.all_arrived and hp > bound),
+                      capped=capped, complete=complete)
+        self.visits.append(visit)
+        return visit

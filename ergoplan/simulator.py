@@ -1,0 +1,169 @@
+"""The simulator loop: schedule → motion → ledger, one step at a time. The only code that deposits.
+
+    k = 0:      deposit the starts; the schedule picks the first hole
+    k → k+1:    the schedule says stay or leave (reading ρ_k), the motion gives positions[k+1],
+                the ledger deposits them and returns V_{k+1}
+"""
+from __future__ import annotations
+
+import sys
+import time
+
+import numpy as np
+
+from .density import DensityLedger, Grid
+from .errors import FlagError, ResourceError
+from .problem import Problem
+from .schedule.visits import VisitTracker
+from .trace import Trace
+
+SCHEDULES = ("greedy", "planned", "none")
+MOTIONS = ("paper", "mpc", "smc")
+LAWS = ("nearest", "gradient", "combined")
+
+#: Default guard: refuse grids above this many cells (raise with ``max_cells``).
+MAX_CELLS = 20_000_000
+#: Default guard: refuse traces larger than this (bytes).
+MAX_TRACE_BYTES = 8 * 2**30
+
+
+def check_resources(problem: Problem, steps: int, agents: int, *, max_cells: int = MAX_CELLS,
+                    max_trace_bytes: int = MAX_TRACE_BYTES) -> None:
+    """Refuse, before allocating, a grid or a trace that exceeds the limits (ResourceError)."""
+    nx, ny = problem.domain.shape
+    cells = nx * ny
+    if cells > max_cells:
+        need = cells * 57  # ledger arrays: 7 float64/int64 + 1 bool per cell
+        raise ResourceError(f"{problem.source}: domain.resolution: grid of {nx}x{ny} = {cells:,} cells "
+                            f"(~{need / 2**30:.1f} GiB) exceeds the limit of {max_cells:,} cells; "
+                            f"coarsen the resolution or raise --max-cells")
+    need = (steps + 1) * (agents * 16 + 8 + 8 + 1)
+    if need > max_trace_bytes:
+        raise ResourceError(f"{problem.source}: run.steps: a trace of {steps:,} steps x {agents} agents needs "
+                            f"{need / 2**30:.1f} GiB, over the limit of {max_trace_bytes / 2**30:.1f} GiB; "
+                            f"shorten the horizon")
+
+
+def resolve_agents(problem: Problem, agents: int | None) -> int:
+    n = len(problem.agents.start) if agents is None else agents
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+        raise FlagError("--agents", f"found {agents!r}, expected an integer >= 1")
+    if n > len(problem.agents.start):
+        raise FlagError("--agents", f"found {n}, but {problem.source} lists only "
+                                    f"{len(problem.agents.start)} starts in agents.start")
+    return int(n)
+
+
+def resolve_steps(problem: Problem, steps: int | None) -> int:
+    k = problem.run.steps if steps is None else steps
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
+        raise FlagError("--steps", f"found {steps!r}, expected an integer >= 1")
+    return int(k)
+
+
+def make_schedule(name: str, problem: Problem, grid: Grid, n_agents: int, steps: int, **options):
+    if name == "greedy":
+        from .schedule.greedy import GreedySchedule
+        return GreedySchedule.from_problem(problem, grid)
+    if name == "planned":
+        from .schedule.planned import PlannedSchedule
+        return PlannedSchedule.from_problem(problem, grid, n_agents, steps, **options)
+    if name == "none":
+        return None
+    raise FlagError("--schedule", f"found {name!r}, expected one of {', '.join(SCHEDULES)}")
+
+
+def make_motion(name: str, problem: Problem, grid: Grid, n_agents: int, law: str, **options):
+    if law not in LAWS:
+        raise FlagError("--law", f"found {law!r}, expected one of {', '.join(LAWS)}")
+    if name == "paper":
+        from .motion.paper import PaperMotion
+        return PaperMotion(grid, problem.agents.v_max, law)
+    if name == "mpc":
+        from .motion.mpc import MPCMotion
+        return MPCMotion(problem, grid, n_agents, law=law, **options)
+    if name == "smc":
+        from .motion.smc import SMCMotion
+        return SMCMotion(problem, grid, n_agents)
+    raise FlagError("--motion", f"found {name!r}, expected one of {', '.join(MOTIONS)}")
+
+
+def simulate(problem: Problem, *, schedule: str = "greedy", motion: str = "paper", law: str = "combined",
+             steps: int | None = None, agents: int | None = None, progress: bool | None = None,
+             schedule_options: dict | None = None, motion_options: dict | None = None,
+             max_cells: int = MAX_CELLS) -> Trace:
+    """Run one mission on ``problem`` and return its Trace.
+
+    ``steps`` (K) and ``agents`` (N, the first N starts) default to the problem file's. The SMC peer
+    (``motion="smc"``) has no schedule; ``schedule`` is then ignored and reported as "none".
+    ``progress``: a tqdm bar on stderr (default: when stderr is a terminal).
+    """
+    t0 = time.perf_counter()
+    K = resolve_steps(problem, steps)
+    N = resolve_agents(problem, agents)
+    if motion == "smc":
+        schedule, law = "none", None
+    elif schedule == "none":
+        raise FlagError("--schedule", f"found 'none', expected one of greedy, planned with --motion {motion}")
+    check_resources(problem, K, N, max_cells=max_cells)
+    grid = Grid.from_problem(problem)
+    ledger = DensityLedger(grid, N)
+    sched = make_schedule(schedule, problem, grid, N, K, **(schedule_options or {}))
+    mover = make_motion(motion, problem, grid, N, law or "combined", **(motion_options or {}))
+
+    V = np.empty(K + 1)
+    positions = np.empty((K + 1, N, 2))
+    target = np.zeros(K + 1, dtype=np.int64)
+    phase = np.zeros(K + 1, dtype=np.int8)
+    pos = problem.starts(N).copy()
+    positions[0] = pos
+    V[0] = ledger.deposit(pos)
+
+    tracker = VisitTracker(grid, N)
+    first = None
+    if sched is not None:
+        first = sched.first_hole(ledger, pos)
+        tracker.begin(0, first, 0, ledger.omega2_mass(), pos)
+        target[0], phase[0] = first, tracker.all_arrived
+
+    bar = _progress_bar(K, progress)
+    try:
+        for k in range(K):
+            if sched is not None:
+                leave = sched.decide(k, ledger, tracker)
+                if leave is not None:
+                    tracker.close(k, capped=leave.capped)
+                    tracker.begin(k, leave.hole, leave.cycle, ledger.omega2_mass(), pos)
+            pos = mover.step(ledger, pos, tracker.in_hole, tracker.target)
+            V[k + 1] = ledger.deposit(pos)
+            positions[k + 1] = pos
+            if sched is not None:
+                tracker.observe(k + 1, pos)
+                target[k + 1], phase[k + 1] = tracker.target, tracker.all_arrived
+            if bar is not None and (k + 1) % 100 == 0:
+                bar.update(100)
+    finally:
+        if bar is not None:
+            bar.close()
+    if sched is not None:
+        tracker.close(K, complete=False)
+
+    extra = {}
+    for part in (sched, mover):
+        if part is not None and hasattr(part, "stats"):
+            extra.update(part.stats())
+    lower, upper = problem.domain.lower, problem.domain.upper
+    return Trace(problem=problem.name, schedule=schedule, motion=motion, law=law, V=V, positions=positions,
+                 target=target, phase=phase, visits=tracker.visits, first_hole=first,
+                 grid={"lower": list(lower), "upper": list(upper), "resolution": problem.domain.resolution,
+                       "shape": list(grid.shape)},
+                 wall_seconds=time.perf_counter() - t0, extra=extra)
+
+
+def _progress_bar(total: int, progress: bool | None):
+    if progress is None:
+        progress = sys.stderr.isatty()
+    if not progress:
+        return None
+    from tqdm import tqdm
+    return tqdm(total=total, unit="step", file=sys.stderr, leave=False)
