@@ -91,12 +91,13 @@ def make_motion(name: str, problem: Problem, grid: Grid, n_agents: int, law: str
 def simulate(problem: Problem, *, schedule: str = "greedy", motion: str = "paper", law: str = "combined",
              steps: int | None = None, agents: int | None = None, progress: bool | None = None,
              schedule_options: dict | None = None, motion_options: dict | None = None,
-             max_cells: int = MAX_CELLS) -> Trace:
+             max_cells: int = MAX_CELLS, ledger_class=DensityLedger) -> Trace:
     """Run one mission on ``problem`` and return its Trace.
 
     ``steps`` (K) and ``agents`` (N, the first N starts) default to the problem file's. The SMC peer
     (``motion="smc"``) has no schedule; ``schedule`` is then ignored and reported as "none".
-    ``progress``: a tqdm bar on stderr (default: when stderr is a terminal).
+    ``progress``: a tqdm bar on stderr (default: when stderr is a terminal). ``ledger_class`` swaps
+    the density core for a drop-in reimplementation (the benchmark's numpy baseline).
     """
     t0 = time.perf_counter()
     K = resolve_steps(problem, steps)
@@ -107,7 +108,7 @@ def simulate(problem: Problem, *, schedule: str = "greedy", motion: str = "paper
         raise FlagError("--schedule", f"found 'none', expected one of greedy, planned with --motion {motion}")
     check_resources(problem, K, N, max_cells=max_cells)
     grid = Grid.from_problem(problem)
-    ledger = DensityLedger(grid, N)
+    ledger = ledger_class(grid, N, max_steps=K)
     sched = make_schedule(schedule, problem, grid, N, K, **(schedule_options or {}))
     mover = make_motion(motion, problem, grid, N, law or "combined", **(motion_options or {}))
 

@@ -123,9 +123,10 @@ class Grid:
 
     def in_hole(self, points: np.ndarray, hole: int) -> np.ndarray:
         """Whether each point (..., 2) lies in the (continuous) ellipse of hole ``hole`` (1-based)."""
-        d = np.asarray(points, dtype=float) - self.means[hole - 1]
-        q = np.einsum("...i,ij,...j->...", d, self.hole_inv_cov[hole - 1], d)
-        return q <= self.radius ** 2
+        p = np.asarray(points, dtype=float)
+        d = p - self.means[hole - 1]
+        q = (d @ self.hole_inv_cov[hole - 1]) * d
+        return q.sum(axis=-1) <= self.radius * self.radius
 
     def region_labels(self) -> np.ndarray:
         """(nx·ny,) disjoint region label per cell: 0 for Ω_1, else the lowest hole holding it."""

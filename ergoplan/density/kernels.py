@@ -94,6 +94,12 @@ def _heap_set(heap, hpos, key, hsize, cell, value):
             _sift_down(heap, hpos, key, pos, hsize[0])
 
 
+@njit(cache=True, nogil=True)
+def heap_push_all(heap, hpos, key, hsize, cells, S, rs):
+    for c in cells:
+        _heap_set(heap, hpos, key, hsize, c, S[c] / rs[c])
+
+
 # ---------------------------------------------------------------------------------------------
 # the deposit kernel f (eq. 2), windowed and normalised to unit mass on the grid
 # ---------------------------------------------------------------------------------------------
@@ -132,9 +138,16 @@ def deposit_window(px, py, lx, ly, res, nx, ny, inv, wx, wy, out):
 
 @njit(cache=True, nogil=True)
 def deposit_step(S, rs, positive, heap, hpos, key, hsize, sums, hole_S, mask,
-                 positions, lx, ly, res, nx, ny, inv, wx, wy, M, work):
+                 positions, lx, ly, res, nx, ny, inv, wx, wy, M, M_last, work, popped):
     """Add one step's deposits of all agents (M is the count *after* this step) and restore the
-    P/N split for the new M. Returns M·V_k/dA's numerator (S_P − M R_P + M R_N − S_N)."""
+    P/N split for the new M. Returns M·V_k/dA's numerator (S_P − M R_P + M R_N − S_N).
+
+    ``M_last`` is the largest M the run will reach: a cell whose threshold exceeds it can never
+    leave P (until its next deposit re-classifies it), so it is kept out of the heap.
+    Returns NaN, depositing nothing, if a position is not finite."""
+    for j in range(positions.shape[0]):
+        if not (math.isfinite(positions[j, 0]) and math.isfinite(positions[j, 1])):
+            return np.nan
     for j in range(positions.shape[0]):
         ix0, iy0, nwx, nwy = deposit_window(positions[j, 0], positions[j, 1], lx, ly, res, nx, ny,
                                             inv, wx, wy, work)
@@ -166,7 +179,9 @@ def deposit_step(S, rs, positive, heap, hpos, key, hsize, sums, hole_S, mask,
                     positive[c] = True
                     sums[SP] += s_new
                     sums[RP] += r
-                    if r > 0.0:
+                    # a deposit only raises the threshold: a key already in the heap stays as a
+                    # lower bound and is corrected lazily when it reaches the top
+                    if hpos[c] < 0 and s_new < M_last * r:
                         _heap_set(heap, hpos, key, hsize, c, s_new / r)
                 else:
                     positive[c] = False
@@ -174,12 +189,27 @@ def deposit_step(S, rs, positive, heap, hpos, key, hsize, sums, hole_S, mask,
                     sums[RN] += r
                     if hpos[c] >= 0:
                         _heap_remove(heap, hpos, key, hsize, c)
-    # cells whose threshold S/ρ* has been passed by M move from P to N
+    # cells whose threshold S/ρ* has been passed by M move from P to N; applied in cell order so
+    # that the sums (and so V_k to the last bit) do not depend on the heap's layout
+    n_out = 0
     while hsize[0] > 0:
         c = heap[0]
         if key[c] >= M:
             break
+        threshold = S[c] / rs[c]
+        if threshold >= M:  # a stale lower bound: raise it (or drop it past the horizon)
+            if threshold < M_last:
+                _heap_set(heap, hpos, key, hsize, c, threshold)
+            else:
+                _heap_remove(heap, hpos, key, hsize, c)
+            continue
         _heap_remove(heap, hpos, key, hsize, c)
+        popped[n_out] = c
+        n_out += 1
+    if n_out > 1:
+        popped[:n_out].sort()
+    for t in range(n_out):
+        c = popped[t]
         positive[c] = False
         sums[SP] -= S[c]
         sums[RP] -= rs[c]

@@ -16,10 +16,12 @@ class DensityLedger:
 
     After ``deposit`` has been called k+1 times (positions[0..k]), the ledger holds step k:
     ρ_k = S/M with M = N(k+1) (eq. 4), φ_k = ρ_k − ρ* (eq. 5), V_k = Σ|φ_k|·dA (eq. 6).
-    Memory is O(grid): S, ρ*, the P/N flags and the threshold heap.
+    Memory is O(grid): S, ρ*, the P/N flags and the threshold heap. ``max_steps`` (K, optional)
+    lets the ledger skip heap work for cells that cannot change sign within K steps; depositing past
+    it is still exact (the bound is then lifted).
     """
 
-    def __init__(self, grid: Grid, n_agents: int):
+    def __init__(self, grid: Grid, n_agents: int, max_steps: int | None = None):
         if n_agents < 1:
             raise ValueError(f"n_agents must be >= 1, got {n_agents}")
         self.grid = grid
@@ -33,12 +35,14 @@ class DensityLedger:
         self._hpos = np.full(n, -1, dtype=np.int64)
         self._key = np.zeros(n)
         self._hsize = np.zeros(1, dtype=np.int64)
+        self._popped = np.zeros(n, dtype=np.int64)
         self._sums = np.zeros(5)
         self._sums[K.RN] = self._rs[~self._positive].sum()
         self._hole_S = np.zeros(grid.n_holes)
         win = grid.window
         self._work = np.zeros((2 * win[0] + 1, 2 * win[1] + 1))
         self._M = 0.0
+        self._M_last = np.inf if max_steps is None else float(n_agents * (max_steps + 1))
         self.k = -1
         self.V = float("nan")
 
@@ -48,24 +52,34 @@ class DensityLedger:
         positions = np.ascontiguousarray(positions, dtype=float)
         if positions.shape != (self.n_agents, 2):
             raise ValueError(f"positions must have shape ({self.n_agents}, 2), got {positions.shape}")
-        if not np.all(np.isfinite(positions)):
-            raise FloatingPointError(f"non-finite agent position at step {self.k + 1}: {positions.tolist()}")
         g = self.grid
         self._M += self.n_agents
+        if self._M > self._M_last:
+            self._lift_bound()
         num = K.deposit_step(self._S, self._rs, self._positive, self._heap, self._hpos, self._key,
                              self._hsize, self._sums, self._hole_S, g.hole_mask, positions,
                              g.lower[0], g.lower[1], g.resolution, g.shape[0], g.shape[1],
-                             g.mass_inv_cov, g.window[0], g.window[1], self._M, self._work)
+                             g.mass_inv_cov, g.window[0], g.window[1], self._M, self._M_last,
+                             self._work, self._popped)
+        if num != num:  # NaN: a non-finite position; nothing was deposited
+            self._M -= self.n_agents
+            raise FloatingPointError(f"non-finite agent position at step {self.k + 1}: {positions.tolist()}")
         self.k += 1
         # clamp rounding at the ends of the exact range [0, 2]
         self.V = min(max(num * g.cell_area / self._M, 0.0), 2.0)
         return self.V
 
+    def _lift_bound(self) -> None:
+        """Past the announced horizon: put every positive cell with ρ* > 0 back into the heap."""
+        self._M_last = np.inf
+        cells = np.flatnonzero(self._positive & (self._rs > 0.0) & (self._hpos < 0))
+        K.heap_push_all(self._heap, self._hpos, self._key, self._hsize, cells, self._S, self._rs)
+
     def copy(self) -> "DensityLedger":
         """An independent copy (for look-ahead); the grid is shared (it is read-only)."""
         new = object.__new__(DensityLedger)
         new.__dict__.update(self.__dict__)
-        for name in ("_S", "_positive", "_heap", "_hpos", "_key", "_hsize", "_sums", "_hole_S", "_work"):
+        for name in ("_S", "_positive", "_heap", "_hpos", "_key", "_hsize", "_sums", "_hole_S", "_work", "_popped"):
             setattr(new, name, getattr(self, name).copy())
         return new
 

@@ -56,25 +56,30 @@ class VisitTracker:
         self.a = 0.0
         self.in_hole = np.zeros(n_agents, dtype=bool)
         self.arrive_j = np.full(n_agents, -1, dtype=np.int64)
+        self._all = False
 
     def begin(self, k: int, hole: int, cycle: int, a: float, positions: np.ndarray) -> None:
         """Start a visit to ``hole`` at step k (the team's decision step), with Theorem 1's a."""
         self.target, self.cycle, self.start, self.a = hole, cycle, k, float(a)
         self.in_hole[:] = False
         self.arrive_j[:] = -1
+        self._all = False
         if k == 0:  # starts already inside the first hole count as arrived at step 0
             self.observe(0, positions)
 
     def observe(self, k: int, positions: np.ndarray) -> None:
         """Classify the deposits of step k: agents first found inside the target hole arrive now."""
+        if self._all:
+            return
         new = ~self.in_hole & self.grid.in_hole(positions, self.target)
         if new.any():
             self.in_hole |= new
             self.arrive_j[new] = k
+            self._all = bool(self.in_hole.all())
 
     @property
     def all_arrived(self) -> bool:
-        return bool(self.in_hole.all())
+        return self._all
 
     @property
     def team_arrive(self) -> int | None:

@@ -1,0 +1,125 @@
+"""Shared fixtures: a tiny problem, an independent (slow, plain numpy) recomputation of the
+discretisation of DESIGN.md, and the Agg backend."""
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+
+import matplotlib
+import numpy as np
+import pytest
+
+matplotlib.use("Agg")
+os.environ.setdefault("MPLBACKEND", "Agg")
+
+ROOT = Path(__file__).resolve().parent.parent
+PROBLEMS = ROOT / "problems"
+
+TINY_TOML = """
+name = "tiny"
+[domain]
+lower = [0.0, 0.0]
+upper = [60.0, 40.0]
+resolution = 1.0
+[[components]]
+weight = 0.6
+mean = [15.0, 20.0]
+cov = [[9.0, 2.0], [2.0, 6.0]]
+[[components]]
+weight = 0.4
+mean = [45.0, 15.0]
+cov = [[6.0, 0.0], [0.0, 8.0]]
+[agents]
+start = [[30.0, 35.0], [5.0, 5.0], [55.0, 35.0]]
+v_max = 3.0
+mass_cov = [[1.5, 0.0], [0.0, 1.5]]
+[run]
+steps = 400
+"""
+
+
+@pytest.fixture
+def tiny_toml() -> str:
+    return TINY_TOML
+
+
+@pytest.fixture
+def tiny_problem():
+    from ergoplan.problem import parse_problem
+    return parse_problem(TINY_TOML, "tiny.toml")
+
+
+@pytest.fixture
+def paper_problem():
+    from ergoplan.problem import load_problem
+    return load_problem(PROBLEMS / "paper_4holes.toml")
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(20261213)
+
+
+# ---------------------------------------------------------------------------------------------
+# the oracle: DESIGN.md's discretisation written again, plainly, from the text
+# ---------------------------------------------------------------------------------------------
+class Oracle:
+    """Cell centres, ρ* and the deposit f recomputed without any of ergoplan's code."""
+
+    def __init__(self, problem):
+        d = problem.domain
+        self.res = d.resolution
+        self.dA = d.resolution ** 2
+        self.nx = int(round((d.upper[0] - d.lower[0]) / d.resolution))
+        self.ny = int(round((d.upper[1] - d.lower[1]) / d.resolution))
+        self.lower = np.array(d.lower)
+        self.xs = d.lower[0] + (np.arange(self.nx) + 0.5) * d.resolution
+        self.ys = d.lower[1] + (np.arange(self.ny) + 0.5) * d.resolution
+        X, Y = np.meshgrid(self.xs, self.ys, indexing="ij")
+        rho = np.zeros((self.nx, self.ny))
+        for c in problem.components:
+            rho += c.weight * self._gauss(X, Y, np.array(c.mean), np.array(c.cov))
+        self.rho_star = rho / (rho.sum() * self.dA)
+        self.X, self.Y = X, Y
+        self.mass_cov = np.array(problem.agents.mass_cov)
+        self.half = [math.ceil(4 * math.sqrt(self.mass_cov[a, a]) / self.res + 0.5) for a in (0, 1)]
+        self.hole_masks = []
+        for c in problem.components:
+            inv = np.linalg.inv(np.array(c.cov))
+            dx, dy = X - c.mean[0], Y - c.mean[1]
+            q = inv[0, 0] * dx * dx + 2 * inv[0, 1] * dx * dy + inv[1, 1] * dy * dy
+            self.hole_masks.append(q <= problem.holes.radius ** 2)
+
+    @staticmethod
+    def _gauss(X, Y, mu, cov):
+        inv = np.linalg.inv(cov)
+        dx, dy = X - mu[0], Y - mu[1]
+        q = inv[0, 0] * dx * dx + 2 * inv[0, 1] * dx * dy + inv[1, 1] * dy * dy
+        return np.exp(-0.5 * q) / (2 * math.pi * math.sqrt(np.linalg.det(cov)))
+
+    def deposit(self, p) -> np.ndarray:
+        """f for an agent at p: N(p, Σ^R) on the window cells, unit mass on the grid."""
+        cx = min(max(int(math.floor((p[0] - self.lower[0]) / self.res)), 0), self.nx - 1)
+        cy = min(max(int(math.floor((p[1] - self.lower[1]) / self.res)), 0), self.ny - 1)
+        f = np.zeros((self.nx, self.ny))
+        ix = slice(max(cx - self.half[0], 0), min(cx + self.half[0], self.nx - 1) + 1)
+        iy = slice(max(cy - self.half[1], 0), min(cy + self.half[1], self.ny - 1) + 1)
+        f[ix, iy] = self._gauss(self.X[ix, iy], self.Y[ix, iy], np.asarray(p, float), self.mass_cov)
+        return f / (f.sum() * self.dA)
+
+    def V_series(self, positions: np.ndarray) -> np.ndarray:
+        """V_k for k = 0..K from a trace's positions (K+1, N, 2), eqs. 4–6."""
+        S = np.zeros((self.nx, self.ny))
+        out = []
+        N = positions.shape[1]
+        for k, step in enumerate(positions):
+            for p in step:
+                S += self.deposit(p)
+            out.append(np.abs(S / (N * (k + 1)) - self.rho_star).sum() * self.dA)
+        return np.array(out)
+
+
+@pytest.fixture
+def oracle_for():
+    return Oracle

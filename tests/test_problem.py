@@ -1,0 +1,75 @@
+"""The problem model: the paper scenario read exactly, and validation naming file and field."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from ergoplan.errors import ProblemError
+from ergoplan.problem import load_problem, parse_problem
+
+
+def test_paper_scenario_is_section_vi(paper_problem):
+    p = paper_problem
+    assert p.weights.tolist() == [0.3, 0.2, 0.4, 0.1]
+    assert p.means.tolist() == [[120, 320], [80, 100], [300, 120], [320, 320]]
+    assert p.covs.tolist() == [[[25, 0], [0, 15]], [[15, 0], [0, 20]], [[20, 0], [0, 20]], [[10, 0], [0, 15]]]
+    assert p.starts(3).tolist() == [[180, 175], [200, 300], [300, 200]]
+    assert len(p.agents.start) == 8
+    assert p.agents.v_max == 10 and p.agents.mass_cov == ((3, 0), (0, 3))
+    assert p.run.steps == 10000 and p.domain.shape == (400, 400)
+
+
+def test_problems_folder_is_all_valid():
+    from conftest import PROBLEMS
+    files = sorted(PROBLEMS.glob("*.toml"))
+    assert len(files) >= 2
+    for f in files:
+        if not f.name.endswith(".sweep.toml"):
+            load_problem(f)
+
+
+def test_defaults_fill_optional_tables(tiny_problem):
+    assert tiny_problem.holes.radius == 3.0
+    assert (tiny_problem.greedy.beta, tiny_problem.greedy.gamma) == (0.05, 0.3)
+
+
+def test_frozen(tiny_problem):
+    with pytest.raises(AttributeError):
+        tiny_problem.name = "x"
+
+
+@pytest.mark.parametrize("edit, field", [
+    (("weight = 0.6", "weight = 0.7"), "components.weight"),
+    (("cov = [[9.0, 2.0], [2.0, 6.0]]", "cov = [[9.0, 2.0], [1.0, 6.0]]"), "components[1].cov"),
+    (("cov = [[9.0, 2.0], [2.0, 6.0]]", "cov = [[1.0, 3.0], [3.0, 1.0]]"), "components[1].cov"),
+    (("v_max = 3.0", "v_max = 0.0"), "agents.v_max"),
+    (("v_max = 3.0", "v_max = nan"), "agents.v_max"),
+    (("mean = [15.0, 20.0]", "mean = [15.0, 20.0, 1.0]"), "components[1].mean"),
+    (("mean = [15.0, 20.0]", "mean = [75.0, 20.0]"), "components[1].mean"),
+    (("[[55.0, 35.0]]".replace("[[", "[").replace("]]", "]"), "[55.0, 41.0]"), "agents.start[3]"),
+    (("resolution = 1.0", "resolution = 1.0\ncolour = 3"), "domain.colour"),
+    (("upper = [60.0, 40.0]", "upper = [-60.0, 40.0]"), "domain.upper[0]"),
+    (("steps = 400", "steps = -4"), "run.steps"),
+])
+def test_bad_fields_are_named(tiny_toml, edit, field):
+    old, new = edit
+    assert old in tiny_toml
+    with pytest.raises(ProblemError) as err:
+        parse_problem(tiny_toml.replace(old, new), "bad.toml")
+    assert err.value.field == field
+    assert str(err.value).startswith("bad.toml: " + field)
+    assert "\n" not in str(err.value)
+
+
+def test_not_toml_and_not_text():
+    with pytest.raises(ProblemError, match="not valid TOML"):
+        parse_problem("[domain\n", "x.toml")
+    with pytest.raises(ProblemError, match="not UTF-8"):
+        parse_problem(b"\xff\xfe\x00", "x.toml")
+    with pytest.raises(ProblemError, match="empty"):
+        parse_problem("", "x.toml")
+
+
+def test_missing_file(tmp_path):
+    with pytest.raises(ProblemError, match="no such file"):
+        load_problem(tmp_path / "nope.toml")
