@@ -128,9 +128,10 @@ def cmd_check(args) -> int:
 def cmd_run(args) -> int:
     from .problem import load_problem
     from .simulator import MAX_CELLS, simulate
-    from .trace import write_run
+    from .trace import check_writable, write_run
 
     problem = load_problem(args.problem)
+    check_writable(args.out, folder=True)
     trace = simulate(problem, schedule=args.schedule, motion=args.motion, law=args.law, steps=args.steps,
                      agents=args.agents, progress=False if args.quiet else None,
                      schedule_options={"mode": args.mode} if args.schedule == "planned" else None,
@@ -206,7 +207,11 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     except BrokenPipeError:
         return 1
-    except Exception as exc:  # an internal failure: still one line, with the kind of error
+    except Exception as exc:
+        if isinstance(exc.__cause__ or exc.__context__, KeyboardInterrupt):  # Ctrl-C inside a C call
+            print("ergoplan: interrupted; no partial output was kept", file=sys.stderr)
+            return 130
+        # an internal failure: still one line, with the kind of error
         print(f"ergoplan: internal error: {type(exc).__name__}: {_one_line(exc)}", file=sys.stderr)
         return 1
 

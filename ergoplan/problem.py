@@ -19,6 +19,8 @@ from .errors import ProblemError
 
 #: Most holes a problem may have (hole membership is kept as a bit mask per cell).
 MAX_HOLES = 62
+#: Sanity bound on the grid per axis (the memory guard in the simulator is far tighter).
+MAX_CELLS_PER_AXIS = 1e9
 
 
 # ---------------------------------------------------------------------------------------------
@@ -34,7 +36,10 @@ class _Checker:
     def number(self, value: Any, name: str) -> float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise self.fail(name, f"found {_show(value)}, expected a number")
-        x = float(value)
+        try:
+            x = float(value)
+        except OverflowError:
+            raise self.fail(name, f"found an integer of {len(str(value))} digits, expected a finite number") from None
         if not math.isfinite(x):
             raise self.fail(name, f"found {value}, expected a finite number")
         return x
@@ -277,6 +282,8 @@ def parse_problem(raw: bytes | str, source: str = "<string>") -> Problem:
         doc = tomllib.loads(raw)
     except tomllib.TOMLDecodeError as exc:
         raise ProblemError(source, "", f"not valid TOML ({str(exc).splitlines()[0]})") from None
+    except RecursionError:
+        raise ProblemError(source, "", "not usable TOML (nested too deeply)") from None
     return problem_from_dict(doc, source)
 
 
@@ -299,12 +306,18 @@ def problem_from_dict(doc: dict, source: str = "<dict>") -> Problem:
         if not upper[axis] > lower[axis]:
             raise ck.fail(f"domain.upper[{axis}]",
                           f"found {_fmt(upper[axis])} <= lower {_fmt(lower[axis])}, expected upper > lower")
+        if not math.isfinite(upper[axis] - lower[axis]):
+            raise ck.fail(f"domain.upper[{axis}]", "the domain width overflows, expected a finite width")
     resolution = ck.positive(d.get("resolution", 1.0), "domain.resolution")
     domain = Domain(lower, upper, resolution)
     for axis in (0, 1):
-        if (upper[axis] - lower[axis]) / resolution < 1.0:
+        cells = (upper[axis] - lower[axis]) / resolution
+        if cells < 1.0:
             raise ck.fail("domain.resolution",
                           f"found {_fmt(resolution)}, expected at most the domain width {_fmt(upper[axis] - lower[axis])}")
+        if not cells <= MAX_CELLS_PER_AXIS:
+            raise ck.fail("domain.resolution", f"found {_fmt(resolution)}: {_fmt(cells)} cells along axis {axis}, "
+                                               f"expected at most {MAX_CELLS_PER_AXIS:.0e}")
 
     comps_raw = doc.get("components")
     if comps_raw is None:

@@ -6,13 +6,17 @@
 """
 from __future__ import annotations
 
+import os
+import signal
 import sys
+import threading
 import time
+from contextlib import contextmanager
 
 import numpy as np
 
 from .density import DensityLedger, Grid
-from .errors import FlagError, ResourceError
+from .errors import FlagError, ResourceError, SolverError
 from .problem import Problem
 from .schedule.visits import VisitTracker
 from .trace import Trace
@@ -21,27 +25,45 @@ SCHEDULES = ("greedy", "planned", "none")
 MOTIONS = ("paper", "mpc", "smc")
 LAWS = ("nearest", "gradient", "combined")
 
-#: Default guard: refuse grids above this many cells (raise with ``max_cells``).
+#: Default guard: refuse grids above this many cells (raise with ``max_cells`` / ``--max-cells``).
 MAX_CELLS = 20_000_000
-#: Default guard: refuse traces larger than this (bytes).
-MAX_TRACE_BYTES = 8 * 2**30
+#: Measured peak memory of the grid and ledger per cell (bytes; 77 at 2·10⁷ cells, 98 at 4·10⁶).
+BYTES_PER_CELL = 100
+#: Share of the machine's memory a run may plan to use.
+MEMORY_SHARE = 0.8
+
+
+def physical_memory() -> int:
+    """Bytes of RAM on this machine (0 if unknown)."""
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):  # pragma: no cover - non-POSIX
+        return 0
+
+
+def trace_bytes(steps: int, agents: int) -> int:
+    """Memory of a trace: positions (K+1)·N·2 float64, V, target, phase."""
+    return (steps + 1) * (agents * 16 + 8 + 8 + 1)
 
 
 def check_resources(problem: Problem, steps: int, agents: int, *, max_cells: int = MAX_CELLS,
-                    max_trace_bytes: int = MAX_TRACE_BYTES) -> None:
-    """Refuse, before allocating, a grid or a trace that exceeds the limits (ResourceError)."""
+                    memory: int | None = None) -> None:
+    """Refuse, before allocating, a grid above ``max_cells`` or a run (grid, ledger and trace) that
+    would need more than 80 % of the machine's memory — with the size it would need."""
     nx, ny = problem.domain.shape
     cells = nx * ny
     if cells > max_cells:
-        need = cells * 57  # ledger arrays: 7 float64/int64 + 1 bool per cell
-        raise ResourceError(f"{problem.source}: domain.resolution: grid of {nx}x{ny} = {cells:,} cells "
-                            f"(~{need / 2**30:.1f} GiB) exceeds the limit of {max_cells:,} cells; "
-                            f"coarsen the resolution or raise --max-cells")
-    need = (steps + 1) * (agents * 16 + 8 + 8 + 1)
-    if need > max_trace_bytes:
-        raise ResourceError(f"{problem.source}: run.steps: a trace of {steps:,} steps x {agents} agents needs "
-                            f"{need / 2**30:.1f} GiB, over the limit of {max_trace_bytes / 2**30:.1f} GiB; "
-                            f"shorten the horizon")
+        raise ResourceError(f"{problem.source}: domain.resolution: grid of {nx} x {ny} = {cells:,} cells "
+                            f"(~{cells * BYTES_PER_CELL / 2**30:.1f} GiB) exceeds the limit of {max_cells:,} "
+                            f"cells; coarsen the resolution or raise --max-cells")
+    memory = physical_memory() if memory is None else memory
+    grid_need, trace_need = cells * BYTES_PER_CELL, trace_bytes(steps, agents)
+    if memory and grid_need + trace_need > MEMORY_SHARE * memory:
+        field = "run.steps" if trace_need > grid_need else "domain.resolution"
+        raise ResourceError(f"{problem.source}: {field}: this run needs ~{(grid_need + trace_need) / 2**30:.1f} GiB "
+                            f"(grid {grid_need / 2**30:.1f} GiB for {cells:,} cells, trace {trace_need / 2**30:.1f} GiB "
+                            f"for {steps:,} steps x {agents} agents), over {MEMORY_SHARE:.0%} of this machine's "
+                            f"{memory / 2**30:.0f} GiB")
 
 
 def resolve_agents(problem: Problem, agents: int | None) -> int:
@@ -129,20 +151,27 @@ def simulate(problem: Problem, *, schedule: str = "greedy", motion: str = "paper
 
     bar = _progress_bar(K, progress)
     try:
-        for k in range(K):
-            if sched is not None:
-                leave = sched.decide(k, ledger, tracker)
-                if leave is not None:
-                    tracker.close(k, capped=leave.capped)
-                    tracker.begin(k, leave.hole, leave.cycle, ledger.omega2_mass(), pos)
-            pos = mover.step(ledger, pos, tracker.in_hole, tracker.target)
-            V[k + 1] = ledger.deposit(pos)
-            positions[k + 1] = pos
-            if sched is not None:
-                tracker.observe(k + 1, pos)
-                target[k + 1], phase[k + 1] = tracker.target, tracker.all_arrived
-            if bar is not None and (k + 1) % 100 == 0:
-                bar.update(100)
+        with interrupts_deferred() as interrupt:
+            for k in range(K):
+                if interrupt.requested:  # Ctrl-C, taken between steps (never inside a kernel)
+                    raise KeyboardInterrupt
+                if sched is not None:
+                    leave = sched.decide(k, ledger, tracker)
+                    if leave is not None:
+                        tracker.close(k, capped=leave.capped)
+                        tracker.begin(k, leave.hole, leave.cycle, ledger.omega2_mass(), pos)
+                pos = mover.step(ledger, pos, tracker.in_hole, tracker.target)
+                try:
+                    V[k + 1] = ledger.deposit(pos)
+                except FloatingPointError as exc:
+                    raise SolverError(f"motion {motion!r} gave a non-finite position at step {k + 1} "
+                                      f"({exc}); nothing was written") from None
+                positions[k + 1] = pos
+                if sched is not None:
+                    tracker.observe(k + 1, pos)
+                    target[k + 1], phase[k + 1] = tracker.target, tracker.all_arrived
+                if bar is not None and (k + 1) % 100 == 0:
+                    bar.update(100)
     finally:
         if bar is not None:
             bar.close()
@@ -159,6 +188,29 @@ def simulate(problem: Problem, *, schedule: str = "greedy", motion: str = "paper
                  grid={"lower": list(lower), "upper": list(upper), "resolution": problem.domain.resolution,
                        "shape": list(grid.shape)},
                  wall_seconds=time.perf_counter() - t0, extra=extra)
+
+
+class _Interrupt:
+    requested = False
+
+
+@contextmanager
+def interrupts_deferred():
+    """While the loop runs, SIGINT only sets a flag that the loop reads between steps: a
+    KeyboardInterrupt raised inside a compiled kernel would surface as a SystemError."""
+    flag = _Interrupt()
+    if threading.current_thread() is not threading.main_thread():
+        yield flag
+        return
+
+    def handler(signum, frame):
+        flag.requested = True
+
+    previous = signal.signal(signal.SIGINT, handler)
+    try:
+        yield flag
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 def _progress_bar(total: int, progress: bool | None):

@@ -136,12 +136,49 @@ def waypoints_csv(trace: Trace) -> bytes:
     return buf.getvalue().encode()
 
 
-def write_run(trace: Trace, out_dir: str | Path, *, waypoints: bool = True) -> dict:
-    """Write summary.json, trace.npz (and waypoints.csv) into ``out_dir``; return the summary.
+@contextmanager
+def signals_deferred():
+    """Hold SIGINT/SIGTERM back while a group of renames completes (main thread only)."""
+    import signal
+    import threading
 
-    Everything is rendered in memory first and each file renamed into place, the summary last.
-    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    held = {signal.SIGINT, signal.SIGTERM}
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, held)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
+def write_files_atomic(out_dir: str | Path, payload: dict[str, bytes]) -> None:
+    """Write several files into ``out_dir`` as one step: every file goes to a temporary name first,
+    then all are renamed with signals held back, so an interruption leaves none or all of them."""
     out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    staged = []
+    try:
+        for name, data in payload.items():
+            fd, tmp = tempfile.mkstemp(prefix=f".{name}.", suffix=".part", dir=out_dir)
+            staged.append((tmp, out_dir / name))
+            with os.fdopen(fd, "wb") as fh:
+                fh.write(data)
+        with signals_deferred():
+            for tmp, final in staged:
+                os.replace(tmp, final)
+            staged = []
+    finally:
+        for tmp, _ in staged:
+            try:
+                os.unlink(tmp)
+            except FileNotFoundError:
+                pass
+
+
+def write_run(trace: Trace, out_dir: str | Path, *, waypoints: bool = True) -> dict:
+    """Write summary.json, trace.npz (and waypoints.csv) into ``out_dir``; return the summary."""
     summary = summarize(trace)
     buf = io.BytesIO()
     np.savez_compressed(buf, **trace_arrays(trace))
@@ -149,6 +186,23 @@ def write_run(trace: Trace, out_dir: str | Path, *, waypoints: bool = True) -> d
     if waypoints:
         payload["waypoints.csv"] = waypoints_csv(trace)
     payload["summary.json"] = (json.dumps(summary, indent=2, allow_nan=False) + "\n").encode()
-    for name, data in payload.items():
-        write_bytes_atomic(out_dir / name, data)
+    write_files_atomic(out_dir, payload)
     return summary
+
+
+def check_writable(path: str | Path, *, folder: bool, flag: str = "--out") -> None:
+    """Refuse (FlagError) an output ``path`` (a folder, or a file) that cannot be written, before any
+    work is done and without creating anything."""
+    from .errors import FlagError
+
+    path = Path(path)
+    if path.exists() and path.is_dir() != folder:
+        raise FlagError(flag, f"{path} exists and is {'not ' if folder else ''}a folder, "
+                              f"expected {'a folder' if folder else 'a file path'}")
+    probe = path if path.exists() else path.parent
+    while not probe.exists() and probe != probe.parent:
+        probe = probe.parent
+    if not probe.is_dir():
+        raise FlagError(flag, f"{path}: {probe} is not a folder")
+    if not os.access(probe, os.W_OK | os.X_OK):
+        raise FlagError(flag, f"{path}: {probe} is not writable")

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..errors import ProblemError
 from ..problem import Problem
 
 
@@ -66,8 +67,15 @@ class Grid:
         centres = np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1)
 
         rho_star = np.zeros((nx, ny))
-        for comp in problem.components:
-            rho_star += comp.weight * gaussian_at(centres, comp.mean, comp.cov)
+        for i, comp in enumerate(problem.components):
+            density = gaussian_at(centres, comp.mean, comp.cov)
+            mass = float(density.sum() * dom.cell_area)
+            if not (np.isfinite(mass) and mass >= 1e-3):
+                raise ProblemError(problem.source, f"components[{i + 1}].cov",
+                                   f"the Gaussian holds {mass:.3g} of its mass on the grid's cell centres, "
+                                   f"expected at least 1e-3 (is it narrower than the resolution "
+                                   f"{dom.resolution:g}, or outside the domain?)")
+            rho_star += comp.weight * density
         rho_star /= rho_star.sum() * dom.cell_area
 
         m = problem.n_holes
@@ -85,7 +93,9 @@ class Grid:
         omega2_target = float(flat_rho[mask != 0].sum() * dom.cell_area)
 
         mass_cov = np.array(problem.agents.mass_cov, dtype=float)
-        window = tuple(int(math.ceil(4.0 * math.sqrt(mass_cov[a, a]) / res + 0.5)) for a in (0, 1))
+        # ±4σ, and never wider than the grid itself
+        window = tuple(int(min(math.ceil(4.0 * math.sqrt(mass_cov[a, a]) / res + 0.5), (nx, ny)[a]))
+                       for a in (0, 1))
         grid = cls(
             lower=lower, resolution=float(res), shape=(nx, ny), rho_star=rho_star, hole_mask=mask,
             hole_ptr=np.array(ptr, dtype=np.int64), hole_cells=hole_cells, hole_target=hole_target,

@@ -1,0 +1,401 @@
+"""Hardening: every class of bad input gives exit 2 and one line naming the file and the field;
+generated and mutated files give a Problem or a ProblemError and nothing else; resource guards;
+determinism; Ctrl-C leaves no partial output; invariants under random problems."""
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import string
+import subprocess
+import sys
+import time
+import tomllib
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings, strategies as st
+
+from conftest import PROBLEMS, ROOT, TINY_TOML
+from ergoplan.cli import main
+from ergoplan.errors import ProblemError, ResourceError
+from ergoplan.problem import parse_problem, problem_from_dict
+from ergoplan.simulator import check_resources, simulate
+
+PAPER_TEXT = (PROBLEMS / "paper_4holes.toml").read_text()
+
+
+# ---------------------------------------------------------------------------------------------
+# every class of malformed problem file, through the CLI (in-process: same code path as the binary)
+# ---------------------------------------------------------------------------------------------
+def _swap(old, new):
+    def edit(text):
+        assert old in text, old
+        return text.replace(old, new, 1)
+    return edit
+
+
+MALFORMED = {
+    "empty": (lambda t: "", ""),
+    "whitespace only": (lambda t: "  \n\n", ""),
+    "binary": (lambda t: "\x00\x01\x02", ""),
+    "not TOML": (lambda t: "this is [not toml", ""),
+    "json instead": (lambda t: '{"domain": {}}', ""),
+    "missing domain": (lambda t: t.replace("[domain]", "[domainx]"), "domainx"),
+    "missing components": (lambda t: t.replace("[[components]]", "[[comps]]"), "comps"),
+    "missing agents": (lambda t: t[:t.index("[agents]")], "agents"),
+    "missing v_max": (_swap("v_max = 10.0\n", ""), "agents.v_max"),
+    "unknown top key": (lambda t: "colour = 1\n" + t, "colour"),
+    "unknown key in table": (_swap("radius = 3.0", "radius = 3.0\nshape = 2"), "holes.shape"),
+    "wrong type string": (_swap("v_max = 10.0", 'v_max = "fast"'), "agents.v_max"),
+    "wrong type bool": (_swap("resolution = 1.0", "resolution = true"), "domain.resolution"),
+    "wrong type table": (_swap("radius = 3.0", "radius = {r = 3}"), "holes.radius"),
+    "domain as a number": (lambda t: t.replace("[domain]\nlower = [0.0, 0.0]\nupper = [400.0, 400.0]\n"
+                                               "resolution = 1.0\n", "domain = 5\n"), "domain"),
+    "NaN": (_swap("weight = 0.3", "weight = nan"), "components[1].weight"),
+    "inf": (_swap("v_max = 10.0", "v_max = inf"), "agents.v_max"),
+    "-inf in a mean": (_swap("mean = [120.0, 320.0]", "mean = [-inf, 320.0]"), "components[1].mean[0]"),
+    "huge integer": (_swap("v_max = 10.0", "v_max = " + "9" * 400), "agents.v_max"),
+    "3-D mean": (_swap("mean = [120.0, 320.0]", "mean = [120.0, 320.0, 5.0]"), "components[1].mean"),
+    "3-D start": (_swap("[180.0, 175.0]", "[180.0, 175.0, 1.0]"), "agents.start[1]"),
+    "3x3 cov": (_swap("cov = [[25.0, 0.0], [0.0, 15.0]]", "cov = [[1.0,0,0],[0,1.0,0],[0,0,1.0]]"),
+                "components[1].cov"),
+    "non-symmetric cov": (_swap("cov = [[25.0, 0.0], [0.0, 15.0]]", "cov = [[25.0, 1.0], [0.0, 15.0]]"),
+                          "components[1].cov"),
+    "indefinite cov": (_swap("cov = [[25.0, 0.0], [0.0, 15.0]]", "cov = [[25.0, 30.0], [30.0, 15.0]]"),
+                       "components[1].cov"),
+    "negative-definite mass_cov": (_swap("mass_cov = [[3.0, 0.0], [0.0, 3.0]]", "mass_cov = [[-3.0, 0.0], [0.0, -3.0]]"),
+                                   "agents.mass_cov"),
+    "zero weight": (_swap("weight = 0.1", "weight = 0.0"), "components[4].weight"),
+    "weights not summing to 1": (_swap("weight = 0.1", "weight = 0.2"), "components.weight"),
+    "weight above 1": (_swap("weight = 0.3", "weight = 1.3"), "components[1].weight"),
+    "inverted domain": (_swap("upper = [400.0, 400.0]", "upper = [400.0, -400.0]"), "domain.upper[1]"),
+    "empty domain": (_swap("upper = [400.0, 400.0]", "upper = [0.0, 400.0]"), "domain.upper[0]"),
+    "start outside": (_swap("[180.0, 175.0]", "[480.0, 175.0]"), "agents.start[1]"),
+    "mean outside": (_swap("mean = [80.0, 100.0]", "mean = [80.0, -100.0]"), "components[2].mean"),
+    "v_max zero": (_swap("v_max = 10.0", "v_max = 0"), "agents.v_max"),
+    "v_max negative": (_swap("v_max = 10.0", "v_max = -10.0"), "agents.v_max"),
+    "negative steps": (_swap("steps = 10000", "steps = -5"), "run.steps"),
+    "float steps": (_swap("steps = 10000", "steps = 100.5"), "run.steps"),
+    "zero resolution": (_swap("resolution = 1.0", "resolution = 0.0"), "domain.resolution"),
+    "resolution wider than domain": (_swap("resolution = 1.0", "resolution = 500.0"), "domain.resolution"),
+    "negative radius": (_swap("radius = 3.0", "radius = -1.0"), "holes.radius"),
+    "no starts": (lambda t: t.replace(t[t.index("start = ["):t.index("v_max")], "start = []\n"), "agents.start"),
+    "components not tables": (lambda t: "components = [1, 2]\n" + t.replace("[[components]]", "[[x]]"), "components"),
+    "name not a string": (lambda t: t.replace('name = "paper-4holes"', "name = 4"), "name"),
+    "negative max_dwell": (lambda t: t.replace("gamma = 0.3", "gamma = 0.3\nmax_dwell = 0"), "greedy.max_dwell"),
+    "cov too narrow for the grid": (_swap("cov = [[10.0, 0.0], [0.0, 15.0]]", "cov = [[1e-9, 0.0], [0.0, 1e-9]]"),
+                                    "components[4].cov"),
+    "grid too large": (_swap("resolution = 1.0", "resolution = 0.01"), "domain.resolution"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(MALFORMED))
+def test_every_class_of_bad_file_is_one_line_exit_2_and_writes_nothing(case, tmp_path, capsys):
+    edit, field = MALFORMED[case]
+    src = tmp_path / "mission.toml"
+    src.write_bytes(edit(PAPER_TEXT).encode("latin-1") if case == "binary" else edit(PAPER_TEXT).encode())
+    out = tmp_path / "out"
+    code = main(["run", str(src), "--steps", "5", "--quiet", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code == 2, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert str(src) in lines[0] and "Traceback" not in err
+    if field:
+        assert field in lines[0]
+    assert not out.exists()
+    # `check` says the same
+    assert main(["check", str(src)]) == 2
+    assert capsys.readouterr().err.strip() == lines[0]
+
+
+@pytest.mark.parametrize("argv, flag", [
+    (["run", "{p}", "--agents", "12"], "--agents"),
+    (["run", "{p}", "--steps", "0"], "--steps"),
+    (["run", "{p}", "--steps", "1e3"], "--steps"),
+    (["run", "{p}", "--schedule", "random"], "--schedule"),
+    (["run", "{p}", "--motion", "teleport"], "--motion"),
+    (["run", "{p}", "--bogus"], "unrecognized"),
+    (["run"], "problem"),
+    (["frobnicate"], "command"),
+    (["run", "{missing}"], "no such file"),
+    (["run", "{p}", "--out", "{file}"], "--out"),
+    (["sweep", "{p}", "--workers", "2", "--scheduler", "x:1", "--out", "o"], "not allowed"),
+])
+def test_bad_flags_are_one_line_exit_2(argv, flag, tmp_path, capsys):
+    afile = tmp_path / "a_file"
+    afile.write_text("x")
+    subs = {"p": str(PROBLEMS / "fig2_3holes.toml"), "missing": str(tmp_path / "nope.toml"), "file": str(afile)}
+    code = main([a.format(**subs) for a in argv] + (["--out", str(tmp_path / "o")] if argv[0] == "run"
+                                                    and "--out" not in argv and len(argv) > 1 else []))
+    err = capsys.readouterr().err
+    assert code == 2 and len(err.strip().splitlines()) == 1 and flag in err, err
+    assert not (tmp_path / "o").exists()
+
+
+# ---------------------------------------------------------------------------------------------
+# generated and mutated documents: a Problem or a ProblemError, nothing else
+# ---------------------------------------------------------------------------------------------
+KNOWN_KEYS = ["name", "domain", "components", "agents", "holes", "greedy", "run", "smc", "mpc", "lower", "upper",
+              "resolution", "weight", "mean", "cov", "start", "v_max", "mass_cov", "radius", "beta", "gamma",
+              "steps", "seed", "modes", "horizon", "separation", "max_dwell"]
+
+scalars = st.one_of(
+    st.integers(-10**30, 10**30), st.floats(allow_nan=True, allow_infinity=True), st.booleans(),
+    st.text(max_size=8), st.sampled_from([0, 1, 2, -1, 0.5, 1e-300, 1e300, 400.0, 3.0]))
+keys = st.one_of(st.sampled_from(KNOWN_KEYS), st.text(string.ascii_letters + "_-", min_size=1, max_size=8))
+values = st.recursive(scalars, lambda inner: st.one_of(
+    st.lists(inner, max_size=4), st.dictionaries(keys, inner, max_size=4)), max_leaves=20)
+
+
+def to_toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        return "nan" if math.isnan(v) else ("inf" if v > 0 else "-inf") if math.isinf(v) else repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, list):
+        return "[" + ", ".join(to_toml_value(x) for x in v) + "]"
+    return "{" + ", ".join(f"{json.dumps(k)} = {to_toml_value(x)}" for k, x in v.items()) + "}"
+
+
+def to_toml(doc: dict) -> str:
+    return "\n".join(f"{json.dumps(k)} = {to_toml_value(v)}" for k, v in doc.items()) + "\n"
+
+
+def _problem_or_problem_error(text_or_bytes) -> str:
+    try:
+        parse_problem(text_or_bytes, "gen.toml")
+        return "problem"
+    except ProblemError as exc:
+        assert "\n" not in str(exc) and str(exc).startswith("gen.toml")
+        return "error"
+
+
+#: generated inputs per test: a quick default, and thousands in the `slow` run (make test-all)
+FEW, MANY = 200, 3000
+
+
+def _generated_documents(doc):
+    _problem_or_problem_error(to_toml(doc))
+
+
+generated = st.dictionaries(keys, values, max_size=8)
+
+
+@settings(max_examples=FEW, deadline=None, suppress_health_check=list(HealthCheck))
+@given(st.binary(max_size=200) | st.text(max_size=200))
+def test_arbitrary_bytes_and_text(data):
+    _problem_or_problem_error(data)
+
+
+def _paths(doc, prefix=()):
+    yield prefix
+    if isinstance(doc, dict):
+        for k, v in doc.items():
+            yield from _paths(v, prefix + (k,))
+    elif isinstance(doc, list):
+        for i, v in enumerate(doc):
+            yield from _paths(v, prefix + (i,))
+
+
+PAPER_DOC = tomllib.loads(PAPER_TEXT)
+PAPER_PATHS = [p for p in _paths(PAPER_DOC) if p]
+
+
+structural = st.lists(st.tuples(st.sampled_from(PAPER_PATHS), st.one_of(values, st.just("<delete>"))),
+                      min_size=1, max_size=3)
+
+
+def _structurally_mutated(mutations):
+    import copy
+    doc = copy.deepcopy(PAPER_DOC)
+    for path, value in mutations:
+        node = doc
+        try:
+            for key in path[:-1]:
+                node = node[key]
+            if value == "<delete>":
+                del node[path[-1]]
+            else:
+                node[path[-1]] = value
+        except (KeyError, IndexError, TypeError):
+            continue
+    try:
+        problem_from_dict(doc, "gen.toml")
+    except ProblemError as exc:
+        assert "\n" not in str(exc)
+
+
+textual = st.lists(st.tuples(st.integers(0, len(PAPER_TEXT) - 1), st.sampled_from(["del", "ins", "rep"]),
+                             st.characters(codec="utf-8")), min_size=1, max_size=6)
+
+
+def _textually_mutated(edits):
+    text = PAPER_TEXT
+    for pos, op, ch in edits:
+        pos = min(pos, len(text) - 1)
+        text = text[:pos] + ("" if op == "del" else ch) + text[pos + (op != "ins"):]
+    _problem_or_problem_error(text)
+
+
+def _cases(fn, strategy, n):
+    return settings(max_examples=n, deadline=None, suppress_health_check=list(HealthCheck))(given(strategy)(fn))
+
+
+test_generated_documents = _cases(_generated_documents, generated, FEW)
+test_generated_documents_many = pytest.mark.slow(_cases(_generated_documents, generated, MANY))
+test_structurally_mutated_paper_file = _cases(_structurally_mutated, structural, FEW)
+test_structurally_mutated_paper_file_many = pytest.mark.slow(_cases(_structurally_mutated, structural, MANY))
+test_textually_mutated_paper_file = _cases(_textually_mutated, textual, FEW)
+test_textually_mutated_paper_file_many = pytest.mark.slow(_cases(_textually_mutated, textual, MANY))
+
+
+# ---------------------------------------------------------------------------------------------
+# resource guards
+# ---------------------------------------------------------------------------------------------
+def test_grid_above_the_cell_limit_is_refused_before_allocating(tiny_problem):
+    import dataclasses
+    big = dataclasses.replace(tiny_problem, domain=dataclasses.replace(tiny_problem.domain, resolution=0.001))
+    with pytest.raises(ResourceError, match="exceeds the limit of 20,000,000 cells"):
+        simulate(big, steps=1)
+    check_resources(big, 1, 1, max_cells=10**10, memory=64 * 2**40)  # raised limit, big machine: fine
+
+
+def test_run_that_cannot_fit_in_memory_is_refused_with_its_size(tiny_problem):
+    with pytest.raises(ResourceError, match=r"run\.steps: this run needs ~.* GiB"):
+        check_resources(tiny_problem, 10**9, 3, memory=24 * 2**30)
+    check_resources(tiny_problem, 10**8, 3, memory=24 * 2**30)  # 4.1 GiB of trace: accepted
+    big = parse_problem(TINY_TOML.replace("resolution = 1.0", "resolution = 0.002"), "big.toml")  # 6·10⁸ cells
+    with pytest.raises(ResourceError, match=r"domain\.resolution"):
+        check_resources(big, 10, 1, max_cells=10**12, memory=24 * 2**30)
+
+
+def test_cli_refuses_a_huge_horizon(tmp_path, capsys):
+    code = main(["run", str(PROBLEMS / "fig2_3holes.toml"), "--steps", str(10**12), "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert code == 2 and "run.steps" in err and "GiB" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "o").exists()
+
+
+# ---------------------------------------------------------------------------------------------
+# determinism and interruption
+# ---------------------------------------------------------------------------------------------
+def _npz(path):
+    with np.load(path) as z:
+        return {k: z[k] for k in z.files}
+
+
+def test_same_problem_same_flags_bit_identical_traces(tmp_path):
+    src = tmp_path / "tiny.toml"
+    src.write_text(TINY_TOML)
+    for i in (1, 2):
+        assert main(["run", str(src), "--steps", "300", "--quiet", "--out", str(tmp_path / f"r{i}")]) == 0
+    r = subprocess.run([sys.executable, "-m", "ergoplan", "run", str(src), "--steps", "300", "--quiet",
+                        "--out", str(tmp_path / "r3")], capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    a, b, c = (_npz(tmp_path / f"r{i}" / "trace.npz") for i in (1, 2, 3))
+    for key in a:
+        assert a[key].tobytes() == b[key].tobytes() == c[key].tobytes(), key
+
+
+def test_sigint_exits_130_and_leaves_no_partial_output(tmp_path):
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "ergoplan", "run", str(PROBLEMS / "paper_4holes.toml"),
+                             "--steps", "2000000", "--agents", "1", "--quiet", "--out", str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    time.sleep(4.0)  # imports, compiled-kernel load, then well into the loop
+    assert proc.poll() is None, proc.communicate()
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert len(err.strip().splitlines()) == 1 and "interrupted" in err
+    assert not out.exists() or not any(out.iterdir())
+
+
+def test_interrupted_writes_leave_nothing(tmp_path, monkeypatch):
+    from ergoplan import trace as trace_mod
+    t = simulate(parse_problem(TINY_TOML, "tiny.toml"), steps=20, progress=False)
+
+    def boom(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(trace_mod, "waypoints_csv", boom)
+    with pytest.raises(KeyboardInterrupt):
+        trace_mod.write_run(t, tmp_path / "o")
+    assert not (tmp_path / "o").exists() or not any((tmp_path / "o").iterdir())
+
+
+def test_a_non_finite_motion_is_a_clear_error(tiny_problem, monkeypatch):
+    from ergoplan.errors import SolverError
+    from ergoplan.motion import paper
+    monkeypatch.setattr(paper.PaperMotion, "step", lambda self, *a: np.full((2, 2), np.nan))
+    with pytest.raises(SolverError, match="non-finite position at step 1"):
+        simulate(tiny_problem, agents=2, steps=5, progress=False)
+
+
+# ---------------------------------------------------------------------------------------------
+# invariants under random problems (small grids)
+# ---------------------------------------------------------------------------------------------
+@st.composite
+def random_problems(draw):
+    w, h = draw(st.integers(20, 50)), draw(st.integers(20, 50))
+    m = draw(st.integers(1, 3))
+    raw = [draw(st.floats(0.2, 1.0)) for _ in range(m)]
+    weights = [round(x / sum(raw), 12) for x in raw]
+    weights[-1] = round(1.0 - sum(weights[:-1]), 12)
+    comps = []
+    for wgt in weights:
+        theta = draw(st.floats(0, math.pi))
+        l1, l2 = draw(st.floats(1.5, 12.0)), draw(st.floats(1.5, 12.0))
+        R = np.array([[math.cos(theta), -math.sin(theta)], [math.sin(theta), math.cos(theta)]])
+        cov = R @ np.diag([l1, l2]) @ R.T
+        cov = (cov + cov.T) / 2
+        mean = [draw(st.floats(2, w - 2)), draw(st.floats(2, h - 2))]
+        comps.append(f"[[components]]\nweight = {wgt!r}\nmean = {mean!r}\ncov = {cov.tolist()!r}\n")
+    n = draw(st.integers(1, 3))
+    starts = [[draw(st.floats(0, w)), draw(st.floats(0, h))] for _ in range(n)]
+    text = (f"[domain]\nlower = [0.0, 0.0]\nupper = [{w}.0, {h}.0]\nresolution = 1.0\n" + "".join(comps) +
+            f"[agents]\nstart = {starts!r}\nv_max = {draw(st.floats(0.5, 8.0))!r}\n"
+            f"mass_cov = [[{draw(st.floats(0.5, 3.0))!r}, 0.0], [0.0, 1.0]]\n"
+            f"[greedy]\nmax_dwell = {draw(st.integers(5, 80))}\n")
+    return parse_problem(text, "random.toml")
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=list(HealthCheck))
+@given(random_problems(), st.sampled_from(["nearest", "gradient", "combined"]), st.integers(40, 120))
+def test_invariants_on_random_problems(oracle_for, problem, law, K):
+    trace = simulate(problem, law=law, steps=K, progress=False)
+    V, pos = trace.V, trace.positions
+    assert np.all((V >= 0) & (V <= 2))
+    oracle = oracle_for(problem)
+    assert np.abs(oracle.V_series(pos) - V).max() < 1e-9
+    v_max = problem.agents.v_max
+    assert np.all(np.linalg.norm(np.diff(pos, axis=0), axis=2) <= v_max * (1 + 1e-12))
+    lo, hi = np.array(problem.domain.lower), np.array(problem.domain.upper)
+    assert np.all((pos >= lo) & (pos <= hi))
+    # Theorem 1 as recorded, recomputed from the trace alone
+    union = np.logical_or.reduce(oracle.hole_masks)
+    N = pos.shape[1]
+    for v in trace.visits:
+        if not v.complete:
+            continue
+        S = sum(oracle.deposit(p) for p in pos[:v.start + 1].reshape(-1, 2))
+        a = S[union].sum() * oracle.dA / (N * (v.start + 1))
+        assert v.a == pytest.approx(a, abs=1e-9)
+        comp = problem.components[v.hole - 1]
+        inv = np.linalg.inv(np.array(comp.cov))
+        d = pos[:, :, :] - np.array(comp.mean)
+        inside = np.einsum("kni,ij,knj->kn", d, inv, d) <= problem.holes.radius ** 2
+        first = v.start + 1 if v.start > 0 else 0
+        arrive = np.array([first + int(np.argmax(inside[first:v.depart + 1, j])) for j in range(N)])
+        assert np.all(inside[arrive, range(N)])
+        h = np.maximum(arrive - v.start - 1, 0).mean()
+        hp = (v.depart - arrive + 1).mean()
+        assert (v.transit_steps, v.dwell_steps) == (pytest.approx(h), pytest.approx(hp))
+        assert v.theorem1_ok == (hp > a / (1 - a) * h)
