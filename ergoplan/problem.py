@@ -254,36 +254,45 @@ class Problem:
 _TOP = {"name", "domain", "components", "agents", "holes", "greedy", "run", "smc", "mpc"}
 
 
-def load_problem(path: str | Path) -> Problem:
-    """Read and validate a problem file; raise ProblemError naming the file and field on any fault."""
-    path = Path(path)
+def read_file(path: str | Path, what: str = "TOML problem file") -> bytes:
+    """The bytes of a user's file, or ProblemError naming it."""
     source = str(path)
     try:
-        raw = path.read_bytes()
+        return Path(path).read_bytes()
     except FileNotFoundError:
         raise ProblemError(source, "", "no such file") from None
     except IsADirectoryError:
-        raise ProblemError(source, "", "is a directory, expected a TOML problem file") from None
+        raise ProblemError(source, "", f"is a directory, expected a {what}") from None
     except OSError as exc:
         raise ProblemError(source, "", f"cannot be read ({exc.strerror})") from None
-    return parse_problem(raw, source)
 
 
-def parse_problem(raw: bytes | str, source: str = "<string>") -> Problem:
-    """Parse TOML text (bytes or str) into a validated Problem."""
+def toml_document(raw: bytes | str, source: str, expected: str) -> dict:
+    """Decode and parse TOML text; ProblemError (naming ``source``) if it is not UTF-8, empty or not TOML.
+    ``expected`` says what an empty file should have held."""
     if isinstance(raw, bytes):
         try:
             raw = raw.decode("utf-8")
         except UnicodeDecodeError as exc:
             raise ProblemError(source, "", f"not UTF-8 text (byte {exc.start}), expected a TOML file") from None
     if not raw.strip():
-        raise ProblemError(source, "", "empty file, expected a TOML problem with [domain], [[components]], [agents]")
+        raise ProblemError(source, "", f"empty file, expected {expected}")
     try:
-        doc = tomllib.loads(raw)
+        return tomllib.loads(raw)
     except tomllib.TOMLDecodeError as exc:
         raise ProblemError(source, "", f"not valid TOML ({str(exc).splitlines()[0]})") from None
     except RecursionError:
         raise ProblemError(source, "", "not usable TOML (nested too deeply)") from None
+
+
+def load_problem(path: str | Path) -> Problem:
+    """Read and validate a problem file; raise ProblemError naming the file and field on any fault."""
+    return parse_problem(read_file(path), str(path))
+
+
+def parse_problem(raw: bytes | str, source: str = "<string>") -> Problem:
+    """Parse TOML text (bytes or str) into a validated Problem."""
+    doc = toml_document(raw, source, "a TOML problem with [domain], [[components]], [agents]")
     return problem_from_dict(doc, source)
 
 
