@@ -34,6 +34,7 @@ def test_theorem1_bound_hand_case():
     assert theorem1_bound(0.25, 12) == pytest.approx(4.0)
     assert theorem1_bound(0.0, 50) == 0.0
     assert theorem1_bound(1.0, 3) == float("inf")
+    assert theorem1_bound(1.0, 0) == 0.0  # no transit, nothing to make up for
 
 
 def test_tracker_counts_transit_and_dwell_per_agent(tiny_problem):
@@ -122,3 +123,12 @@ def test_full_paper_run_reproduced_to_1e_3_at_every_step(paper_problem, oracle_f
     assert trace.first_hole == 3
     V = oracle_for(paper_problem).V_series(trace.positions)
     assert np.abs(V - trace.V).max() < 1e-3
+
+
+def test_a_single_hole_is_never_left(tiny_toml):
+    from ergoplan.problem import parse_problem
+    text = tiny_toml.replace("weight = 0.6", "weight = 1.0")
+    text = text[:text.rindex("[[components]]")] + text[text.index("[agents]"):]
+    trace = simulate(parse_problem(text, "one.toml"), steps=300, progress=False)
+    assert len(trace.visits) == 1 and not trace.visits[0].complete
+    assert set(trace.target.tolist()) == {1}

@@ -45,7 +45,7 @@ class GreedySchedule:
         if tracker.start != self._visit_start:  # a new visit: h̄', h̄'' not reached yet
             self._visit_start = tracker.start
             self._theorem_met = self._deficit_met = False
-        if not tracker.all_arrived:
+        if not tracker.all_arrived or len(self.tour) == 1:  # a single hole is never left
             return None
         hole = tracker.target
         self._theorem_met = self._theorem_met or tracker.theorem1_holds(k)

@@ -15,7 +15,9 @@ import numpy as np
 
 
 def theorem1_bound(a: float, h: float) -> float:
-    """a/(1−a)·h (eq. 9), steps; infinite when a ≥ 1."""
+    """a/(1−a)·h (eq. 9), steps: 0 without transit (nothing to make up for), infinite when a ≥ 1."""
+    if h <= 0:
+        return 0.0
     return float("inf") if a >= 1.0 else a / (1.0 - a) * h
 
 
