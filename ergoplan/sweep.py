@@ -1,0 +1,374 @@
+"""Parameter sweeps: many runs of the one flow, serially or on a Dask cluster.
+
+A sweep file (TOML) names a problem, a horizon and one or more grids whose lists are crossed into runs::
+
+    problem = "paper_4holes.toml"     # path relative to the sweep file
+    steps = 10000                     # optional; default: each problem's run.steps
+
+    [grid]                            # or several [[grid]] blocks (their runs are concatenated)
+    agents = [1, 3, 5, 8]             # default: every start the problem lists
+    schedule = ["greedy", "planned"]  # default ["greedy"]
+    motion = ["paper", "smc"]         # default ["paper"]; also "mpc"
+    law = ["combined", "nearest"]     # default ["combined"]
+    mode = ["theorem1", "free"]       # planned schedule only; default ["theorem1"]
+    problem = ["other.toml"]          # optional: cross problems too (overrides the top-level problem)
+
+Every key of a grid block is optional and takes a non-empty list without repeats. A set of runs that is
+not a full cross product (the paper's Fig. 4: N = 1 with two laws, N = 3, 5, 8 with one) is written as
+several ``[[grid]]`` blocks; a run that two blocks both produce is kept once, where it first appears.
+
+Meaningless combinations are collapsed, not run twice: motion "smc" has no schedule and no in-hole law,
+so it gives one run per (problem, agents) with schedule "none", law None and mode None, whatever the
+block's schedule/law/mode lists hold; ``mode`` only applies to schedule "planned" (greedy runs carry
+mode None).
+
+Execution: ``workers=N`` starts a local Dask cluster on loopback (N single-threaded worker processes, no
+dashboard); ``scheduler=ADDRESS`` connects to an existing cluster; neither runs serially in-process. The
+client loads and validates every problem file and sends the Problem itself, and the workers send each
+Trace back: run outputs are written by the client, so workers need ergoplan but not the files. Each run
+is exactly ``ergoplan run PROBLEM --schedule … --motion … --law … --agents N --steps K [--mode …]``
+(same call to ``simulate``, so the V arrays are bit-identical; only ``wall_seconds`` differs).
+
+Outputs in DIR: ``runs/<name>/`` (summary.json, trace.npz, waypoints.csv via ``write_run``), and
+``sweep.json`` = ``{"runs": [row, …], …}`` and ``sweep.csv`` (the rows' scalar columns), written
+atomically once every run has finished. A row holds the run's identity (name, problem_file, agents,
+schedule, motion, law, mode, steps) and its summary fields, except the visit list (kept in the run's
+own summary.json; the row has ``n_visits``). A run that fails has ``error`` (one line) and
+``error_type`` in its row, no run folder, and does not stop the others.
+"""
+from __future__ import annotations
+
+import csv
+import io
+import logging
+import os
+import sys
+import time
+import uuid
+from contextlib import ExitStack
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from .errors import ErgoplanError, FlagError, ProblemError
+from .problem import Problem, _Checker, _show, load_problem, read_file, toml_document
+from .simulator import LAWS
+from .trace import write_bytes_atomic, write_json_atomic, write_run
+
+GRID_CHOICES = {
+    "schedule": ("greedy", "planned"),
+    "motion": ("paper", "mpc", "smc"),
+    "law": LAWS,
+    "mode": ("theorem1", "free"),
+}
+GRID_DEFAULTS = {"schedule": ("greedy",), "motion": ("paper",), "law": ("combined",), "mode": ("theorem1",)}
+_TOP = {"problem", "steps", "grid"}
+_GRID = {"problem", "agents", *GRID_CHOICES}
+#: Identity columns, first in every row.
+RUN_FIELDS = ("name", "problem_file", "agents", "schedule", "motion", "law", "mode", "steps")
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One run of a sweep: the arguments of ``ergoplan run``. ``steps`` in steps, ``agents`` the first N starts."""
+
+    problem_file: str        # as written in the sweep file (resolved against it in Sweep.problems)
+    agents: int
+    schedule: str            # greedy | planned | none (smc)
+    motion: str              # paper | mpc | smc
+    law: str | None          # None for smc
+    mode: str | None         # planned only
+    steps: int
+
+    @property
+    def name(self) -> str:
+        """Folder name under DIR/runs/: ``<problem stem>-N<agents>-<schedule>[-<mode>]-<motion>[-<law>]``."""
+        stem = Path(self.problem_file).stem
+        if self.motion == "smc":
+            return f"{stem}-N{self.agents}-smc"
+        sched = self.schedule if self.mode is None else f"{self.schedule}-{self.mode}"
+        return f"{stem}-N{self.agents}-{sched}-{self.motion}-{self.law}"
+
+    def identity(self) -> dict:
+        return {"name": self.name, "problem_file": self.problem_file, "agents": self.agents,
+                "schedule": self.schedule, "motion": self.motion, "law": self.law, "mode": self.mode,
+                "steps": self.steps}
+
+
+@dataclass(frozen=True)
+class Sweep:
+    """A validated sweep file: the runs in order, and the Problem of every problem file they use."""
+
+    source: str
+    runs: tuple[RunSpec, ...]
+    problems: dict[str, Problem] = field(default_factory=dict)   # keyed by RunSpec.problem_file
+
+
+# ---------------------------------------------------------------------------------------------
+# loading and validation
+# ---------------------------------------------------------------------------------------------
+def load_sweep(path: str | Path) -> Sweep:
+    """Read, validate and expand a sweep file; ProblemError(sweep file, field, message) on any fault."""
+    path = Path(path)
+    source = str(path)
+    doc = toml_document(read_file(path, "TOML sweep file"), source, "a TOML sweep with problem and [grid]")
+    return sweep_from_dict(doc, source, path.parent)
+
+
+def sweep_from_dict(doc: dict, source: str, base: str | Path = ".") -> Sweep:
+    """Validate a sweep document and expand its grids into runs (problem paths relative to ``base``)."""
+    ck = _Checker(source)
+    ck.known(doc, _TOP, "")
+    base = Path(base)
+    problems: dict[str, Problem] = {}
+
+    def problem_at(value: Any, name: str) -> str:
+        if not isinstance(value, str) or not value.strip():
+            raise ck.fail(name, f"found {_show(value)}, expected the path of a problem file (relative to the sweep file)")
+        value = os.path.normpath(value)
+        if value not in problems:
+            resolved = base / value
+            if not resolved.exists():
+                raise ck.fail(name, f"found {value!r}: no such file {str(resolved)!r}")
+            if not resolved.is_file():
+                raise ck.fail(name, f"found {value!r}: {str(resolved)!r} is not a file")
+            problems[value] = load_problem(resolved)   # its own errors name the problem file and field
+        return value
+
+    if "problem" not in doc:
+        raise ck.fail("problem", "missing, expected the path of a problem file (relative to the sweep file)")
+    top_problem = problem_at(doc["problem"], "problem")
+    steps = ck.integer(doc["steps"], "steps", 1) if "steps" in doc else None
+
+    if "grid" not in doc:
+        raise ck.fail("grid", "missing, expected a [grid] table or [[grid]] tables of lists to cross")
+    grid = doc["grid"]
+    if isinstance(grid, dict):
+        blocks = [("grid", grid)]
+    elif isinstance(grid, list) and grid and all(isinstance(b, dict) for b in grid):
+        blocks = [(f"grid[{i}]", b) for i, b in enumerate(grid, start=1)]
+    else:
+        raise ck.fail("grid", f"found {_show(grid)}, expected a [grid] table or [[grid]] tables of lists to cross")
+
+    runs: dict[tuple, RunSpec] = {}
+    for where, block in blocks:
+        ck.known(block, _GRID, where)
+        files = ([problem_at(v, f"{where}.problem[{i}]") for i, v in
+                  enumerate(_list(ck, block["problem"], f"{where}.problem"), start=1)]
+                 if "problem" in block else [top_problem])
+        if "agents" in block:
+            agents = []
+            for i, v in enumerate(_list(ck, block["agents"], f"{where}.agents"), start=1):
+                n = ck.integer(v, f"{where}.agents[{i}]", 1)
+                for f in files:
+                    if n > len(problems[f].agents.start):
+                        raise ck.fail(f"{where}.agents[{i}]", f"found {n}, but {f} lists only "
+                                                              f"{len(problems[f].agents.start)} starts in agents.start")
+                agents.append(n)
+        else:
+            agents = None   # every start of each problem
+        lists = {}
+        for key, choices in GRID_CHOICES.items():
+            if key not in block:
+                lists[key] = GRID_DEFAULTS[key]
+                continue
+            values = _list(ck, block[key], f"{where}.{key}")
+            for i, v in enumerate(values, start=1):
+                if v not in choices:
+                    raise ck.fail(f"{where}.{key}[{i}]", f"found {_show(v)}, expected one of {', '.join(choices)}")
+            lists[key] = tuple(values)
+        for f in files:
+            problem = problems[f]
+            k = problem.run.steps if steps is None else steps
+            for n in (agents or [len(problem.agents.start)]):
+                for spec in _cross(f, n, k, lists):
+                    key = (spec.problem_file, spec.agents, spec.schedule, spec.motion, spec.law, spec.mode, spec.steps)
+                    runs.setdefault(key, spec)
+    stems: dict[str, str] = {}
+    for f in problems:   # the stem names the run folders, so two files may not share one
+        other = stems.setdefault(Path(f).stem, f)
+        if other != f:
+            raise ck.fail("grid.problem", f"found {other!r} and {f!r}, which share the name {Path(f).stem!r} "
+                                          f"that names their run folders; expected problem files with distinct names")
+    return Sweep(source, tuple(runs.values()), problems)
+
+
+def _list(ck: _Checker, value: Any, name: str) -> list:
+    if not isinstance(value, list) or not value:
+        raise ck.fail(name, f"found {_show(value)}, expected a non-empty list")
+    seen = set()
+    for i, v in enumerate(value, start=1):
+        if isinstance(v, (dict, list)):
+            raise ck.fail(f"{name}[{i}]", f"found {_show(v)}, expected a single value")
+        if (type(v), v) in seen:
+            raise ck.fail(f"{name}[{i}]", f"found {_show(v)} a second time, expected each value once")
+        seen.add((type(v), v))
+    return value
+
+
+def _cross(problem_file: str, agents: int, steps: int, lists: dict) -> list[RunSpec]:
+    """The runs of one (problem, agents) cell of a block, meaningless combinations collapsed."""
+    out = []
+    for motion in lists["motion"]:
+        if motion == "smc":
+            out.append(RunSpec(problem_file, agents, "none", "smc", None, None, steps))
+            continue
+        for schedule in lists["schedule"]:
+            for law in lists["law"]:
+                for mode in (lists["mode"] if schedule == "planned" else (None,)):
+                    out.append(RunSpec(problem_file, agents, schedule, motion, law, mode, steps))
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# one run (executed in a worker, or in-process)
+# ---------------------------------------------------------------------------------------------
+def execute_run(problem: Problem, spec: RunSpec):
+    """Simulate one run as ``ergoplan run`` would. Returns (Trace, None), or (None, error dict) on failure:
+    the failure never propagates, so one bad run cannot stop a sweep."""
+    from .simulator import simulate
+
+    try:
+        trace = simulate(problem, schedule=spec.schedule, motion=spec.motion, law=spec.law,
+                         steps=spec.steps, agents=spec.agents, progress=False,
+                         schedule_options={"mode": spec.mode} if spec.schedule == "planned" else None)
+        return trace, None
+    except Exception as exc:  # noqa: BLE001 - reported in the run's row
+        return None, _error(exc)
+
+
+def _error(exc: BaseException) -> dict:
+    text = " ".join(str(exc).split())
+    if not isinstance(exc, ErgoplanError):
+        text = f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+    return {"error": text, "error_type": type(exc).__name__}
+
+
+def _row(spec: RunSpec, summary: dict | None, error: dict | None) -> dict:
+    row = spec.identity()
+    if summary is not None:
+        for key, value in summary.items():
+            if key == "visits":
+                row["n_visits"] = len(value)
+            elif key not in row:
+                row[key] = value
+    if error is not None:
+        row.update(error)
+    return row
+
+
+# ---------------------------------------------------------------------------------------------
+# the sweep
+# ---------------------------------------------------------------------------------------------
+def run_sweep(sweep_path: str | Path, out_dir: str | Path, workers: int | None = None,
+              scheduler: str | None = None, progress: bool | None = None) -> dict:
+    """Run every run of the sweep file and write DIR/runs/*, DIR/sweep.json and DIR/sweep.csv.
+
+    ``workers``: start a local Dask cluster with that many single-threaded worker processes (loopback
+    only); ``scheduler``: address of an existing Dask scheduler; neither: serial, in-process.
+    ``progress``: a bar counting finished runs on stderr (default: when stderr is a terminal).
+    Returns the sweep.json document.
+    """
+    if workers is not None and scheduler is not None:
+        raise FlagError("--workers", "cannot be combined with --scheduler")
+    sweep = load_sweep(sweep_path)
+    out_dir = Path(out_dir)
+    t0 = time.perf_counter()
+    rows: list[dict | None] = [None] * len(sweep.runs)
+
+    def finish(i: int, trace, error: dict | None) -> None:
+        spec = sweep.runs[i]
+        summary = write_run(trace, out_dir / "runs" / spec.name) if trace is not None else None
+        rows[i] = _row(spec, summary, error)
+
+    bar = _progress_bar(len(sweep.runs), progress)
+    try:
+        if workers is None and scheduler is None:
+            for i, spec in enumerate(sweep.runs):
+                finish(i, *execute_run(sweep.problems[spec.problem_file], spec))
+                if bar is not None:
+                    bar.update(1)
+        else:
+            _run_distributed(sweep, workers, scheduler, finish, bar)
+    finally:
+        if bar is not None:
+            bar.close()
+
+    result = {"sweep": sweep.source, "workers": workers, "scheduler": scheduler,
+              "wall_seconds": time.perf_counter() - t0, "runs": rows}
+    write_json_atomic(out_dir / "sweep.json", result)
+    write_bytes_atomic(out_dir / "sweep.csv", sweep_csv(rows))
+    return result
+
+
+def _run_distributed(sweep: Sweep, workers: int | None, scheduler: str | None, finish, bar) -> None:
+    from distributed import Client, LocalCluster, as_completed
+
+    with ExitStack() as stack:
+        if workers is not None:
+            cluster = stack.enter_context(LocalCluster(
+                n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+                dashboard_address=None, silence_logs=logging.ERROR))
+            client = stack.enter_context(Client(cluster))
+        else:
+            try:
+                client = stack.enter_context(Client(scheduler, timeout=10))
+            except (OSError, ValueError, TypeError) as exc:
+                raise FlagError("--scheduler", f"cannot connect to {scheduler!r} "
+                                               f"({' '.join(str(exc).split()) or type(exc).__name__})") from None
+        tag = uuid.uuid4().hex[:8]
+        futures = {}
+        for i, spec in enumerate(sweep.runs):
+            # larger teams first (longest-processing-time first shortens the tail on few workers)
+            fut = client.submit(execute_run, sweep.problems[spec.problem_file], spec, pure=False,
+                                key=f"ergoplan-{tag}-{i}-{spec.name}", priority=spec.agents * spec.steps)
+            futures[fut] = i
+        for fut in as_completed(futures):
+            i = futures[fut]
+            try:
+                trace, error = fut.result()
+            except Exception as exc:  # noqa: BLE001 - a lost worker, a result that could not travel
+                trace, error = None, _error(exc)
+            finish(i, trace, error)
+            fut.release()
+            if bar is not None:
+                bar.update(1)
+
+
+def sweep_csv(rows: list[dict]) -> bytes:
+    """The rows as CSV: every column whose values are scalars (None → empty; floats round-trip exactly)."""
+    columns: list[str] = []
+    for row in rows:
+        for key, value in row.items():
+            if key not in columns and (value is None or isinstance(value, (bool, int, float, str))):
+                columns.append(key)
+    nonscalar = {key for row in rows for key, value in row.items()
+                 if not (value is None or isinstance(value, (bool, int, float, str)))}
+    columns = [c for c in columns if c not in nonscalar]
+    columns = [c for c in columns if c not in ("error", "error_type")] + [c for c in ("error", "error_type") if c in columns]
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(columns)
+    for row in rows:
+        w.writerow([_cell(row.get(c)) for c in columns])
+    return buf.getvalue().encode()
+
+
+def _cell(value) -> str:
+    if value is None:
+        return ""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, float):
+        return repr(value)
+    return str(value)
+
+
+def _progress_bar(total: int, progress: bool | None):
+    if progress is None:
+        progress = sys.stderr.isatty()
+    if not progress:
+        return None
+    from tqdm import tqdm
+    # a redraw per finished run (runs are seconds apart, so no throttling is needed)
+    return tqdm(total=total, unit="run", file=sys.stderr, leave=False, mininterval=0, miniters=1)
