@@ -206,6 +206,9 @@ def interrupts_deferred():
     def handler(signum, frame):
         flag.requested = True
 
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:  # the caller ignores Ctrl-C: keep it so
+        yield flag
+        return
     previous = signal.signal(signal.SIGINT, handler)
     try:
         yield flag

@@ -50,7 +50,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .errors import ErgoplanError, FlagError, ProblemError
+from .errors import ErgoplanError, FlagError
 from .problem import Problem, _Checker, _show, load_problem, read_file, toml_document
 from .simulator import LAWS
 from .trace import write_bytes_atomic, write_json_atomic, write_run

@@ -83,12 +83,25 @@ def summarize(trace: Trace) -> dict:
 
 
 # -- atomic files ---------------------------------------------------------------------------------
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+#: Modes an ordinary open()/mkdir() would give (0666/0777 less the umask); mkstemp/mkdtemp use 0600/0700.
+FILE_MODE = 0o666 & ~_umask()
+DIR_MODE = 0o777 & ~_umask()
+
+
 @contextmanager
-def atomic_path(path: str | Path):
-    """Yield a temporary path beside ``path``; rename it onto ``path`` only if the block succeeds."""
+def atomic_path(path: str | Path, suffix: str = ".part"):
+    """Yield a temporary path beside ``path`` (ending in ``suffix``, for writers that pick a format
+    from it); rename it onto ``path`` only if the block succeeds, else remove it."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=path.parent)
+    os.fchmod(fd, FILE_MODE)
     os.close(fd)
     try:
         yield Path(tmp)
@@ -163,6 +176,7 @@ def write_files_atomic(out_dir: str | Path, payload: dict[str, bytes]) -> None:
         for name, data in payload.items():
             fd, tmp = tempfile.mkstemp(prefix=f".{name}.", suffix=".part", dir=out_dir)
             staged.append((tmp, out_dir / name))
+            os.fchmod(fd, FILE_MODE)
             with os.fdopen(fd, "wb") as fh:
                 fh.write(data)
         with signals_deferred():

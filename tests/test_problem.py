@@ -1,7 +1,6 @@
 """The problem model: the paper scenario read exactly, and validation naming file and field."""
 from __future__ import annotations
 
-import numpy as np
 import pytest
 
 from ergoplan.errors import ProblemError

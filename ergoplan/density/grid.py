@@ -78,7 +78,6 @@ class Grid:
             rho_star += comp.weight * density
         rho_star /= rho_star.sum() * dom.cell_area
 
-        m = problem.n_holes
         r2 = problem.holes.radius ** 2
         mask = np.zeros(nx * ny, dtype=np.uint64)
         ptr, cells = [0], []

@@ -1,0 +1,242 @@
+"""The report PDF: the paper's figures reproduced, planned vs greedy, Theorem 1 per visit, the claims.
+
+    problem file ─► plan_runs (which runs) ─► run_all (parallel processes; runs folder of
+    summary.json + trace.npz) ─► pages (figures.py, claims.py) ─► PDF (temp file, then rename)
+
+Every number in the PDF comes from the runs this call makes; the Fig. 3 fields are recomputed by
+replaying the trace's positions through a fresh DensityLedger. A failed or interrupted report leaves
+neither the PDF nor the runs folder behind (both are built under temporary names).
+"""
+from __future__ import annotations
+
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from importlib import metadata
+from pathlib import Path
+
+
+from ..density import Grid
+from ..errors import FlagError
+from ..problem import Problem, load_problem
+from ..simulator import check_resources, resolve_steps
+from ..trace import DIR_MODE, atomic_path
+from . import figures as F
+from .claims import evaluate_claims, is_paper_problem
+from .runs import METHODS, PAPER_K, ReportPlan, RunResult, default_budgets, plan_runs, replay, run_all, stderr_log
+
+__all__ = ["build_report", "ReportInfo", "METHODS", "plan_runs", "run_all"]
+
+#: rcParams of every page: TrueType fonts embedded (not Type 3), rasters at 150 dpi.
+RC = {"pdf.fonttype": 42, "ps.fonttype": 42, "pdf.compression": 9, "savefig.dpi": 150,
+      "font.family": "DejaVu Sans", "axes.titlesize": 9, "axes.labelsize": 8}
+
+
+@dataclass(frozen=True)
+class ReportInfo:
+    path: Path             # the PDF
+    runs_dir: Path         # summary.json + trace.npz of every run
+    pages: int
+    runs_seconds: float    # wall time of the runs (parallel)
+    total_seconds: float
+
+
+def build_report(problem_path: str | Path, out_pdf: str | Path, steps: int | None = None,
+                 workers: int | None = None, command: str | None = None, *, runs_dir: str | Path | None = None,
+                 methods=None, run_budget: float | None = None,
+                 total_budget: float | None = None, log=None) -> ReportInfo:
+    """Run what the report needs and write the PDF ``out_pdf`` (atomically).
+
+    ``steps``: horizon K of every run (default: the problem's run.steps); Fig. 3's snapshot steps are
+    scaled by K/10000. ``workers``: runs going at once, each in its own process (default: the cores).
+    ``runs_dir``: where the runs' summary.json / trace.npz go (default: ``<out stem>_runs`` beside the PDF).
+    ``methods``: names of ``runs.METHODS`` to compare (default: all of them). ``run_budget`` / ``total_budget``:
+    seconds one run / all runs may take before they are ended and shown as not available (default
+    ``runs.default_budgets(K)``: 450 s / 480 s at K = 10000). ``log``: a callable told about progress
+    (default: stderr when it is a terminal).
+    """
+    t0 = time.perf_counter()
+    problem = load_problem(problem_path)
+    K = resolve_steps(problem, steps)
+    plan = plan_runs(problem, K, methods=methods)
+    check_resources(problem, K, max(s.agents for s in plan.specs))
+    grid = Grid.from_problem(problem)
+    out_pdf = Path(out_pdf)
+    if out_pdf.is_dir():
+        raise FlagError("--out", f"found the folder {str(out_pdf)!r}, expected a PDF file path")
+    runs_dir = Path(runs_dir) if runs_dir is not None else out_pdf.with_name(out_pdf.stem + "_runs")
+    if log is None and sys.stderr.isatty():
+        log = stderr_log
+    command = command or f"build_report({str(problem_path)!r}, {str(out_pdf)!r}, steps={steps}, workers={workers})"
+
+    runs_dir.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(out_pdf) as tmp_pdf:
+        tmp_runs = Path(tempfile.mkdtemp(prefix=f".{runs_dir.name}.", suffix=".part", dir=runs_dir.parent))
+        try:
+            if log:
+                log(f"report: {len(plan.specs)} runs of K = {K} on {workers or os.cpu_count()} workers")
+            t_runs = time.perf_counter()
+            per_run, all_runs = default_budgets(K)
+            results = run_all(problem, plan.specs, tmp_runs, workers=workers, log=log,
+                              run_budget=per_run if run_budget is None else run_budget,
+                              total_budget=all_runs if total_budget is None else total_budget)
+            runs_seconds = time.perf_counter() - t_runs
+            if log:
+                log(f"report: runs done in {runs_seconds:.1f} s; drawing the pages")
+            pages = write_pdf(tmp_pdf, problem, grid, plan, results, command=command, workers=workers,
+                              runs_seconds=runs_seconds, runs_dir=runs_dir)
+            os.chmod(tmp_runs, DIR_MODE)  # mkdtemp makes it owner-only
+            _replace_dir(tmp_runs, runs_dir)
+        except BaseException:
+            shutil.rmtree(tmp_runs, ignore_errors=True)
+            raise
+    return ReportInfo(out_pdf, runs_dir, pages, runs_seconds, time.perf_counter() - t0)
+
+
+def _replace_dir(new: Path, final: Path) -> None:
+    """Put ``new`` at ``final``, replacing an older folder there."""
+    old = None
+    if final.exists():
+        old = final.with_name(f".{final.name}.old.{os.getpid()}")
+        os.replace(final, old)
+    os.replace(new, final)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+# ---------------------------------------------------------------------------------------------
+def write_pdf(path: Path, problem: Problem, grid: Grid, plan: ReportPlan, results: dict[str, RunResult], *,
+              command: str, workers: int | None, runs_seconds: float, runs_dir: Path) -> int:
+    """Assemble every page into the PDF at ``path``; returns the page count."""
+    import matplotlib
+    from matplotlib.backends.backend_pdf import PdfPages
+
+    with matplotlib.rc_context(RC):
+        pages = list(make_pages(problem, grid, plan, results, command=command, workers=workers,
+                                runs_seconds=runs_seconds, runs_dir=runs_dir))
+        footer = f"ergoplan report - {problem.name} - K = {plan.steps}"
+        meta = {"Title": f"ergoplan report: {problem.name}", "Author": "ergoplan",
+                "Subject": "Ergodic multi-agent exploration: the paper's figures, planned vs greedy",
+                "Creator": f"ergoplan {_version('ergoplan')} (matplotlib {matplotlib.__version__})"}
+        with PdfPages(path, metadata=meta) as pdf:
+            for n, fig in enumerate(pages, start=1):
+                F.page_footer(fig, f"{footer} - page {n} of {len(pages)}")
+                pdf.savefig(fig)
+            count = pdf.get_pagecount()
+    return count
+
+
+def make_pages(problem, grid, plan, results, *, command, workers, runs_seconds, runs_dir):
+    compare = [results[k] for k in plan.compare]
+    fig4 = plan.fig4_results(results)
+    greedy = results[plan.compare[0]]
+    yield title_page(problem, grid, plan, results, command=command, workers=workers,
+                     runs_seconds=runs_seconds, runs_dir=runs_dir)
+    yield fig3_page(problem, grid, plan, results[plan.fig3])
+    note = "" if plan.steps == PAPER_K else f"K = {plan.steps} (the paper's is {PAPER_K})."
+    yield F.figure4_page(fig4, plan.skipped, note)
+    yield F.compare_page(compare, greedy)
+    yield F.timelines_page(compare, grid.n_holes, problem.weights)
+    yield from F.theorem1_pages(compare)
+    claims = evaluate_claims(plan, results, problem)
+    note = "" if is_paper_problem(problem) else \
+        "This problem is not the paper's Section VI set-up; the claims are checked on it as stated. "
+    if plan.steps != PAPER_K:
+        note += f"K = {plan.steps}, not the paper's {PAPER_K}."
+    yield F.claims_page(claims, note)
+
+
+def fig3_page(problem, grid, plan, result: RunResult):
+    starts = problem.starts(plan.team)
+    extra = problem.starts()[plan.team:]
+    if not result.ok:
+        fig = F.new_figure()
+        F.page_heading(fig, "Fig. 3 - snapshots of the exploration",
+                       f"{result.label}: not available: {result.error}")
+        F.plot_reference(grid, starts, extra, ax=fig.add_axes((0.1, 0.1, 0.5, 0.7)))
+        return fig
+    phis, Vs = replay(grid, result.positions, plan.snapshots)
+    diff = max(abs(Vs[k] - float(result.V[k])) for k in Vs)
+    check = (f"Fields replayed from the trace's positions; their V_k match the trace's (max |diff| {diff:.1e})."
+             if diff <= 1e-9 else f"WARNING: replayed V_k differ from the trace's by {diff:.3e}.")
+    label = (f"{result.label}, paper law (nearest + grad), N = {plan.team}, K = {plan.steps}"
+             + ("" if plan.steps == PAPER_K else f" (snapshot steps scaled by K/{PAPER_K})"))
+    return F.figure3_page(grid, starts, extra, phis, result.positions, label, check)
+
+
+def _version(dist: str) -> str:
+    try:
+        return metadata.version(dist)
+    except metadata.PackageNotFoundError:
+        return "not installed"
+
+
+def _git_commit() -> str:
+    here = Path(__file__).resolve().parent
+    try:
+        rev = subprocess.run(["git", "-C", str(here), "rev-parse", "--short", "HEAD"], capture_output=True,
+                             text=True, timeout=5)
+        if rev.returncode != 0:
+            return "unknown (not a git checkout)"
+        dirty = subprocess.run(["git", "-C", str(here), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=5).stdout.strip()
+        return rev.stdout.strip() + (" with uncommitted changes" if dirty else "")
+    except (OSError, subprocess.SubprocessError):
+        return "unknown (git not available)"
+
+
+def title_page(problem: Problem, grid: Grid, plan: ReportPlan, results, *, command, workers, runs_seconds,
+               runs_dir):
+    nx, ny = grid.shape
+    prob = [f"name      {problem.name}", f"file      {problem.source}"]
+    for i, c in enumerate(problem.components, start=1):
+        prob.append(f"hole {i}    α {c.weight:g}  μ {list(c.mean)}  Σ {[list(r) for r in c.cov]}")
+    starts = problem.starts()
+    prob.append(f"agents    v_max {problem.agents.v_max:g}, Σ^R {[list(r) for r in problem.agents.mass_cov]}, "
+                f"{len(starts)} starts")
+    for j in range(0, len(starts), 4):
+        prob.append("          " + "  ".join(f"{j + i + 1}: ({x:g}, {y:g})" for i, (x, y) in
+                                            enumerate(starts[j:j + 4])))
+    g = problem.greedy
+    prob += [f"holes     Mahalanobis radius {problem.holes.radius:g}",
+             f"greedy    β {g.beta:g}, γ {g.gamma:g}, max dwell {g.max_dwell} steps",
+             f"horizon   K = {plan.steps} steps (file: run.steps = {problem.run.steps}); "
+             f"team N = {plan.team}",
+             f"mpc       horizon {problem.mpc.horizon}, separation {problem.mpc.separation:g}, "
+             f"control weight {problem.mpc.control_weight:g}",
+             f"smc       {problem.smc.modes} modes per axis"]
+    grid_lines = [f"cells     {nx} x {ny} = {nx * ny:,}, resolution {grid.resolution:g}",
+                  f"domain    {list(map(float, grid.lower))} .. {list(map(float, grid.upper))}",
+                  f"Ω2 mass   {grid.omega2_target:.4f} of ρ*; per hole "
+                  + ", ".join(f"{m:.4f}" for m in grid.hole_target),
+                  f"deposit   window ±{grid.window[0]} x ±{grid.window[1]} cells"]
+    runs = []
+    for spec in sorted(plan.specs, key=lambda s: s.key):
+        r = results[spec.key]
+        if r.ok:
+            s = r.summary
+            runs.append(f"{spec.key:<36} V_final {s['V_final']:.4f}  V_integral {s['V_integral']:.1f}  "
+                        f"{s['wall_seconds']:.1f} s")
+        else:
+            runs.append(f"{spec.key:<36} not available: {r.error}"[:125])
+    runs += [f"runs took {runs_seconds:.1f} s on {workers or os.cpu_count()} worker processes",
+             f"traces:   {runs_dir}/<run>/summary.json, trace.npz"]
+    soft = [f"ergoplan {_version('ergoplan')} (git {_git_commit()})",
+            f"python {platform.python_version()} on {platform.system()} {platform.machine()}",
+            "  ".join(f"{d} {_version(d)}" for d in ("numpy", "scipy", "numba", "matplotlib")),
+            "  ".join(f"{d} {_version(d)}" for d in ("casadi", "osqp", "pillow"))]
+    made = [f"date      {datetime.now(timezone.utc).strftime('%Y-%m-%d %H:%M:%S UTC')}"]
+    made += [("command   " if i == 0 else "          ") + part
+             for i, part in enumerate(F.wrap(command, 100))]
+    return F.text_page(
+        f"ergoplan report - {problem.name}",
+        [("Problem", prob), ("Grid", grid_lines), ("Made", made), ("Software", soft), ("Runs", runs)],
+        fontsize=7.5,
+        subtitle="Ergodic control for multi-agent exploration (Kabir, Lee, Macias): the paper's Fig. 3 and "
+                 "Fig. 4 reproduced, planned vs greedy, Theorem 1 per visit, and the paper's claims checked.")

@@ -1,0 +1,446 @@
+"""The report's figures. Plotting functions take results (and an optional ``ax``) and return the figure;
+the page functions lay several of them out on one landscape page. No pyplot: every figure is a plain
+``matplotlib.figure.Figure`` (Agg canvas), so nothing here touches a GUI backend or global state.
+
+Big fields (imshow) and long trajectories are rasterized, so the PDF stays small whatever K is.
+"""
+from __future__ import annotations
+
+import math
+import textwrap
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.colors import Normalize
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+from matplotlib.patches import Ellipse, Patch
+
+from .runs import RunResult, downsample
+
+PAGE = (11.0, 8.5)            # inches, landscape letter
+FIELD_CMAP = "RdBu_r"         # φ < 0 (deficit) blue, φ > 0 (excess) red
+AGENT_COLOURS = ("#d62728", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b", "#e377c2", "#17becf", "#bcbd22")
+HOLE_COLOURS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f",
+                "#bcbd22", "#17becf")
+METHOD_STYLES = ("-", "--", "-.", ":", (0, (5, 1)), (0, (3, 1, 1, 1, 1, 1)))
+#: Rows of the Theorem 1 table per page.
+ROWS_PER_PAGE = 40
+
+
+def new_figure(figsize=PAGE) -> Figure:
+    fig = Figure(figsize=figsize)
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _axes(ax, figsize=(6, 4)):
+    if ax is None:
+        fig = new_figure(figsize)
+        ax = fig.add_subplot()
+    return ax, ax.figure
+
+
+def page_heading(fig: Figure, title: str, subtitle: str = "") -> None:
+    fig.text(0.04, 0.955, title, fontsize=15, weight="bold", va="top")
+    for n, line in enumerate(wrap(subtitle, 165)[:3] if subtitle else []):
+        fig.text(0.04, 0.915 - 0.02 * n, line, fontsize=8.5, va="top", color="0.3")
+
+
+def page_footer(fig: Figure, text: str) -> None:
+    fig.text(0.5, 0.015, text, fontsize=7, ha="center", color="0.45")
+
+
+def fmt(x, digits: int) -> str:
+    return "-" if x is None or (isinstance(x, float) and not math.isfinite(x)) else f"{x:.{digits}f}"
+
+
+# ---------------------------------------------------------------------------------------------
+# Fig. 3: −ρ* and ρ_k − ρ* snapshots
+# ---------------------------------------------------------------------------------------------
+def field_image(ax, grid, field, vlim: float, max_cells: int = 400):
+    """``field`` (nx, ny) on the domain, colour range ±vlim (mass/area), block-averaged to at most
+    ``max_cells`` per axis and rasterized in the PDF."""
+    f, block = downsample(np.asarray(field), max_cells)
+    x0, y0 = grid.lower
+    x1 = x0 + f.shape[0] * block * grid.resolution
+    y1 = y0 + f.shape[1] * block * grid.resolution
+    im = ax.imshow(f.T, origin="lower", extent=(x0, x1, y0, y1), cmap=FIELD_CMAP,
+                   norm=Normalize(-vlim, vlim), interpolation="nearest", rasterized=True)
+    ax.set_xlim(grid.lower[0], grid.upper[0])
+    ax.set_ylim(grid.lower[1], grid.upper[1])
+    ax.set_aspect("equal")
+    ax.tick_params(labelsize=7)
+    return im
+
+
+def hole_outlines(ax, grid, numbers: bool = False) -> None:
+    """The holes X_i as dashed Mahalanobis ellipses of radius r (and their numbers)."""
+    for i in range(grid.n_holes):
+        cov = np.linalg.inv(grid.hole_inv_cov[i])
+        w, v = np.linalg.eigh(cov)
+        angle = math.degrees(math.atan2(v[1, 1], v[0, 1]))
+        r = grid.radius
+        ax.add_patch(Ellipse(grid.means[i], 2 * r * math.sqrt(w[1]), 2 * r * math.sqrt(w[0]), angle=angle,
+                             fill=False, lw=0.6, ls="--", ec="0.2"))
+        if numbers:
+            off = 0.75 * r * math.sqrt(w.max()) + 0.01 * float(grid.upper[0] - grid.lower[0])
+            ax.text(grid.means[i][0] + off, grid.means[i][1] + off, str(i + 1), fontsize=11,
+                    weight="bold", color="k")
+
+
+def plot_reference(grid, starts: np.ndarray, extra_starts: np.ndarray | None = None, ax=None,
+                   vlim: float | None = None):
+    """Fig. 3(a): −ρ* with the team's starts (red triangles), the hole outlines and hole numbers."""
+    ax, fig = _axes(ax)
+    vlim = float(grid.rho_star.max()) if vlim is None else vlim
+    field_image(ax, grid, -grid.rho_star, vlim)
+    hole_outlines(ax, grid, numbers=True)
+    ax.plot(starts[:, 0], starts[:, 1], "^", color="red", ms=7, mec="k", mew=0.5, label="team starts")
+    if extra_starts is not None and len(extra_starts):
+        ax.plot(extra_starts[:, 0], extra_starts[:, 1], "^", mfc="none", mec="0.3", ms=6, mew=0.8,
+                label="extra starts (Fig. 4)")
+    ax.legend(loc="lower left", fontsize=6, framealpha=0.8)
+    ax.set_title("(a) -ρ*, starts and hole numbers", fontsize=9)
+    return fig
+
+
+def plot_snapshot(grid, phi: np.ndarray, trail: np.ndarray, k: int, ax=None, vlim: float | None = None,
+                  letter: str = ""):
+    """Fig. 3(b-f): φ_k = ρ_k − ρ* with each agent's trajectory up to step k (``trail`` = positions[:k+1])."""
+    ax, fig = _axes(ax)
+    vlim = float(grid.rho_star.max()) if vlim is None else vlim
+    field_image(ax, grid, phi, vlim)
+    hole_outlines(ax, grid)
+    for j in range(trail.shape[1]):
+        c = AGENT_COLOURS[j % len(AGENT_COLOURS)]
+        ax.plot(trail[:, j, 0], trail[:, j, 1], "-", color=c, lw=0.3, alpha=0.55, rasterized=True)
+        ax.plot(trail[-1, j, 0], trail[-1, j, 1], "o", color=c, ms=3.5, mec="k", mew=0.4)
+    ax.set_title(f"{letter}k = {k}", fontsize=9)
+    return fig
+
+
+def figure3_page(grid, starts, extra_starts, phis: dict[int, np.ndarray], positions: np.ndarray,
+                 label: str, replay_check: str) -> Figure:
+    fig = new_figure()
+    page_heading(fig, "Fig. 3 - snapshots of the exploration",
+                 f"{label}. Colour: ρ_k - ρ* (blue: deficit, red: excess); lines: each agent's trajectory "
+                 f"so far; dashed: the holes X_i. {replay_check}")
+    vlim = float(grid.rho_star.max())
+    axes = fig.subplots(2, 3, gridspec_kw={"left": 0.05, "right": 0.9, "bottom": 0.05, "top": 0.84,
+                                          "wspace": 0.18, "hspace": 0.22})
+    axes = axes.ravel()
+    plot_reference(grid, starts, extra_starts, ax=axes[0], vlim=vlim)
+    im = axes[0].images[0]   # the colour scale is shared by every panel
+    for n, (k, phi) in enumerate(sorted(phis.items())):
+        plot_snapshot(grid, phi, positions[:k + 1], k, ax=axes[n + 1], vlim=vlim,
+                      letter=f"({'bcdef'[n]}) " if n < 5 else "")
+    for ax in axes[len(phis) + 1:]:
+        ax.set_visible(False)
+    cax = fig.add_axes((0.92, 0.2, 0.012, 0.55))
+    cb = fig.colorbar(im, cax=cax)
+    cb.set_label("ρ_k - ρ*  (mass / area)", fontsize=8)
+    cb.ax.tick_params(labelsize=7)
+    return fig
+
+
+# ---------------------------------------------------------------------------------------------
+# Fig. 4 and V_k comparisons
+# ---------------------------------------------------------------------------------------------
+def plot_V(results: list[RunResult], ax=None, title: str = "V_k", cumulative: bool = False,
+           styles: bool = False):
+    """V_k on a log scale (eq. 6), or Σ_{i≤k} V_i when ``cumulative``; runs that failed are skipped."""
+    ax, fig = _axes(ax)
+    for n, r in enumerate(results):
+        if not r.ok:
+            continue
+        y = np.cumsum(r.V) if cumulative else r.V
+        k = np.arange(len(y))
+        ls = METHOD_STYLES[n % len(METHOD_STYLES)] if styles else "-"
+        ax.plot(k, y, lw=0.9, ls=ls, label=r.label, rasterized=len(y) > 2000)
+    if not cumulative:
+        ax.set_yscale("log")
+    ax.set_xlabel("k (steps)", fontsize=8)
+    ax.set_ylabel("Σ_{i≤k} V_i" if cumulative else "V_k", fontsize=8)
+    ax.set_title(title, fontsize=10)
+    ax.grid(True, which="both", lw=0.3, alpha=0.5)
+    ax.tick_params(labelsize=7)
+    ax.legend(fontsize=7)
+    return fig
+
+
+def figure4_page(results: list[RunResult], skipped, note: str = "") -> Figure:
+    fig = new_figure()
+    lines = ["Greedy Algorithm 1, paper laws; N = 1 with nearest only and with nearest + grad, "
+             "N = 3, 5, 8 with nearest + grad."]
+    for r in results:
+        if not r.ok:
+            lines.append(f"{r.label}: not available: {r.error}")
+    reasons: dict[str, list[str]] = {}
+    for label, reason in skipped:
+        reasons.setdefault(reason, []).append(label.split(",")[0])
+    for reason, labels in reasons.items():
+        lines.append(f"{'; '.join(labels)}: not run: {reason}.")
+    if note:
+        lines.append(note)
+    page_heading(fig, "Fig. 4 - the ergodic function V_k", "  ".join(lines))
+    ax1, ax2 = fig.subplots(1, 2, gridspec_kw={"left": 0.09, "right": 0.97, "bottom": 0.1, "top": 0.82,
+                                              "wspace": 0.22})
+    plot_V(results, ax=ax1, title="(a) V_k, log scale")
+    plot_V(results, ax=ax2, title="(b) Σ_{i≤k} V_i", cumulative=True)
+    return fig
+
+
+# ---------------------------------------------------------------------------------------------
+# tables drawn as text (extractable, predictable layout)
+# ---------------------------------------------------------------------------------------------
+def draw_table(fig: Figure, top: float, header: list[str], rows: list, col_x: list[float],
+               fontsize: float = 8, row_h: float | None = None, align: list[str] | None = None) -> float:
+    """Draw a table in figure coordinates from ``top`` down; rows are lists of cells, or a str for a
+    full-width section line. Returns the y below the last row."""
+    row_h = row_h or fontsize * 1.75 / 72 / fig.get_figheight()
+    align = align or ["left"] * len(header)
+    y = top
+    for x, h, a in zip(col_x, header, align):
+        fig.text(x, y, h, fontsize=fontsize, weight="bold", va="top", ha=a)
+    y -= row_h
+    fig.add_artist(_hline(fig, y + row_h * 0.2, col_x[0]))
+    for row in rows:
+        if isinstance(row, str):
+            fig.text(col_x[0], y, row, fontsize=fontsize, weight="bold", va="top", color="0.15")
+        else:
+            for x, cell, a in zip(col_x, row, align):
+                fig.text(x, y, cell, fontsize=fontsize, va="top", ha=a)
+        y -= row_h
+    return y
+
+
+def _hline(fig, y, x0, x1=0.97):
+    return Line2D([x0, x1], [y, y], transform=fig.transFigure, lw=0.5, color="0.5")
+
+
+def wrap(text: str, width: int) -> list[str]:
+    return textwrap.wrap(text, width) or [""]
+
+
+# ---------------------------------------------------------------------------------------------
+# planned vs greedy
+# ---------------------------------------------------------------------------------------------
+def comparison_rows(results: list[RunResult], greedy: RunResult) -> list[list[str]]:
+    """Method, N, K, V_final, V_integral, ratio to greedy, wall (s), status — from each summary."""
+    base = greedy.summary["V_integral"] if greedy.ok else None
+    rows = []
+    for r in results:
+        s = r.spec
+        if r.ok:
+            ratio = r.summary["V_integral"] / base if base else None
+            rows.append([r.label, str(s.agents), str(s.steps), fmt(r.summary["V_final"], 4),
+                         fmt(r.summary["V_integral"], 1), fmt(ratio, 3), fmt(r.summary["wall_seconds"], 1),
+                         "ok"])
+        else:
+            rows.append([r.label, str(s.agents), str(s.steps), "-", "-", "-", "-", "not available"])
+    return rows
+
+
+def compare_page(results: list[RunResult], greedy: RunResult) -> Figure:
+    fig = new_figure()
+    page_heading(fig, "Planned vs greedy - V_k of every method on the same ledger",
+                 "Same problem, team and horizon; ratio = V_integral / greedy's V_integral (lower is better). "
+                 "V_integral = Σ_{k=0..K} V_k, wall = the run's own wall time.")
+    ax = fig.add_axes((0.09, 0.42, 0.58, 0.41))
+    plot_V(results, ax=ax, title="V_k, log scale", styles=True)
+    header = ["method", "N", "K", "V_final", "V_integral", "ratio to greedy", "wall (s)", "status"]
+    col_x = [0.05, 0.26, 0.33, 0.43, 0.53, 0.64, 0.73, 0.78]
+    align = ["left", "right", "right", "right", "right", "right", "right", "left"]
+    y = draw_table(fig, 0.34, header, comparison_rows(results, greedy), col_x, fontsize=9, align=align)
+    notes = [f"{r.label}: not available: {r.error}" for r in results if not r.ok]
+    for line in notes:
+        for part in wrap(line, 150):
+            fig.text(0.05, y, part, fontsize=7, va="top", color="0.3")
+            y -= 0.018
+    # a small key figure at the right: V_integral bars
+    ax2 = fig.add_axes((0.81, 0.42, 0.16, 0.41))
+    ok = [r for r in results if r.ok]
+    ax2.barh(range(len(ok)), [r.summary["V_integral"] for r in ok], color="0.6")
+    ax2.set_yticks(range(len(ok)), [r.label for r in ok], fontsize=7)
+    ax2.invert_yaxis()
+    ax2.set_title("V_integral (lower is better)", fontsize=9)
+    ax2.tick_params(labelsize=7)
+    ax2.grid(True, axis="x", lw=0.3)
+    return fig
+
+
+def schedule_segments(target: np.ndarray, phase: np.ndarray) -> list[tuple[int, int, int, int]]:
+    """Maximal runs of constant (target, phase): (k_start, length, hole, phase), steps."""
+    t, p = np.asarray(target), np.asarray(phase)
+    change = np.flatnonzero((np.diff(t) != 0) | (np.diff(p) != 0)) + 1
+    starts = np.concatenate([[0], change])
+    ends = np.concatenate([change, [len(t)]])
+    return [(int(a), int(b - a), int(t[a]), int(p[a])) for a, b in zip(starts, ends)]
+
+
+def time_shares(target: np.ndarray, phase: np.ndarray, n_holes: int) -> tuple[np.ndarray, float]:
+    """Fraction of steps 0..K with the whole team in each hole, and in transit."""
+    t, p = np.asarray(target), np.asarray(phase)
+    shares = np.array([np.mean((t == i) & (p == 1)) for i in range(1, n_holes + 1)])
+    return shares, float(np.mean(p == 0))
+
+
+def plot_timeline(result: RunResult, n_holes: int, ax=None, weights=None):
+    """Which hole, when, for how long: a bar per dwell (team in the hole, solid) and per transit
+    (light), coloured by the target hole; dwell bars wide enough carry their length in steps."""
+    ax, fig = _axes(ax, (8, 1.2))
+    ax.set_yticks([])
+    ax.tick_params(labelsize=7)
+    ax.set_ylim(0, 1)
+    if not result.ok:
+        ax.set_xticks([])
+        ax.text(0.01, 0.5, f"{result.label}: not available: {result.error}"[:160], fontsize=7,
+                va="center", transform=ax.transAxes)
+        return fig
+    K = len(result.target) - 1
+    ax.set_xlim(0, K + 1)
+    if not np.any(result.target):
+        ax.text(0.01, 0.5, f"{result.label}: no schedule (no target hole; covers ρ* as a whole)", fontsize=8,
+                va="center", transform=ax.transAxes)
+        ax.set_title(result.label, fontsize=8, loc="left")
+        return fig
+    for k0, n, hole, ph in schedule_segments(result.target, result.phase):
+        c = HOLE_COLOURS[(hole - 1) % len(HOLE_COLOURS)]
+        if ph:
+            ax.broken_barh([(k0, n)], (0.1, 0.8), facecolors=c)
+            if n > 0.035 * K:
+                ax.text(k0 + n / 2, 0.5, f"{hole}: {n}", fontsize=6, ha="center", va="center", color="w")
+        else:
+            ax.broken_barh([(k0, n)], (0.3, 0.4), facecolors=c, alpha=0.3)
+    shares, transit = time_shares(result.target, result.phase, n_holes)
+    parts = [f"hole {i + 1} {100 * s:.0f}%" + (f" (α {weights[i]:g})" if weights is not None else "")
+             for i, s in enumerate(shares)]
+    ax.set_title(f"{result.label}: time with the team in " + ", ".join(parts) + f"; in transit {100 * transit:.0f}%",
+                 fontsize=8, loc="left")
+    return fig
+
+
+def timelines_page(results: list[RunResult], n_holes: int, weights) -> Figure:
+    fig = new_figure()
+    page_heading(fig, "Schedules - which hole, when, for how long",
+                 "Solid: the whole team inside the target hole (dwell; label hole: steps); light: transit "
+                 "toward it (some agents still outside). From each trace's target and phase arrays.")
+    n = max(len(results), 1)
+    top, bottom = 0.86, 0.08
+    h = (top - bottom) / n
+    for i, r in enumerate(results):
+        ax = fig.add_axes((0.05, top - (i + 1) * h + 0.035, 0.92, h - 0.06))
+        plot_timeline(r, n_holes, ax=ax, weights=weights)
+        if i == n - 1:
+            ax.set_xlabel("k (steps)", fontsize=8)
+    handles = [Patch(color=HOLE_COLOURS[i % len(HOLE_COLOURS)], label=f"hole {i + 1}") for i in range(n_holes)]
+    fig.legend(handles=handles, loc="upper right", ncol=n_holes, fontsize=8, bbox_to_anchor=(0.97, 0.975),
+               frameon=False)
+    return fig
+
+
+# ---------------------------------------------------------------------------------------------
+# Theorem 1
+# ---------------------------------------------------------------------------------------------
+THEOREM1_HEADER = ["#", "hole", "cycle", "start", "arrive", "depart", "h", "h'", "a", "a/(1-a)·h", "held",
+                   "V start", "V depart", "V fell"]
+
+
+def theorem1_visit_rows(result: RunResult) -> list[list[str]]:
+    rows = []
+    V = result.V
+    for n, v in enumerate(result.summary["visits"], start=1):
+        if v["complete"]:
+            held = "yes" if v["theorem1_ok"] else "no"
+            vd = V[v["depart"]]
+            fell = "yes" if vd < V[v["start"]] else "no"
+            depart = str(v["depart"])
+        else:
+            held, vd, fell, depart = "cut by K", None, "-", "-"
+        if v.get("capped"):
+            held += " (capped)"
+        rows.append([str(n), str(v["hole"]), str(v["cycle"]), str(v["start"]),
+                     "-" if v["arrive"] is None else str(v["arrive"]), depart, fmt(v["transit_steps"], 1),
+                     fmt(v["dwell_steps"], 1), fmt(v["a"], 4), fmt(v["theorem1_bound"], 1), held,
+                     fmt(float(V[v["start"]]), 4), fmt(None if vd is None else float(vd), 4), fell])
+    return rows
+
+
+def theorem1_row_list(results: list[RunResult]) -> list:
+    """Every line of the Theorem 1 table: a section line per schedule, then one row per visit."""
+    out = []
+    for r in results:
+        if not r.ok or not r.summary["visits"]:
+            continue
+        s = r.summary
+        out.append(f"{r.label} (N = {r.spec.agents}): bound held at {s['theorem1_held']} of "
+                   f"{s['theorem1_checked']} complete visits, {s['capped_visits']} capped")
+        out.extend(theorem1_visit_rows(r))
+    return out
+
+
+def theorem1_pages(results: list[RunResult], rows_per_page: int = ROWS_PER_PAGE) -> list[Figure]:
+    rows = theorem1_row_list(results)
+    if not rows:
+        rows = ["no run with a schedule is available"]
+    n_pages = math.ceil(len(rows) / rows_per_page)
+    col_x = [0.04, 0.08, 0.12, 0.17, 0.23, 0.29, 0.36, 0.42, 0.48, 0.55, 0.63, 0.74, 0.82, 0.9]
+    figs = []
+    for p in range(n_pages):
+        fig = new_figure()
+        page_heading(fig, f"Theorem 1 (eq. 9) per visit - page {p + 1} of {n_pages}",
+                     "h, h' = team-mean transit and dwell steps; a = ∫_Ω2 ρ_k at the start of the transit; "
+                     "held: h' > a/(1-a)·h. V fell: V at departure < V at the start of the transit "
+                     "(the contraction Theorem 1 promises).")
+        draw_table(fig, 0.86, THEOREM1_HEADER, rows[p * rows_per_page:(p + 1) * rows_per_page], col_x,
+                   fontsize=7.5, row_h=0.0198)
+        figs.append(fig)
+    return figs
+
+
+# ---------------------------------------------------------------------------------------------
+# title and claims pages
+# ---------------------------------------------------------------------------------------------
+def text_page(title: str, blocks: list[tuple[str, list[str]]], fontsize: float = 8.5,
+              subtitle: str = "") -> Figure:
+    """A page of headed text blocks in two columns (monospace lines)."""
+    fig = new_figure()
+    page_heading(fig, title, subtitle)
+    line_h = fontsize * 1.45 / 72 / PAGE[1]
+    x, y = 0.04, 0.86
+    for head, lines in blocks:
+        need = (len(lines) + 1.6) * line_h
+        if y - need < 0.04 and x < 0.5:
+            x, y = 0.52, 0.86
+        fig.text(x, y, head, fontsize=fontsize + 1, weight="bold", va="top")
+        y -= line_h * 1.3
+        for line in lines:
+            fig.text(x + 0.01, y, line, fontsize=fontsize, va="top", family="DejaVu Sans Mono")
+            y -= line_h
+        y -= line_h * 0.6
+    return fig
+
+
+def claims_page(claims, note: str = "") -> Figure:
+    fig = new_figure()
+    page_heading(fig, "The paper's claims, and what this run measured",
+                 "Every measurement comes from this report's own runs (the traces in the runs folder). "
+                 + note)
+    y = 0.85
+    for n, c in enumerate(claims, start=1):
+        good = c.verdict.startswith("reproduced")
+        colour = "#1a7f37" if good else ("#9a6700" if c.verdict.startswith(("partly", "not measured"))
+                                         else "#cf222e")
+        fig.text(0.04, y, f"{n}.", fontsize=10, weight="bold", va="top")
+        for line in wrap(c.claim, 120):
+            fig.text(0.065, y, line, fontsize=10, weight="bold", va="top")
+            y -= 0.026
+        for line in wrap("measured: " + c.measured, 150):
+            fig.text(0.065, y, line, fontsize=8.5, va="top")
+            y -= 0.022
+        for line in wrap("verdict: " + c.verdict, 140):
+            fig.text(0.065, y, line, fontsize=9.5, weight="bold", va="top", color=colour)
+            y -= 0.024
+        y -= 0.02
+    return fig

@@ -1,0 +1,363 @@
+"""The runs a report needs, run in parallel processes, and the snapshot fields replayed from them.
+
+Every number of the report comes from these runs: each one is an ordinary ``ergoplan.simulate`` call
+whose summary.json and trace.npz are written into the report's runs folder. A method that raises
+(its module not written yet, a solver failure, too few starts) is kept as a ``RunResult`` with an
+``error`` — the report shows it as "not available: <reason>" instead of failing.
+
+Each run is its own process (at most ``workers`` at a time), which writes its folder and
+is read back from it, so the report's numbers are literally those of the runs' summary.json. A run
+over its time budget is ended and shown as not available, so one slow method cannot stall the report.
+Workers ignore SIGINT: an interrupt reaches only the parent, which ends the processes it started.
+"""
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import shutil
+import signal
+import sys
+import time
+from multiprocessing.connection import wait as mp_wait
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from ..density import DensityLedger, Grid
+from ..problem import Problem
+from ..trace import write_json_atomic
+
+#: The paper's horizon and its Fig. 3 snapshot steps (Section VI).
+PAPER_K = 10_000
+PAPER_SNAPSHOTS = (20, 2000, 5000, 7500, 10_000)
+#: The paper's team (Section VI) and the team sizes of its Fig. 4.
+PAPER_TEAM = 3
+FIG4_TEAMS = (1, 3, 5, 8)
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One simulation of the report: ``ergoplan.simulate(problem, **spec.simulate_kwargs())``."""
+
+    key: str                 # folder name in the runs folder
+    label: str               # legend / table label
+    schedule: str            # greedy | planned | none
+    motion: str              # paper | mpc | smc
+    law: str | None          # nearest | gradient | combined (None for the SMC peer)
+    agents: int              # N
+    steps: int               # K
+    mode: str | None = None  # planned schedule: theorem1 | free
+
+    def simulate_kwargs(self) -> dict:
+        kw = {"schedule": self.schedule, "motion": self.motion, "law": self.law or "combined",
+              "steps": self.steps, "agents": self.agents, "progress": False}
+        if self.mode is not None:
+            kw["schedule_options"] = {"mode": self.mode}
+        return kw
+
+    @property
+    def cost(self) -> float:
+        """Rough relative cost, to start the long runs first."""
+        base = {"mpc": 100.0, "smc": 10.0}.get(self.motion, 1.0)
+        return base * self.agents * self.steps
+
+
+def make_spec(schedule: str, motion: str, law: str | None, agents: int, steps: int,
+              mode: str | None = None, label: str | None = None) -> RunSpec:
+    if motion == "smc":
+        schedule, law, mode = "none", None, None
+    sched = schedule if mode is None else f"{schedule}-{mode}"
+    key = f"{sched}_{motion}_{law or 'none'}_N{agents}"
+    if label is None:
+        label = method_label(schedule, motion, mode)
+    return RunSpec(key, label, schedule, motion, law, agents, steps, mode)
+
+
+def method_label(schedule: str, motion: str, mode: str | None) -> str:
+    if motion == "smc":
+        return "SMC peer (Fourier)"
+    name = "greedy" if schedule == "greedy" else f"planned {mode}"
+    return name + (" + MPC" if motion == "mpc" else "")
+
+
+@dataclass(frozen=True)
+class ReportPlan:
+    """What the report runs, and which of those runs each page reads."""
+
+    steps: int                         # K
+    team: int                          # N of Fig. 3 and of the comparison
+    snapshots: tuple[int, ...]         # Fig. 3's k, scaled to K
+    specs: tuple[RunSpec, ...]         # every distinct run
+    fig4: tuple[str, ...]              # keys, in Fig. 4's legend order
+    fig4_labels: tuple[str, ...]       # Fig. 4's legend labels, one per key
+    compare: tuple[str, ...]           # keys, greedy first
+    skipped: tuple[tuple[str, str], ...] = ()  # (label, reason) of Fig. 4 runs that cannot be made
+
+    @property
+    def by_key(self) -> dict[str, RunSpec]:
+        return {s.key: s for s in self.specs}
+
+    @property
+    def fig3(self) -> str:
+        return self.compare[0]
+
+    def fig4_results(self, results: dict) -> list:
+        """Fig. 4's runs, labelled as in its legend (a run shared with the comparison keeps one key)."""
+        return [replace(results[k], spec=replace(results[k].spec, label=lab))
+                for k, lab in zip(self.fig4, self.fig4_labels)]
+
+
+def scaled_snapshots(steps: int) -> tuple[int, ...]:
+    """The paper's k = 20, 2000, 5000, 7500, 10000, scaled by K/10000 (at least 1, at most K)."""
+    if steps == PAPER_K:
+        return PAPER_SNAPSHOTS
+    return tuple(min(steps, max(1, int(round(k * steps / PAPER_K)))) for k in PAPER_SNAPSHOTS)
+
+
+#: The comparison's methods: name → (schedule, motion, planned mode). Greedy is the baseline.
+METHODS = {
+    "greedy": ("greedy", "paper", None),
+    "planned-theorem1": ("planned", "paper", "theorem1"),
+    "planned-free": ("planned", "paper", "free"),
+    "greedy-mpc": ("greedy", "mpc", None),
+    "planned-free-mpc": ("planned", "mpc", "free"),
+    "smc": ("none", "smc", None),
+}
+
+
+def plan_runs(problem: Problem, steps: int | None = None, *, methods=None) -> ReportPlan:
+    """The report's runs on ``problem`` at horizon ``steps`` (default: the problem's run.steps).
+    ``methods``: names of ``METHODS`` to compare (default: all); greedy is always first."""
+    K = problem.run.steps if steps is None else int(steps)
+    n_starts = len(problem.agents.start)
+    team = min(PAPER_TEAM, n_starts)
+    specs: dict[str, RunSpec] = {}
+    names = list(METHODS) if methods is None else ["greedy"] + [m for m in methods if m != "greedy"]
+    unknown = [m for m in names if m not in METHODS]
+    if unknown:
+        raise ValueError(f"unknown report method(s) {unknown}, expected some of {list(METHODS)}")
+
+    def add(spec: RunSpec) -> str:
+        specs.setdefault(spec.key, spec)
+        return spec.key
+
+    compare = []
+    for name in names:
+        schedule, motion, mode = METHODS[name]
+        compare.append(add(make_spec(schedule, motion, "combined", team, K, mode=mode)))
+
+    fig4, labels, skipped = [], [], []
+    teams = sorted(set(FIG4_TEAMS) | {team})  # the comparison's team too, when it is not the paper's 3
+    wanted = [(1, "nearest")] + [(n, "combined") for n in teams]
+    for n, law in wanted:
+        label = f"N = {n}, " + ("nearest" if law == "nearest" else "nearest + grad")
+        if n > n_starts:
+            skipped.append((label, f"{problem.source} lists only {n_starts} starts in agents.start"))
+            continue
+        fig4.append(add(make_spec("greedy", "paper", law, n, K, label=label)))
+        labels.append(label)
+    return ReportPlan(steps=K, team=team, snapshots=scaled_snapshots(K), specs=tuple(specs.values()),
+                      fig4=tuple(fig4), fig4_labels=tuple(labels), compare=tuple(compare),
+                      skipped=tuple(skipped))
+
+
+
+# ---------------------------------------------------------------------------------------------
+@dataclass
+class RunResult:
+    """What one run produced (``error`` set and the rest None when it raised)."""
+
+    spec: RunSpec
+    summary: dict | None = None
+    V: np.ndarray | None = None            # (K+1,)
+    positions: np.ndarray | None = None    # (K+1, N, 2)
+    target: np.ndarray | None = None       # (K+1,)
+    phase: np.ndarray | None = None        # (K+1,)
+    error: str | None = None
+    elapsed: float = 0.0                   # seconds of the run's process, writing included
+
+    @property
+    def ok(self) -> bool:
+        return self.error is None
+
+    @property
+    def label(self) -> str:
+        return self.spec.label
+
+
+def run_one(problem: Problem, spec: RunSpec, runs_dir: str | Path) -> None:
+    """Run ``spec`` and write ``runs_dir/spec.key/``: summary.json and trace.npz, or error.json
+    when the method raises (shown in the report as "not available: <reason>")."""
+    from ..simulator import simulate
+    from ..trace import write_run
+
+    t0 = time.perf_counter()
+    folder = Path(runs_dir) / spec.key
+    try:
+        trace = simulate(problem, **spec.simulate_kwargs())
+    except Exception as exc:
+        reason = f"{type(exc).__name__}: {' '.join(str(exc).split())}"
+        write_json_atomic(folder / "error.json", {"key": spec.key, "error": reason,
+                                                  "elapsed": time.perf_counter() - t0})
+        return
+    write_run(trace, folder, waypoints=False)
+
+
+def load_result(spec: RunSpec, runs_dir: str | Path, elapsed: float = 0.0, exitcode: int = 0) -> RunResult:
+    """Read one run back from its folder (summary.json + trace.npz, or error.json)."""
+    folder = Path(runs_dir) / spec.key
+    if (folder / "summary.json").exists():
+        summary = json.loads((folder / "summary.json").read_text())
+        with np.load(folder / "trace.npz") as z:
+            arrays = {name: z[name] for name in ("V", "positions", "target", "phase")}
+        return RunResult(spec, summary=summary, elapsed=elapsed, **arrays)
+    if (folder / "error.json").exists():
+        return RunResult(spec, error=json.loads((folder / "error.json").read_text())["error"], elapsed=elapsed)
+    return RunResult(spec, error=f"the run's process ended (exit code {exitcode}) without writing a result",
+                     elapsed=elapsed)
+
+
+def _worker(problem: Problem, spec: RunSpec, runs_dir: str, parent: int) -> None:
+    # The parent handles interrupts and ends this process. simulate() installs its own SIGINT handler
+    # for its loop, so a Ctrl-C to the process group can still end the run here: quietly, no traceback.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _die_with_parent(parent)
+    try:
+        run_one(problem, spec, runs_dir)
+    except KeyboardInterrupt:
+        os._exit(130)
+
+
+def _die_with_parent(parent: int) -> None:
+    """Linux: have the kernel send SIGTERM to this worker if the report's process dies (even by
+    SIGKILL), so that no orphaned run keeps going. Elsewhere a no-op."""
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        import ctypes
+        PR_SET_PDEATHSIG = 1
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, int(signal.SIGTERM))
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != parent:  # the parent died before prctl took effect
+        os._exit(1)
+
+
+def default_budgets(steps: int) -> tuple[float, float]:
+    """(seconds per run, seconds for all runs), scaled to K: 450 s and 480 s at the paper's K = 10000,
+    so that ``make report`` stays under 10 minutes even when a method is slow."""
+    scale = steps / PAPER_K
+    return 30.0 + 420.0 * scale, 60.0 + 420.0 * scale
+
+
+def run_order(spec: RunSpec) -> tuple:
+    """The paper-law runs first (seconds each; Figs. 3-4 and the schedules need them), longest first;
+    the MPC runs (minutes each) after them, so a time budget can only cut MPC short."""
+    return (spec.motion == "mpc", -spec.cost)
+
+
+def run_all(problem: Problem, specs, runs_dir: str | Path, *, workers: int | None = None,
+            run_budget: float | None = None, total_budget: float | None = None,
+            log=None) -> dict[str, RunResult]:
+    """Run every spec in its own process, at most ``workers`` at a time (default: the cores), in
+    ``run_order``; each writes its folder under ``runs_dir`` and is read back from there. A run still going
+    after ``run_budget`` seconds, or when ``total_budget`` seconds have passed, is ended and reported
+    as not available. On any exception (KeyboardInterrupt included) the processes started here are
+    ended before it propagates. Returns key → RunResult."""
+    specs = sorted(specs, key=run_order)
+    n = max(1, min(workers or os.cpu_count() or 1, len(specs)))
+    runs_dir = Path(runs_dir)
+    ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
+    t_all = time.monotonic()
+    queue = list(specs)
+    running: dict = {}   # sentinel -> (process, spec, start time)
+    results: dict[str, RunResult] = {}
+
+    def finish(spec: RunSpec, result: RunResult) -> None:
+        results[spec.key] = result
+        if log is not None:
+            what = "not available: " + result.error if result.error else \
+                f"V_integral {result.summary['V_integral']:.1f}, {result.summary['wall_seconds']:.1f} s"
+            log(f"  run {len(results)}/{len(specs)} {spec.key}: {what}")
+
+    try:
+        while queue or running:
+            while queue and len(running) < n:
+                spec = queue.pop(0)
+                if total_budget is not None and time.monotonic() - t_all > total_budget:
+                    finish(spec, RunResult(spec, error=f"not started: the report's budget of "
+                                                        f"{total_budget:.0f} s for all runs ran out"))
+                    continue
+                proc = ctx.Process(target=_worker, args=(problem, spec, str(runs_dir), os.getpid()), daemon=True,
+                                   name=f"ergoplan-report-{spec.key}")
+                proc.start()
+                running[proc.sentinel] = (proc, spec, time.monotonic())
+            if not running:
+                break
+            ready = mp_wait(list(running), timeout=0.5)
+            now = time.monotonic()
+            for sentinel in list(running):
+                proc, spec, t0 = running[sentinel]
+                if sentinel in ready:
+                    proc.join()
+                    del running[sentinel]
+                    finish(spec, load_result(spec, runs_dir, now - t0, proc.exitcode))
+                    continue
+                over_run = run_budget is not None and now - t0 > run_budget
+                over_all = total_budget is not None and now - t_all > total_budget
+                if over_run or over_all:
+                    _end(proc)
+                    del running[sentinel]
+                    budget = (f"{run_budget:.0f} s per run" if over_run else
+                              f"{total_budget:.0f} s for all runs")
+                    reason = f"stopped after {now - t0:.0f} s: over the report's time budget of {budget}"
+                    shutil.rmtree(runs_dir / spec.key, ignore_errors=True)  # drop its half-written files
+                    write_json_atomic(runs_dir / spec.key / "error.json", {"key": spec.key, "error": reason})
+                    finish(spec, RunResult(spec, error=reason, elapsed=now - t0))
+    except BaseException:
+        for proc, _, _ in running.values():
+            _end(proc)
+        raise
+    return results
+
+
+def _end(proc) -> None:
+    """End one process this module started: terminate, then kill if it lingers."""
+    if proc.is_alive():
+        proc.terminate()
+        proc.join(timeout=5)
+        if proc.is_alive():
+            proc.kill()
+    proc.join()
+
+
+def stderr_log(text: str) -> None:
+    print(text, file=sys.stderr, flush=True)
+
+
+# ---------------------------------------------------------------------------------------------
+def replay(grid: Grid, positions: np.ndarray, ks) -> tuple[dict[int, np.ndarray], dict[int, float]]:
+    """φ_k = ρ_k − ρ* (eq. 5) and V_k at each k in ``ks``, by depositing ``positions[0..k]`` into a
+    fresh DensityLedger: the snapshot fields come from the trace's positions, not from a stored field."""
+    ks = sorted(set(int(k) for k in ks))
+    ledger = DensityLedger(grid, positions.shape[1], max_steps=ks[-1])
+    phis, Vs = {}, {}
+    want = set(ks)
+    for k in range(ks[-1] + 1):
+        ledger.deposit(positions[k])
+        if k in want:
+            phis[k] = ledger.phi()
+            Vs[k] = ledger.V
+    return phis, Vs
+
+
+def downsample(field: np.ndarray, max_cells: int = 400) -> tuple[np.ndarray, int]:
+    """Block-mean ``field`` (nx, ny) so that neither axis exceeds ``max_cells``; returns (field, block)."""
+    block = max(1, int(np.ceil(max(field.shape) / max_cells)))
+    if block == 1:
+        return field, 1
+    nx, ny = (field.shape[0] // block) * block, (field.shape[1] // block) * block
+    f = field[:nx, :ny].reshape(nx // block, block, ny // block, block)
+    return f.mean(axis=(1, 3)), block
