@@ -22,6 +22,7 @@ test-all: install
 
 report: install
 	$(BIN)/ergoplan report problems/paper_4holes.toml --out reports/paper_4holes.pdf
+	$(BIN)/ergoplan sweep problems/paper_fig4.sweep.toml --workers 2 --out reports/fig4
 
 bench: install
 	$(BIN)/python -m ergoplan.bench
