@@ -198,9 +198,11 @@ class SMCSettings:
 @dataclass(frozen=True)
 class MPCSettings:
     """Team MPC: horizon (steps), minimum agent separation (grid units, 0 = off), control penalty
-    weight (dimensionless, relative to the ledger cost), cost-map window half-width (grid units, 0 = auto)."""
+    weight (dimensionless, relative to the ledger cost), cost-map window half-width (grid units, 0 = auto).
+    The default horizon, 6, keeps a 10,000-step run of the paper problem within ~2 minutes on 2 cores
+    (the NLP's overlap terms grow as (H·N)²)."""
 
-    horizon: int = 12
+    horizon: int = 6
     separation: float = 0.0
     control_weight: float = 1e-3
     window: float = 0.0

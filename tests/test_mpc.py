@@ -1,0 +1,383 @@
+"""The team MPC (ergoplan.motion.mpc): its cost maps against brute-force sums over the grid, its objective
+against the exact change of V, and the run-level promises of issue 4 (speed limit on every step, faster
+V decrease than the combined law, counted fallbacks, one build per run)."""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from ergoplan.density import DensityLedger, Grid
+from ergoplan.motion import mpc
+from ergoplan.motion.mpc import LocalModels, MPCMotion, classify, cost_window
+from ergoplan.problem import parse_problem
+from ergoplan.simulator import simulate
+
+ONE_HOLE = """
+name = "one-hole"
+[domain]
+lower = [0.0, 0.0]
+upper = [50.0, 50.0]
+resolution = 1.0
+[[components]]
+weight = 1.0
+mean = [25.0, 25.0]
+cov = [[16.0, 0.0], [0.0, 12.0]]
+[agents]
+start = [[25.0, 25.0], [20.0, 28.0]]
+v_max = 4.0
+mass_cov = [[1.5, 0.0], [0.0, 1.5]]
+[mpc]
+horizon = 4
+"""
+
+
+def _with_mpc(problem, **fields):
+    return dataclasses.replace(problem, mpc=dataclasses.replace(problem.mpc, **fields))
+
+
+def _mixed_ledger(grid, rng, centre, n_steps=30, spread=3.0, n_agents=2):
+    """A ledger with surplus near ``centre`` and deep and shallow deficits around it."""
+    ledger = DensityLedger(grid, n_agents)
+    for _ in range(n_steps):
+        ledger.deposit(np.asarray(centre) + rng.normal(0.0, spread, (n_agents, 2)))
+    return ledger
+
+
+def _brute_maps(grid, ledger, mass_cov, p, count=None):
+    """c̃ and W at point p from their definitions, summed over every cell of the grid (count M + N)."""
+    xs, ys = grid.centres()
+    X, Y = np.meshgrid(xs, ys, indexing="ij")
+    count = ledger.M + ledger.n_agents if count is None else count
+    e = np.asarray(ledger.deposits) - count * grid.rho_star
+    deep = -e >= 0.25 * mpc.deposit_peak(grid)
+    w = np.where(deep, 0.5 / np.where(deep, -e, 1.0), 0.0)
+
+    def gauss(cov):
+        inv = np.linalg.inv(cov)
+        dx, dy = X - p[0], Y - p[1]
+        q = inv[0, 0] * dx * dx + 2 * inv[0, 1] * dx * dy + inv[1, 1] * dy * dy
+        return np.exp(-0.5 * q) / (2 * math.pi * math.sqrt(np.linalg.det(cov)))
+
+    c = (np.abs(e + gauss(mass_cov)) - np.abs(e)).sum() * grid.cell_area
+    W = (w * gauss(0.5 * mass_cov)).sum() * grid.cell_area
+    return np.array([c, W])
+
+
+# ---------------------------------------------------------------------------------------------
+# the cost maps
+# ---------------------------------------------------------------------------------------------
+def test_classify_follows_the_two_majorisers():
+    f_max = 0.4
+    S = np.array([0.0, 1.0, 1.0, 1.0])
+    rho_star = np.array([0.0, 0.1, 1.0 / 10 + 0.09 / 10, 0.5])  # M = 10: e = 0, 0, −0.09, −4
+    s, w = classify(S, rho_star, 10.0, f_max)
+    np.testing.assert_array_equal(s, [1.0, 1.0, 1.0, -1.0])  # |e| = 0.09 < f_max/4 = 0.1: shallow → +1
+    np.testing.assert_allclose(w, [0.0, 0.0, 0.0, 0.5 / 4.0])
+
+
+def test_local_models_match_brute_force_sums_and_finite_differences(tiny_problem, rng):
+    grid = Grid.from_problem(tiny_problem)
+    cov = np.array(tiny_problem.agents.mass_cov)
+    ledger = _mixed_ledger(grid, rng, grid.means[0])
+    models = LocalModels(grid, cov)
+    points = grid.means[0] + rng.uniform(-6.0, 6.0, (6, 2))
+    got = models(ledger, points)
+    h = 1e-3
+    for p, row in zip(points, got):
+        v = _brute_maps(grid, ledger, cov, p)
+        gx = (_brute_maps(grid, ledger, cov, p + [h, 0]) - _brute_maps(grid, ledger, cov, p - [h, 0])) / (2 * h)
+        gy = (_brute_maps(grid, ledger, cov, p + [0, h]) - _brute_maps(grid, ledger, cov, p - [0, h])) / (2 * h)
+        hxx = (_brute_maps(grid, ledger, cov, p + [h, 0]) - 2 * v + _brute_maps(grid, ledger, cov, p - [h, 0])) / h**2
+        hxy = (_brute_maps(grid, ledger, cov, p + [h, h]) - _brute_maps(grid, ledger, cov, p + [h, -h])
+               - _brute_maps(grid, ledger, cov, p + [-h, h]) + _brute_maps(grid, ledger, cov, p - [h, h])) / (4 * h * h)
+        scale = np.array([1.0, max(1.0, v[1])])
+        # the kernel sums stop at the deposit window (±4σ): a truncation of ~1e-4 of the mass
+        np.testing.assert_allclose(row[[0, 6]], v, atol=2e-3 * scale.max())
+        np.testing.assert_allclose(row[[1, 7]], gx, atol=2e-3 * scale.max())
+        np.testing.assert_allclose(row[[2, 8]], gy, atol=2e-3 * scale.max())
+        np.testing.assert_allclose(row[[3, 9]], hxx, atol=5e-3 * scale.max())
+        np.testing.assert_allclose(row[[4, 10]], hxy, atol=5e-3 * scale.max())
+    assert got[:, 0].min() >= -1.0 - 1e-9 and got[:, 0].max() <= 1.0 + 1e-9
+
+
+def _deep_and_mixed_ledger(grid, rng):
+    """Mass piled far from hole 1 (a deep deficit there) and a filled patch in hole 2."""
+    ledger = DensityLedger(grid, 1)
+    for _ in range(60):
+        ledger.deposit(np.array([[30.0, 35.0]]))
+    for _ in range(40):
+        ledger.deposit(grid.means[1][None] + rng.normal(0, 1.0, (1, 2)))
+    return ledger
+
+
+def test_local_models_average_over_lookahead_counts(tiny_problem, rng):
+    grid = Grid.from_problem(tiny_problem)
+    cov = np.array(tiny_problem.agents.mass_cov)
+    ledger = _mixed_ledger(grid, rng, grid.means[0], n_steps=80)
+    models = LocalModels(grid, cov)
+    counts = np.array([ledger.M + 2, ledger.M + 60, ledger.M + 120])
+    weights = np.array([0.2, 0.5, 0.3])
+    points = grid.means[0] + rng.uniform(-5.0, 5.0, (4, 2))
+    got = models(ledger, points, np.tile(counts, (4, 1)), weights)
+    for p, row in zip(points, got):
+        want = sum(w * _brute_maps(grid, ledger, cov, p, m)[0] for w, m in zip(weights, counts))
+        assert row[0] == pytest.approx(want, abs=2e-3)
+        assert row[6] == pytest.approx(_brute_maps(grid, ledger, cov, p, counts[0])[1], rel=2e-3, abs=2e-3)
+    # the tabulated-kernel path gives the same values at cell centres
+    flat = np.array([int(np.floor(q[0])) * grid.shape[1] + int(np.floor(q[1])) for q in points])
+    centres = np.stack([flat // grid.shape[1], flat % grid.shape[1]], axis=1) + 0.5
+    at = models.at_cells(ledger, flat, counts, weights)
+    direct = models(ledger, centres, np.tile(counts, (4, 1)), weights)
+    np.testing.assert_allclose(at, direct[:, [0, 6]], rtol=1e-9, atol=1e-12)
+
+
+def test_cost_window_is_the_first_order_map(tiny_problem, rng):
+    """The convolution map: sign(φ) ∗ N(0, Σ^R) with shallow deficits as +1, summed over the grid by hand;
+    its W equals the pointwise models' W."""
+    grid = Grid.from_problem(tiny_problem)
+    cov = np.array(tiny_problem.agents.mass_cov)
+    models = LocalModels(grid, cov)
+    ledger = _deep_and_mixed_ledger(grid, rng)
+    win = cost_window(ledger, 1, (16, 16), models)
+    s, _ = classify(np.asarray(ledger.deposits), grid.rho_star, ledger.M + ledger.n_agents, models.f_max)
+    xs, ys = grid.centres()
+    X, Y = np.meshgrid(xs, ys, indexing="ij")
+    inv = np.linalg.inv(cov)
+    ii, jj = np.nonzero(win.inside)
+    pick = rng.choice(len(ii), 25, replace=False)
+    centres = win.origin + np.stack([ii[pick], jj[pick]], axis=1) * grid.resolution
+    for (i, j), p in zip(zip(ii[pick], jj[pick]), centres):
+        dx, dy = X - p[0], Y - p[1]
+        k = np.exp(-0.5 * (inv[0, 0] * dx * dx + 2 * inv[0, 1] * dx * dy + inv[1, 1] * dy * dy))
+        assert win.c[i, j] == pytest.approx((s * k).sum() / (2 * math.pi * math.sqrt(np.linalg.det(cov))), abs=1e-3)
+    np.testing.assert_allclose(win.W[ii[pick], jj[pick]], models(ledger, centres)[:, 6], rtol=1e-9, atol=1e-9)
+    assert win.c.min() < 0.0 < win.c.max()
+
+
+def test_one_deposit_cost_is_the_exact_change_of_V(tiny_problem, rng, oracle_for):
+    """c̃(x) + const = M'·V_{k+1} for one agent depositing at x (M' = M + 1), read off real ledger copies."""
+    grid = Grid.from_problem(tiny_problem)
+    oracle = oracle_for(tiny_problem)
+    models = LocalModels(grid, np.array(tiny_problem.agents.mass_cov))
+    ledger = _deep_and_mixed_ledger(grid, rng)
+    M1 = ledger.M + 1
+    points = np.concatenate([grid.means[0] + rng.uniform(-5, 5, (4, 2)), grid.means[1] + rng.uniform(-4, 4, (4, 2)),
+                             [[55.0, 5.0]]])
+    c = models(ledger, points)[:, 0]                         # default count: M + N
+    offsets = []
+    e = np.asarray(ledger.deposits) - M1 * grid.rho_star
+    for p, cp in zip(points, c):
+        after = ledger.copy()
+        offsets.append(M1 * after.deposit(p[None]) - cp)
+        exact = (np.abs(e + oracle.deposit(p)) - np.abs(e)).sum() * grid.cell_area
+        assert cp == pytest.approx(exact, abs=2e-3)
+    assert np.ptp(offsets) < 5e-3                            # the same constant for every x
+    assert c.min() < -0.9 and c.max() > 0.9                  # deep deficit and pure surplus both seen
+
+
+def test_overlaps_bring_a_piles_cost_toward_the_exact_change(tiny_problem, rng, oracle_for):
+    """Steps (2)–(3): n deposits on one deep-deficit spot cost J = n·c̃ + n(n−1)·N(0; 2Σ^R)·W: at least the
+    linear n·c̃ and the exact change, near the latter while the spot is deep, and of the overfill's size
+    once the spot overfills."""
+    grid = Grid.from_problem(tiny_problem)
+    cov = np.array(tiny_problem.agents.mass_cov)
+    oracle = oracle_for(tiny_problem)
+    models = LocalModels(grid, cov)
+    n2_0 = 1.0 / (2 * math.pi * math.sqrt(np.linalg.det(2 * cov)))
+    ledger = _deep_and_mixed_ledger(grid, rng)
+    e = np.asarray(ledger.deposits) - (ledger.M + 1) * grid.rho_star
+    for p in grid.means[0] + np.array([[0.0, 0.0], [2.0, 1.0], [-1.5, 2.0]]):
+        m = models(ledger, p[None])[0]
+        assert m[0] == pytest.approx(-1.0, abs=1e-3) and m[6] > 0.0   # deep deficit
+        for n in (2, 5, 10, 20, 40):
+            exact = (np.abs(e + n * oracle.deposit(p)) - np.abs(e)).sum() * grid.cell_area
+            lin, J = n * m[0], n * m[0] + n * (n - 1) * n2_0 * m[6]
+            assert lin <= J and exact <= J + 1e-3                # never cheaper than the truth here
+            if n == 2:
+                assert J - exact < 0.1 * n                       # second order: small while the spot is deep
+            if n >= 20:
+                over = exact - lin
+                assert over > 1.0                                # the spot overfills ...
+                assert 0.5 * over <= J - lin <= 3.0 * over       # ... and the overlaps price it
+
+
+def test_objective_counts_the_horizons_own_deposits(tiny_problem):
+    """The NLP's objective at a plan rises when the plan piles its deposits on one deep-deficit spot."""
+    problem = _with_mpc(tiny_problem, horizon=3)
+    grid = Grid.from_problem(problem)
+    mover = MPCMotion(problem, grid, 2)
+    nlp = mover._solver()
+    ledger = DensityLedger(grid, 2)
+    for _ in range(200):                                # mass far away: hole 1 is one deep deficit
+        ledger.deposit(np.array([[30.0, 35.0], [5.0, 5.0]]))
+    x0 = np.array([grid.means[0], grid.means[0] + [0.5, 0.0]])
+    spread = x0[None] + np.array([[[-2.0, 0.0], [2.0, 0.0]], [[-2.0, 2.0], [2.0, 2.0]], [[-2.0, -2.0], [2.0, -2.0]]])
+    piled = np.repeat(x0[None], 3, axis=0)
+    J = {}
+    for name, x in (("spread", spread), ("piled", piled)):
+        u = x - np.concatenate([x0[None], x[:-1]])
+        p = nlp.parameters(x0, mover.models(ledger, x, *mover._counts(ledger, 1)), x, grid.means[0], mover._enclosing[0])
+        J[name] = float(nlp.objective(nlp.encode(u, x), p))
+    assert J["spread"] < -5.0                           # six deposits into deep deficit, ≈ −1 each
+    assert J["piled"] > J["spread"] + 0.05
+
+
+def test_lookahead_counts_follow_the_holes_measured_absence(tiny_problem, monkeypatch):
+    """The look-ahead values deposits at M_t, M_t + NT/2, M_t + NT with T the hole's last absence, read
+    here independently off the trace's target switches."""
+    import ergoplan.simulator as sim
+    movers = []
+    real = sim.make_motion
+
+    def capture(*args, **kwargs):
+        movers.append(real(*args, **kwargs))
+        return movers[-1]
+
+    monkeypatch.setattr(sim, "make_motion", capture)
+    problem = _with_mpc(tiny_problem, horizon=3)
+    trace = simulate(problem, schedule="greedy", motion="mpc", steps=200, agents=2, progress=False)
+    mover = movers[0]
+    switches = [i for i in range(1, len(trace.target)) if trace.target[i] != trace.target[i - 1]]
+    left, absence = {}, {}
+    for i in switches:
+        left[int(trace.target[i - 1])] = i
+        if int(trace.target[i]) in left:
+            absence[int(trace.target[i])] = i - left[int(trace.target[i])]
+    assert absence and mover._absence == absence
+    ledger = DensityLedger(mover.grid, 2)
+    ledger.deposit(problem.starts(2))
+    hole = next(iter(absence))
+    counts, weights = mover._counts(ledger, hole)
+    T = absence[hole]
+    M1 = ledger.M + 2
+    np.testing.assert_allclose(counts[0], [M1, M1 + T, M1 + 2 * T])     # N = 2 agents
+    np.testing.assert_allclose(counts[-1], counts[0] + 2 * 2)            # stage H = 3
+    raw = np.array([0.5, 1.0, 0.5]) / counts[0]
+    np.testing.assert_allclose(weights, raw / raw.sum())
+    off = MPCMotion(problem, mover.grid, 2, lookahead=False)
+    counts, weights = off._counts(ledger, hole)
+    np.testing.assert_allclose(counts[:, 0], np.repeat(M1 + 2 * np.arange(3), 2))
+    np.testing.assert_allclose(weights, [1.0])
+
+
+# ---------------------------------------------------------------------------------------------
+# the run-level promises
+# ---------------------------------------------------------------------------------------------
+def test_velocity_limit_holds_on_every_step_of_a_trace(tiny_problem):
+    problem = _with_mpc(tiny_problem, horizon=4)
+    trace = simulate(problem, schedule="greedy", motion="mpc", steps=160, agents=3, progress=False)
+    steps = np.linalg.norm(np.diff(trace.positions, axis=0), axis=2)
+    v_max = problem.agents.v_max
+    assert steps.max() <= v_max                       # exactly, no tolerance
+    assert steps.max() > 0.9 * v_max                  # and it does move (transit at full speed)
+    assert np.all(trace.positions >= 0.0) and np.all(trace.positions[..., 0] <= 60.0)
+    assert np.all(trace.positions[..., 1] <= 40.0)
+    s = trace.summary()
+    assert s["max_step"] <= v_max
+    for key in ("mpc_solve_ms_median", "mpc_solve_ms_p95", "mpc_fallbacks", "mpc_builds", "mpc_solves"):
+        assert key in s
+    assert s["mpc_solves"] > 50 and s["mpc_fallbacks"] <= 0.05 * s["mpc_solves"]
+    assert len(trace.visits) >= 2                     # both holes visited: targets changed mid-run
+
+
+@pytest.mark.parametrize("solver", ["sqp", "ipopt"])
+def test_single_agent_in_a_single_hole_lowers_V_faster_than_the_combined_law(solver):
+    problem = parse_problem(ONE_HOLE, "one-hole.toml")
+    K = 120
+    paper = simulate(problem, schedule="greedy", motion="paper", law="combined", steps=K, agents=1, progress=False)
+    ours = simulate(problem, schedule="greedy", motion="mpc", steps=K, agents=1, progress=False,
+                    motion_options={"solver": solver})
+    assert ours.extra["mpc_fallbacks"] <= 0.05 * ours.extra["mpc_solves"]
+    assert ours.V[-1] < paper.V[-1]
+    assert ours.V[1:].sum() < paper.V[1:].sum()
+    # faster at every stage of the fill, not only at the end
+    for k in (30, 60, 90):
+        assert ours.V[k] < paper.V[k], k
+
+
+def test_minimum_separation_holds_on_every_mpc_step(tiny_problem, monkeypatch):
+    """With ``mpc.separation`` on, every step the MPC takes keeps the agents apart (to the 1e-3·v_max the
+    solver answer may be off before it is clipped); only a fallback step — the paper's law — may not."""
+    import ergoplan.simulator as sim
+    movers = []
+    real = sim.make_motion
+    monkeypatch.setattr(sim, "make_motion", lambda *a, **k: movers.append(real(*a, **k)) or movers[-1])
+    problem = _with_mpc(tiny_problem, horizon=4, separation=3.0)
+    trace = simulate(problem, schedule="greedy", motion="mpc", steps=150, agents=3, progress=False)
+    P = trace.positions
+    gaps = np.min([np.linalg.norm(P[:, i] - P[:, j], axis=1) for i in range(3) for j in range(i + 1, 3)], axis=0)
+    fallback_moves = {k + 1 for k in movers[0].fallback_steps}
+    mpc_moves = [k for k in range(1, len(P)) if k not in fallback_moves]
+    assert len(fallback_moves) <= 0.05 * len(P)
+    assert gaps[mpc_moves].min() >= 3.0 - 1e-3 * problem.agents.v_max
+    free = simulate(_with_mpc(problem, separation=0.0), schedule="greedy", motion="mpc", steps=150, agents=3,
+                    progress=False)
+    Q = free.positions
+    assert np.min([np.linalg.norm(Q[:, i] - Q[:, j], axis=1) for i in range(3) for j in range(i + 1, 3)]) < 3.0
+
+
+def test_solver_failure_falls_back_to_the_paper_law_and_is_counted(tiny_problem):
+    """An impossible separation (more than the domain's diagonal) makes every solve infeasible: each step
+    is then the paper's combined step, so the run equals the paper law's run."""
+    problem = _with_mpc(tiny_problem, horizon=3, separation=500.0)
+    K = 25
+    ours = simulate(problem, schedule="greedy", motion="mpc", steps=K, agents=2, progress=False)
+    paper = simulate(problem, schedule="greedy", motion="paper", law="combined", steps=K, agents=2, progress=False)
+    assert ours.extra["mpc_solves"] == K
+    assert ours.extra["mpc_fallbacks"] == K
+    np.testing.assert_allclose(ours.positions, paper.positions, atol=1e-12)
+    np.testing.assert_allclose(ours.V, paper.V, atol=1e-12)
+
+
+def test_the_solver_is_built_once_per_run(tiny_problem, monkeypatch):
+    calls = []
+    real = mpc.ca.nlpsol
+
+    def counting(name, plugin, *args, **kwargs):
+        calls.append(plugin)
+        return real(name, plugin, *args, **kwargs)
+
+    monkeypatch.setattr(mpc.ca, "nlpsol", counting)
+    problem = _with_mpc(tiny_problem, horizon=3)
+    trace = simulate(problem, schedule="greedy", motion="mpc", steps=120, agents=2, progress=False,
+                     motion_options={"solver": "sqp"})
+    assert len({v.hole for v in trace.visits}) == 2      # the target hole changed during the run
+    assert trace.extra["mpc_builds"] == 1
+    assert trace.extra["mpc_solves"] > 60
+    assert sorted(calls) == ["ipopt", "sqpmethod"]        # one NLP, its two solver objects, once
+
+
+def test_options_are_validated(tiny_problem):
+    grid = Grid.from_problem(tiny_problem)
+    with pytest.raises(ValueError, match="solver"):
+        MPCMotion(tiny_problem, grid, 2, solver="qpoases")
+    with pytest.raises(ValueError, match="trust_radius"):
+        MPCMotion(tiny_problem, grid, 2, trust_radius=0.0)
+    with pytest.raises(TypeError):
+        MPCMotion(tiny_problem, grid, 2, horizon=3)      # problem settings come from [mpc], not options
+
+
+# ---------------------------------------------------------------------------------------------
+# the paper scenario (slow)
+# ---------------------------------------------------------------------------------------------
+@pytest.mark.slow
+def test_paper_scenario_greedy_mpc_beats_the_deficit_seeking_reference(paper_problem):
+    trace = simulate(paper_problem, schedule="greedy", motion="mpc", steps=10000, agents=3, progress=False)
+    s = trace.summary()
+    assert s["max_step"] <= paper_problem.agents.v_max
+    assert s["mpc_builds"] == 1
+    assert s["V_integral"] < 3090.0                       # PLANNER_NOTES: greedy + deficit-seeking
+    assert s["mpc_fallbacks"] <= 0.01 * s["mpc_solves"]
+
+
+@pytest.mark.slow
+def test_paper_scenario_planned_mpc_reaches_the_issue_numbers(paper_problem):
+    pytest.importorskip("ergoplan.schedule.planned")
+    trace = simulate(paper_problem, schedule="planned", motion="mpc", steps=10000, agents=3, progress=False)
+    s = trace.summary()
+    assert s["max_step"] <= paper_problem.agents.v_max
+    assert s["V_integral"] <= 2500.0
+    assert s["V_final"] <= 0.15
