@@ -42,7 +42,7 @@ def _run_flags(p: argparse.ArgumentParser, *, schedule: bool = True) -> None:
     p.add_argument("--law", choices=("nearest", "gradient", "combined"), default="combined",
                    help="in-hole law of the paper (default combined, eqs. 13-14)")
     p.add_argument("--steps", type=_positive_int("--steps"), help="horizon K (default: the problem's run.steps)")
-    p.add_argument("--agents", type=_positive_int("--agents"), help="team size N: the first N starts (default: all)")
+    p.add_argument("--agents", type=_positive_int("--agents"), help="team size N: the first N starts (default: the problem's agents.team, else all)")
     p.add_argument("--max-cells", type=_positive_int("--max-cells"), default=None,
                    help="refuse grids above this many cells (default 2e7)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -115,7 +115,7 @@ def cmd_check(args) -> int:
     for i, c in enumerate(problem.components, start=1):
         print(f"  hole {i}   weight {c.weight:g}  mean {list(c.mean)}  cov {[list(r) for r in c.cov]}  "
               f"cells {len(grid.hole_cell_indices(i))}  rho* mass {grid.hole_target[i - 1]:.4f}")
-    print(f"  agents   {len(problem.agents.start)} starts, v_max {problem.agents.v_max:g}, "
+    print(f"  agents   {len(problem.agents.start)} starts (team {problem.team_size}), v_max {problem.agents.v_max:g}, "
           f"mass_cov {[list(r) for r in problem.agents.mass_cov]}")
     print(f"  holes    radius {problem.holes.radius:g} (Mahalanobis); Omega_2 holds "
           f"{grid.omega2_target:.4f} of rho*; run.steps {problem.run.steps}")

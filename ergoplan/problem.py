@@ -156,11 +156,13 @@ class Component:
 @dataclass(frozen=True)
 class Agents:
     """Every listed start (grid units), the speed limit v_max (grid units / step) and the deposit
-    covariance Σ^R (grid units²). ``--agents N`` takes the first N starts."""
+    covariance Σ^R (grid units²). ``--agents N`` takes the first N starts; without it the team is the
+    first ``team`` starts (default: all of them)."""
 
     start: tuple[Vec2, ...]
     v_max: float
     mass_cov: Mat22
+    team: int | None = None
 
 
 @dataclass(frozen=True)
@@ -240,6 +242,11 @@ class Problem:
     def covs(self) -> np.ndarray:
         """(m, 2, 2) hole covariances, grid units²."""
         return np.array([c.cov for c in self.components], dtype=float)
+
+    @property
+    def team_size(self) -> int:
+        """The default team: ``agents.team``, or every listed start."""
+        return self.agents.team or len(self.agents.start)
 
     def starts(self, n_agents: int | None = None) -> np.ndarray:
         """(N, 2) starts of the first N agents (all listed when None)."""
@@ -357,7 +364,7 @@ def problem_from_dict(doc: dict, source: str = "<dict>") -> Problem:
         raise ck.fail("components.weight", f"weights sum to {total:.12g}, expected 1 (within 1e-9)")
 
     a = ck.table(doc, "agents", "agents")
-    ck.known(a, {"start", "v_max", "mass_cov"}, "agents")
+    ck.known(a, {"start", "v_max", "mass_cov", "team"}, "agents")
     for key in ("start", "v_max"):
         if key not in a:
             raise ck.fail(f"agents.{key}", "missing")
@@ -373,7 +380,12 @@ def problem_from_dict(doc: dict, source: str = "<dict>") -> Problem:
         starts.append(p)
     v_max = ck.positive(a["v_max"], "agents.v_max")
     mass_cov = ck.spd(a.get("mass_cov", [[3.0, 0.0], [0.0, 3.0]]), "agents.mass_cov")
-    agents = Agents(tuple(starts), v_max, mass_cov)
+    team = None
+    if "team" in a:
+        team = ck.integer(a["team"], "agents.team", 1)
+        if team > len(starts):
+            raise ck.fail("agents.team", f"found {team}, but agents.start lists only {len(starts)} starts")
+    agents = Agents(tuple(starts), v_max, mass_cov, team)
 
     h = ck.table(doc, "holes", "holes", required=False)
     ck.known(h, {"radius"}, "holes")

@@ -67,7 +67,7 @@ def check_resources(problem: Problem, steps: int, agents: int, *, max_cells: int
 
 
 def resolve_agents(problem: Problem, agents: int | None) -> int:
-    n = len(problem.agents.start) if agents is None else agents
+    n = problem.team_size if agents is None else agents
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
         raise FlagError("--agents", f"found {agents!r}, expected an integer >= 1")
     if n > len(problem.agents.start):
@@ -116,7 +116,8 @@ def simulate(problem: Problem, *, schedule: str = "greedy", motion: str = "paper
              max_cells: int = MAX_CELLS, ledger_class=DensityLedger) -> Trace:
     """Run one mission on ``problem`` and return its Trace.
 
-    ``steps`` (K) and ``agents`` (N, the first N starts) default to the problem file's. The SMC peer
+    ``steps`` (K) and ``agents`` (N, the first N starts) default to the problem file's (run.steps,
+    agents.team). The SMC peer
     (``motion="smc"``) has no schedule; ``schedule`` is then ignored and reported as "none".
     ``progress``: a tqdm bar on stderr (default: when stderr is a terminal). ``ledger_class`` swaps
     the density core for a drop-in reimplementation (the benchmark's numpy baseline).

@@ -6,7 +6,7 @@ A sweep file (TOML) names a problem, a horizon and one or more grids whose lists
     steps = 10000                     # optional; default: each problem's run.steps
 
     [grid]                            # or several [[grid]] blocks (their runs are concatenated)
-    agents = [1, 3, 5, 8]             # default: every start the problem lists
+    agents = [1, 3, 5, 8]             # default: the problem's team (agents.team, else every start)
     schedule = ["greedy", "planned"]  # default ["greedy"]
     motion = ["paper", "smc"]         # default ["paper"]; also "mpc"
     law = ["combined", "nearest"]     # default ["combined"]
@@ -180,7 +180,7 @@ def sweep_from_dict(doc: dict, source: str, base: str | Path = ".") -> Sweep:
         for f in files:
             problem = problems[f]
             k = problem.run.steps if steps is None else steps
-            for n in (agents or [len(problem.agents.start)]):
+            for n in (agents or [problem.team_size]):
                 for spec in _cross(f, n, k, lists):
                     key = (spec.problem_file, spec.agents, spec.schedule, spec.motion, spec.law, spec.mode, spec.steps)
                     runs.setdefault(key, spec)

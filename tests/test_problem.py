@@ -72,3 +72,14 @@ def test_not_toml_and_not_text():
 def test_missing_file(tmp_path):
     with pytest.raises(ProblemError, match="no such file"):
         load_problem(tmp_path / "nope.toml")
+
+
+def test_default_team_is_agents_team_else_every_start(paper_problem, tiny_toml):
+    from ergoplan.simulator import resolve_agents
+    assert paper_problem.team_size == 3 and resolve_agents(paper_problem, None) == 3
+    assert resolve_agents(paper_problem, 8) == 8
+    assert parse_problem(tiny_toml, "t").team_size == 3  # no team: all three starts
+    two = parse_problem(tiny_toml.replace("v_max = 3.0", "v_max = 3.0\nteam = 2"), "t")
+    assert two.team_size == 2
+    with pytest.raises(ProblemError, match="agents.team: found 4, but agents.start lists only 3"):
+        parse_problem(tiny_toml.replace("v_max = 3.0", "v_max = 3.0\nteam = 4"), "t")

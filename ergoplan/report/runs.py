@@ -32,8 +32,7 @@ from ..trace import write_json_atomic
 #: The paper's horizon and its Fig. 3 snapshot steps (Section VI).
 PAPER_K = 10_000
 PAPER_SNAPSHOTS = (20, 2000, 5000, 7500, 10_000)
-#: The paper's team (Section VI) and the team sizes of its Fig. 4.
-PAPER_TEAM = 3
+#: The team sizes of the paper's Fig. 4 (its Section VI team, 3, is paper_4holes.toml's agents.team).
 FIG4_TEAMS = (1, 3, 5, 8)
 
 
@@ -132,7 +131,7 @@ def plan_runs(problem: Problem, steps: int | None = None, *, methods=None) -> Re
     ``methods``: names of ``METHODS`` to compare (default: all); greedy is always first."""
     K = problem.run.steps if steps is None else int(steps)
     n_starts = len(problem.agents.start)
-    team = min(PAPER_TEAM, n_starts)
+    team = problem.team_size
     specs: dict[str, RunSpec] = {}
     names = list(METHODS) if methods is None else ["greedy"] + [m for m in methods if m != "greedy"]
     unknown = [m for m in names if m not in METHODS]
