@@ -150,7 +150,7 @@ def simulate(problem: Problem, *, schedule: str = "greedy", motion: str = "paper
         tracker.begin(0, first, 0, ledger.omega2_mass(), pos)
         target[0], phase[0] = first, tracker.all_arrived
 
-    bar = _progress_bar(K, progress)
+    bar = progress_bar(K, progress)
     try:
         with interrupts_deferred() as interrupt:
             for k in range(K):
@@ -217,10 +217,11 @@ def interrupts_deferred():
         signal.signal(signal.SIGINT, previous)
 
 
-def _progress_bar(total: int, progress: bool | None):
+def progress_bar(total: int, progress: bool | None, unit: str = "step", **options):
+    """A tqdm bar on stderr, or None: ``progress`` None means 'when stderr is a terminal'."""
     if progress is None:
         progress = sys.stderr.isatty()
     if not progress:
         return None
     from tqdm import tqdm
-    return tqdm(total=total, unit="step", file=sys.stderr, leave=False)
+    return tqdm(total=total, unit=unit, file=sys.stderr, leave=False, **options)

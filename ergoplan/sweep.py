@@ -42,7 +42,6 @@ import csv
 import io
 import logging
 import os
-import sys
 import time
 import uuid
 from contextlib import ExitStack
@@ -52,7 +51,7 @@ from typing import Any
 
 from .errors import ErgoplanError, FlagError
 from .problem import Problem, _Checker, _show, load_problem, read_file, toml_document
-from .simulator import LAWS
+from .simulator import LAWS, progress_bar
 from .trace import write_bytes_atomic, write_json_atomic, write_run
 
 GRID_CHOICES = {
@@ -281,7 +280,8 @@ def run_sweep(sweep_path: str | Path, out_dir: str | Path, workers: int | None =
         summary = write_run(trace, out_dir / "runs" / spec.name) if trace is not None else None
         rows[i] = _row(spec, summary, error)
 
-    bar = _progress_bar(len(sweep.runs), progress)
+    # a redraw per finished run (runs are seconds apart, so no throttling is needed)
+    bar = progress_bar(len(sweep.runs), progress, unit="run", mininterval=0, miniters=1)
     try:
         if workers is None and scheduler is None:
             for i, spec in enumerate(sweep.runs):
@@ -362,13 +362,3 @@ def _cell(value) -> str:
     if isinstance(value, float):
         return repr(value)
     return str(value)
-
-
-def _progress_bar(total: int, progress: bool | None):
-    if progress is None:
-        progress = sys.stderr.isatty()
-    if not progress:
-        return None
-    from tqdm import tqdm
-    # a redraw per finished run (runs are seconds apart, so no throttling is needed)
-    return tqdm(total=total, unit="run", file=sys.stderr, leave=False, mininterval=0, miniters=1)

@@ -8,13 +8,13 @@ written under a temporary name and renamed, so a failed run leaves nothing behin
 from __future__ import annotations
 
 import math
-import sys
 from pathlib import Path
 
 
 from ..density import DensityLedger, Grid
 from ..errors import FlagError
 from ..problem import Problem
+from ..simulator import progress_bar
 from ..trace import atomic_path
 from . import figures as F
 from .runs import downsample
@@ -92,7 +92,7 @@ def render_gif(grid: Grid, trace, out: Path, stride: int, progress: bool | None 
         canvas.draw()
         background = canvas.copy_from_bbox(fig.bbox)
 
-        bar = _bar(len(ks), progress)
+        bar = progress_bar(len(ks), progress, unit="frame")
         try:
             with atomic_path(out, suffix=".part.gif") as tmp:
                 writer = _blit_writer()
@@ -144,10 +144,3 @@ def animate_command(problem: Problem, out: str | Path, schedule: str = "greedy",
     return 0
 
 
-def _bar(total: int, progress: bool | None):
-    if progress is None:
-        progress = sys.stderr.isatty()
-    if not progress:
-        return None
-    from tqdm import tqdm
-    return tqdm(total=total, unit="frame", file=sys.stderr, leave=False)
