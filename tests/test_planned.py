@@ -1,0 +1,410 @@
+"""Planned schedules: the QP's assembly and decoding by hand and by independent recomputation, the
+exact model evaluation, the order search, brute force on a tiny instance, the executed schedule, and
+``ergoplan plan`` (schedule.json, infeasible horizons exit 2)."""
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from ergoplan.schedule import plan_model as pm
+from ergoplan.schedule import planned as P
+
+
+# ---------------------------------------------------------------------------------------------
+# hand-built inputs
+# ---------------------------------------------------------------------------------------------
+def two_holes(**kw) -> pm.PlanInputs:
+    """Ω_1 holds 0.1 of ρ*, hole 1 0.6, hole 2 0.3; the team starts outside (Z0 all in Ω_1)."""
+    args = dict(targets=np.array([0.1, 0.6, 0.3]), Z0=np.array([1.0, 0.0, 0.0]), k0=0, horizon=60,
+                tour=(1, 2), transit_first=3.0, transit=np.array([[0.0, 4.0], [4.0, 0.0]]))
+    args.update(kw)
+    return pm.PlanInputs(**args)
+
+
+def exact_states(inputs: pm.PlanInputs, holes, transit, depart) -> np.ndarray:
+    """Team-step masses Z(k) for k = k0..K by plain step-by-step accumulation (an oracle)."""
+    rates = pm.step_rates(inputs, holes, transit, depart)
+    return inputs.Z0 + np.concatenate([np.zeros((1, inputs.n_holes + 1)), np.cumsum(rates, axis=0)])
+
+
+def test_slots_follow_the_tour_and_the_transit_matrix():
+    inp = two_holes(tour=(2, 1), leaving=0, transit=np.array([[0.0, 4.0], [5.0, 0.0]]))
+    s = pm.make_slots(inp, 3, 5)
+    assert s.holes.tolist() == [2, 1, 2, 1, 2]
+    assert s.previous.tolist() == [0, 2, 1, 2, 1]
+    assert s.transit.tolist() == [3.0, 5.0, 4.0, 0.0, 0.0]     # 2→1 is T[1,0] = 5, 1→2 is 4
+    assert s.active.tolist() == [True, True, True, False, False]
+
+
+def test_deposit_rates_by_hand():
+    inp = two_holes(eta=np.array([0.9, 0.8]), zeta=0.1)
+    dw = pm.dwell_rates(inp, np.array([1, 2]))
+    np.testing.assert_allclose(dw, [[0.1, 0.9, 0.0], [0.2, 0.0, 0.8]])
+    tr = pm.transit_rates(inp, np.array([0, 1]))
+    np.testing.assert_allclose(tr, [[1.0, 0.0, 0.0], [0.9, 0.1, 0.0]])   # leaving hole 1 spills ζ back
+
+
+def test_errors_at_the_sample_points_by_hand():
+    """Visit 1 (hole 1): transit 3, dwell 7; visit 2 (hole 2): transit 4, dwell 46 (to K = 60)."""
+    inp = two_holes()
+    pat = pm.make_pattern(2, 2, Q=2)
+    slots = pm.make_slots(inp, 2, 2)
+    D = np.array([7.0, 46.0])
+    e = pm.point_errors(inp, pat, slots, D)
+    t = inp.targets
+    # points: slot 0 start (k=0), arrival (3), mid-dwell (6.5); slot 1 start (10), arrival (14), mid (37); end (60)
+    Z = {0: [1, 0, 0], 3: [4, 0, 0], 6.5: [4, 3.5, 0], 10: [4, 7, 0], 14: [8, 7, 0], 37: [8, 7, 23], 60: [8, 7, 46]}
+    for p, k in enumerate([0, 3, 6.5, 10, 14, 37, 60]):
+        np.testing.assert_allclose(e[p], np.array(Z[k]) - t * (k + 1), atol=1e-12)
+    np.testing.assert_allclose(pm.point_times(pat, slots, 0, D), [0, 3, 6.5, 10, 14, 37, 60])
+
+
+def test_eliminated_and_lifted_errors_agree(rng):
+    inp = two_holes(tour=(2, 1), eta=np.array([0.8, 0.95]), zeta=0.05, Z0=np.array([3.0, 1.0, 0.5]),
+                    k0=4, horizon=200)
+    pat = pm.make_pattern(5, 2, Q=3)
+    slots = pm.make_slots(inp, 4, 5)
+    for _ in range(5):
+        D = rng.uniform(1, 40, 5) * slots.active
+        e0, G = pm.affine_errors(inp, pat, slots)
+        np.testing.assert_allclose((e0 + G @ D).reshape(-1, 3), pm.point_errors(inp, pat, slots, D), atol=1e-9)
+
+
+def test_quadrature_weights_integrate_by_the_trapezoid_rule():
+    """Σ_p w_p·(τ_p+1)·f(τ_p) is the trapezoid rule of f over [k0, K] on the segment grid."""
+    inp = two_holes(horizon=80)
+    pat = pm.make_pattern(3, 2, Q=2)
+    slots = pm.make_slots(inp, 3, 3)
+    D = np.array([5.0, 10.0, 80 - 3 - 4 - 4 - 15.0])
+    w = pm.point_weights(pat, slots, 0, D)
+    tau = pm.point_times(pat, slots, 0, D)
+    for f in (lambda k: np.ones_like(k), lambda k: k, lambda k: 3 * k + 2):
+        np.testing.assert_allclose((w * (tau + 1) * f(tau)).sum(), np.trapezoid(f(np.unique(tau)), np.unique(tau)))
+
+
+def test_assembled_qp_holds_at_the_consistent_point():
+    """At x = primal_guess(D) every row of the lifted QP is satisfied (dynamics with equality, the
+    epigraph tight), and the objective Σ w·s is the quadrature of the model's cost."""
+    inp = two_holes(eta=np.array([0.9, 0.85]), zeta=0.05, slope=np.array([0.5, 1.0]), floor=np.array([0.2, 0.0]),
+                    horizon=120, theorem1=False)
+    pat = pm.make_pattern(4, 2, Q=2)
+    slots = pm.make_slots(inp, 4, 4)
+    D = np.array([6.0, 9.0, 20.0, 0.0])
+    D[-1] = inp.remaining - slots.transit.sum() - D[:-1].sum()
+    qp = pm.assemble(inp, pat, slots, D, prox=0.0)
+    x = pm.primal_guess(inp, pat, slots, D)
+    Ax = qp.A(pat) @ x
+    assert np.all(Ax >= qp.l - 1e-8) and np.all(Ax <= np.minimum(qp.u, 1e20) + 1e-8)
+    rb = pat.row_blocks
+    for block in ("dynZ", "dyntau", "init", "horizon"):
+        a, b = rb[block]
+        np.testing.assert_allclose(Ax[a:b], qp.l[a:b], atol=1e-8)
+    # the epigraph is tight: one of the two branches is active for every (point, region)
+    a1, b1 = rb["upper"]
+    a2, b2 = rb["lower"]
+    slack = np.minimum(Ax[a1:b1] - qp.l[a1:b1], Ax[a2:b2] - qp.l[a2:b2])
+    np.testing.assert_allclose(slack, 0.0, atol=1e-8)
+    tau1 = pm.point_times(pat, slots, 0, D) + 1
+    cost = inp.cost(pm.point_errors(inp, pat, slots, D), tau1).sum(axis=1)
+    np.testing.assert_allclose(qp.q[pat.i_s:pat.i_o] @ x[pat.i_s:pat.i_o], (qp.weights * cost).sum())
+
+
+def test_overfill_slack_prices_the_excess_at_departure():
+    """Hole 1 (share 0.6) dwelt 40 of the first 43 steps is over (1+δ)·share at departure: the slack
+    holds the excess Z − (1+δ)·t·(k+1) and the QP prices it at c·ln((K+1)/(k+1)), as the exact term."""
+    inp = two_holes(horizon=100, overfill_share=0.05, overfill_weight=2.0, theorem1=False)
+    pat = pm.make_pattern(2, 2, Q=1)
+    slots = pm.make_slots(inp, 2, 2)
+    D = np.array([40.0, 100 - 3 - 4 - 40.0])
+    qp = pm.assemble(inp, pat, slots, D, prox=0.0)
+    x = pm.primal_guess(inp, pat, slots, D)
+    excess0 = 40.0 - 1.05 * 0.6 * 44.0                        # Z_1 at k = 43 is 40 (η = 1)
+    excess1 = max(53.0 - 1.05 * 0.3 * 101.0, 0.0)             # hole 2 gets the last 53 steps
+    np.testing.assert_allclose(x[pat.i_o:], [excess0, excess1])
+    Ax = qp.A(pat) @ x
+    a, b = pat.row_blocks["overfill"]
+    assert np.all(Ax[a:b] <= qp.u[a:b] + 1e-9)
+    price = 2.0 * np.log(101.0 / np.array([44.0, 101.0]))
+    np.testing.assert_allclose(qp.q[pat.i_o:], price)
+    depart = np.array([43, 100])
+    assert pm.overfill_penalty(inp, slots.holes, slots.transit, depart) == pytest.approx(price @ [excess0, excess1])
+
+
+def test_weight_gradient_matches_finite_differences(rng):
+    inp = two_holes(horizon=150, eta=np.array([0.9, 0.95]))
+    pat = pm.make_pattern(4, 2, Q=2)
+    slots = pm.make_slots(inp, 4, 4)
+    D = np.array([8.0, 15.0, 30.0, 150 - 3 - 12 - 53.0])
+    tau1 = pm.point_times(pat, slots, 0, D) + 1
+    E = inp.cost(pm.point_errors(inp, pat, slots, D), tau1).sum(axis=1)   # frozen at D
+    g = pm.weight_gradient(inp, pat, slots, D)
+    for l in range(4):
+        h = np.zeros(4)
+        h[l] = 1e-4
+        fd = ((pm.point_weights(pat, slots, 0, D + h) - pm.point_weights(pat, slots, 0, D - h)) @ E) / 2e-4
+        assert fd == pytest.approx(g[l], rel=1e-5, abs=1e-9)
+
+
+def test_theorem1_rows_are_exact_at_the_reference():
+    """The linearised row D_n + c1·Z_{n,0} + c2·Σ Z_{n,r≥1} equals D_n·(1 − R_n·a/(1−a)/D_n)-form at D_ref:
+    evaluated at the consistent point it gives D_n − R_n·Z_Ω2/Z_Ω1 + D̄_n (eq. 9 rearranged)."""
+    inp = two_holes(eta=np.array([0.9, 0.8]), Z0=np.array([2.0, 1.0, 0.5]), k0=3, horizon=90)
+    slots = pm.make_slots(inp, 3, 3)
+    D = np.array([5.0, 7.0, 60.0])
+    c1, c2, rhs = pm.theorem1_linearised(inp, slots, D)
+    Z, _ = pm.slot_states(inp, slots, D)
+    lhs = D + c1 * Z[:-1, 0] + c2 * Z[:-1, 1:].sum(axis=1)
+    a = Z[:-1, 1:].sum(axis=1) / Z[:-1].sum(axis=1)
+    np.testing.assert_allclose(lhs - D, D - slots.transit * a / (1 - a))
+    np.testing.assert_allclose(rhs, D + inp.margin)
+
+
+# ---------------------------------------------------------------------------------------------
+# exact evaluation and decoding
+# ---------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("shape", [False, True])
+def test_closed_form_sum_equals_the_step_by_step_model(rng, shape):
+    for _ in range(6):
+        m = 3
+        kw = dict(slope=rng.uniform(0.1, 1, m), floor=rng.uniform(0, 0.4, m)) if shape else {}
+        inp = pm.PlanInputs(targets=rng.dirichlet(np.ones(m + 1)), Z0=rng.random(m + 1) * 5, k0=7, horizon=300,
+                            tour=(2, 1, 3), transit_first=3.4, transit=rng.random((m, m)) * 10, leaving=1,
+                            eta=rng.uniform(0.7, 1, m), zeta=0.1, **kw)
+        holes, tr = np.array([2, 1, 3, 2]), np.array([3.4, 5.5, 2.0, 7.3])
+        depart = np.sort(rng.choice(np.arange(20, 300), 3, replace=False)).tolist() + [300]
+        Z = exact_states(inp, holes, tr, depart)
+        k1 = 8.0 + np.arange(len(Z))
+        t = inp.targets
+        e = Z - t * k1[:, None]
+        sig, flo = inp.region_slope, inp.region_floor
+        direct = (np.maximum(-e, sig * e + flo * t * k1[:, None]).sum(axis=1) / k1).sum()
+        assert pm.model_V_sum(inp, holes, tr, depart) == pytest.approx(direct, rel=1e-12)
+        assert pm.model_V(inp, holes, tr, depart).sum() == pytest.approx(direct, rel=1e-12)
+
+
+def test_abs_and_positive_ratio_sums_by_brute_force(rng):
+    c, b = rng.normal(size=80) * 10, rng.normal(size=80)
+    u1 = rng.integers(1, 30, 80)
+    u2 = u1 + rng.integers(-1, 40, 80)
+    ref_abs = [sum(abs(b[i] + c[i] / u) for u in range(u1[i], u2[i] + 1)) for i in range(80)]
+    ref_pos = [sum(max(b[i] + c[i] / u, 0.0) for u in range(u1[i], u2[i] + 1)) for i in range(80)]
+    np.testing.assert_allclose(pm._sum_abs_ratio(c, b, u1, u2), ref_abs, atol=1e-10)
+    np.testing.assert_allclose(pm._sum_pos_ratio(c, b, u1, u2), ref_pos, atol=1e-10)
+
+
+def theorem1_oracle(inp, holes, transit, depart):
+    """a, bound, ok per visit from the step-by-step masses (independent of check_theorem1)."""
+    Z = exact_states(inp, holes, transit, depart)
+    starts = [inp.k0] + list(depart[:-1])
+    out = []
+    for n, s in enumerate(starts):
+        z = Z[s - inp.k0]
+        a = z[1:].sum() / z.sum()
+        bound = 0.0 if transit[n] <= 0 else a / (1 - a) * transit[n]
+        out.append((a, bound, depart[n] - s - transit[n] > bound))
+    return out
+
+
+def test_decode_gives_integer_steps_that_meet_theorem1():
+    inp = two_holes(horizon=200, eta=np.array([0.9, 0.9]), Z0=np.array([1.0, 3.0, 0.0]), k0=3)   # a = 0.75
+    slots = pm.make_slots(inp, 5, 5)
+    dec = pm.decode(inp, slots, np.array([0.0, 0.0, 0.0, 0.0, 100.0]))   # every dwell too short
+    assert dec.depart.dtype.kind == "i"
+    assert dec.depart[-1] == 200 and np.all(np.diff(dec.depart) > 0)
+    starts = np.concatenate([[3], dec.depart[:-1]])
+    np.testing.assert_allclose(dec.dwell, dec.depart - starts - slots.transit)
+    assert dec.feasible
+    for (a, bound, ok), a_, b_ in zip(theorem1_oracle(inp, dec.holes, dec.transit, dec.depart), dec.a, dec.bound):
+        assert ok and a == pytest.approx(a_) and bound == pytest.approx(b_)
+    # each repaired departure is the first integer step that meets the least dwell and the bound
+    for n in range(4):
+        tight = dec.depart.copy()
+        tight[n] -= 1
+        short = tight[n] - starts[n] - slots.transit[n] < inp.dwell_min
+        assert short or not theorem1_oracle(inp, dec.holes, dec.transit, tight)[n][2]
+    assert np.any(dec.bound[1:4] > 1.0)        # the bound, not the least dwell, decided some of them
+
+
+def test_decode_reports_an_infeasible_horizon():
+    inp = two_holes(horizon=3)            # the first transit alone takes 3 steps
+    dec = pm.decode(inp, pm.make_slots(inp, 1, 1), np.array([0.0]))
+    assert not dec.feasible
+
+
+# ---------------------------------------------------------------------------------------------
+# the solver: brute force on a tiny instance, modes, a single hole
+# ---------------------------------------------------------------------------------------------
+def brute_force(inp: pm.PlanInputs, V: int) -> float:
+    """Best exact model score over every integer schedule of V visits (feasible under eq. 9)."""
+    slots = pm.make_slots(inp, V, V)
+    R = slots.transit
+    best = math.inf
+    for cut in itertools.combinations(range(inp.k0 + 1, inp.horizon), V - 1):
+        depart = np.array(list(cut) + [inp.horizon])
+        starts = np.concatenate([[inp.k0], depart[:-1]])
+        dwell = depart - starts - R
+        if np.any(dwell < inp.dwell_min):
+            continue
+        if inp.theorem1 and not pm.check_theorem1(inp, slots.holes, R, depart)[2].all():
+            continue
+        best = min(best, pm.model_V_sum(inp, slots.holes, R, depart) + pm.overfill_penalty(inp, slots.holes, R, depart))
+    return best
+
+
+@pytest.mark.parametrize("mode,overfill", [("theorem1", 0.0), ("free", 0.0), ("theorem1", 1.0)])
+def test_solver_agrees_with_brute_force_on_a_tiny_instance(mode, overfill):
+    """Every integer schedule of V visits enumerated and scored exactly; the sequential QP (with a
+    fine quadrature, 4 sub-intervals per dwell) lands within 0.5 % of the best, and never below it."""
+    inp = two_holes(horizon=48, eta=np.array([0.95, 0.9]), theorem1=mode == "theorem1", overfill_weight=overfill)
+    solver = P.PlanSolver(2, P.PlanSettings(sqp_iterations=20, eps=1e-6, quad=4))
+    for V in (2, 3, 4):
+        ref = brute_force(inp, V)
+        got = solver.solve(inp, V, iterations=20, final=True)
+        assert got.decoded is not None and got.decoded.feasible
+        assert got.score >= ref - 1e-9                     # nothing beats exhaustive search
+        assert got.score <= ref * 1.005 + 1e-9, (V, got.score, ref)
+    best_V = min(brute_force(inp, V) for V in (1, 2, 3, 4))
+    found = P.search_visits(solver, inp, iterations=20, final=True)
+    assert found.score <= best_V * 1.005
+
+
+def test_free_mode_never_scores_worse_than_theorem1():
+    for K in (80, 150):
+        scores = {}
+        for mode in ("theorem1", "free"):
+            inp = two_holes(horizon=K, theorem1=mode == "theorem1")
+            scores[mode] = P.search_visits(P.PlanSolver(2), inp, iterations=6, final=True).score
+        assert scores["free"] <= scores["theorem1"] + 1e-6
+
+
+def test_single_hole_plan_is_one_visit_for_the_whole_horizon(tiny_problem):
+    import dataclasses
+    one = dataclasses.replace(tiny_problem, components=tiny_problem.components[:1])
+    one = dataclasses.replace(one, components=(dataclasses.replace(one.components[0], weight=1.0),))
+    r = P.solve_plan(one, steps=200, agents=2, mode="theorem1")
+    assert r.feasible and r.order == (1,)
+    assert len(r.visits) == 1
+    v = r.visits[0]
+    assert v["depart"] == 200 and v["dwell_steps"] == pytest.approx(200 - v["transit_steps"])
+
+
+def test_tiny_plan_is_consistent_and_meets_theorem1(tiny_problem):
+    r = P.solve_plan(tiny_problem, steps=400, agents=3, mode="theorem1")
+    assert r.feasible
+    doc = r.to_json()
+    json.dumps(doc, allow_nan=False)
+    visits = doc["visits"]
+    assert visits[-1]["depart"] == 400
+    prev = 0
+    for v in visits:
+        assert v["start"] == prev and v["depart"] > v["start"]
+        assert v["dwell_steps"] == pytest.approx(v["depart"] - v["start"] - v["transit_steps"], abs=1e-3)
+        assert v["theorem1_ok"] and v["dwell_steps"] > v["theorem1_bound"]
+        assert v["theorem1_bound"] == pytest.approx(v["a"] / (1 - v["a"]) * v["transit_steps"], rel=1e-3, abs=1e-3)
+        prev = v["depart"]
+    assert sorted(doc["order"]) == [1, 2]
+    assert doc["predicted_V_integral"] > 0 and doc["solver"]["name"] == "osqp"
+
+
+def test_infeasible_horizon_is_a_status(tiny_problem):
+    r = P.solve_plan(tiny_problem, steps=2, agents=3, mode="theorem1")
+    assert r.status == "infeasible" and "steps" in r.message and r.visits == []
+
+
+# ---------------------------------------------------------------------------------------------
+# order search
+# ---------------------------------------------------------------------------------------------
+def test_held_karp_is_the_shortest_cycle(rng):
+    for m in (3, 5, 6):
+        cost = rng.uniform(1, 10, (m, m))
+        tour = pm.held_karp(cost)
+        best = min(pm.tour_length((1,) + p, cost) for p in itertools.permutations(range(2, m + 1)))
+        assert sorted(tour) == list(range(1, m + 1)) and pm.tour_length(tour, cost) == pytest.approx(best)
+
+
+def test_two_opt_never_lengthens_and_candidates_cover_starts(rng):
+    cost = rng.uniform(1, 10, (9, 9))
+    nn = pm.nearest_tour(cost)
+    assert pm.tour_length(pm.two_opt(nn, cost), cost) <= pm.tour_length(nn, cost) + 1e-12
+    cands = pm.candidate_tours(cost)                        # m = 9 > 8: heuristic, both directions
+    assert len(cands) == 18 and {c[0] for c in cands} == set(range(1, 10))
+    small = pm.candidate_tours(cost[:4, :4])                # m ≤ 4: every cyclic order
+    assert len(small) == 24
+
+
+def test_transit_steps_count_deposits_outside_the_target():
+    inv = np.eye(2) / 4.0                                   # circle of radius 2·3 = 6
+    # 30 units from the centre at v_max 5: inside (distance ≤ 6) after 5 steps → 4 transit deposits
+    assert pm.transit_deposits(np.array([[30.0, 0.0]]), np.zeros(2), inv, 3.0, 5.0) == 4.0
+    assert pm.transit_deposits(np.array([[1.0, 0.0]]), np.zeros(2), inv, 3.0, 5.0) == 0.0
+
+
+# ---------------------------------------------------------------------------------------------
+# calibration and execution on the real ledger
+# ---------------------------------------------------------------------------------------------
+def test_calibration_pools_fill_efficiency_behind_its_prior():
+    c = P.Calibration(np.array([1.0, 1.0]), 10.0, np.array([[0.0, 5.0], [5.0, 0.0]]))
+    c.observe(1, 0, transit=5.0, dwell=30.0, dZ=np.array([8.0, 27.0, 0.0]))
+    assert c.eta[0] == pytest.approx((10 + 27) / 40) and c.eta[1] == 1.0
+    c.observe(2, 1, transit=6.0, dwell=10.0, dZ=np.array([1.0, 0.6, 9.0]))
+    assert c.zeta == pytest.approx(0.1) and c.transit[0, 1] == 6.0 and c.transit[1, 0] == 5.0
+    x = np.linspace(0.5, 1.2, 30)
+    c.observe_shape(1, x, np.maximum(1 - x, 0.2 + 0.3 * (x - 1)))
+    assert c.slope[0] == pytest.approx(0.3, abs=0.02) and c.floor[0] == pytest.approx(0.2, abs=0.02)
+
+
+@pytest.mark.parametrize("mode", ["theorem1", "free"])
+def test_planned_run_meets_theorem1_with_the_measured_a(tiny_problem, mode):
+    from ergoplan.simulator import simulate
+
+    trace = simulate(tiny_problem, schedule="planned", steps=400, agents=2, progress=False,
+                     schedule_options={"mode": mode})
+    s = trace.summary()
+    assert s["schedule"] == "planned" and s["plan_mode"] == mode and s["plan_status"] == "solved"
+    complete = [v for v in s["visits"] if v["complete"]]
+    assert len(complete) >= 2
+    if mode == "theorem1":
+        assert all(v["theorem1_ok"] for v in complete)
+        assert s["theorem1_held"] == s["theorem1_checked"]
+    holes = [v["hole"] for v in s["visits"]]
+    order = s["plan_order"]
+    for a, b in zip(holes, holes[1:]):                     # the tour is followed cyclically
+        assert order[(order.index(a) + 1) % len(order)] == b
+
+
+def test_bad_mode_is_a_flag_error(tiny_problem):
+    from ergoplan.errors import FlagError
+    with pytest.raises(FlagError):
+        P.solve_plan(tiny_problem, steps=100, agents=2, mode="fast")
+
+
+# ---------------------------------------------------------------------------------------------
+# ergoplan plan
+# ---------------------------------------------------------------------------------------------
+def test_plan_command_writes_schedule_json(tiny_problem, tmp_path, capsys):
+    out = tmp_path / "schedule.json"
+    assert P.plan_command(tiny_problem, 300, 2, "free", out) == 0
+    doc = json.loads(out.read_text())
+    assert doc["status"] == "solved" and doc["mode"] == "free" and doc["steps"] == 300
+    for key in ("order", "visits", "predicted_V_integral", "solver"):
+        assert key in doc
+    assert {"status", "solve_seconds"} <= set(doc["solver"])
+    assert "plan/free" in capsys.readouterr().out
+
+
+def test_plan_cli_exits_2_on_an_infeasible_horizon(tmp_path, tiny_toml):
+    src = tmp_path / "tiny.toml"
+    src.write_text(tiny_toml)
+    out = tmp_path / "schedule.json"
+    proc = subprocess.run([sys.executable, "-m", "ergoplan", "plan", str(src), "--steps", "2", "--out", str(out)],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "infeasible" in lines[0] and "tiny.toml" in lines[0]
+    assert not out.exists()
