@@ -397,5 +397,6 @@ def test_invariants_on_random_problems(oracle_for, problem, law, K):
         h = np.maximum(arrive - v.start - 1, 0).mean()
         hp = (v.depart - arrive + 1).mean()
         assert (v.transit_steps, v.dwell_steps) == (pytest.approx(h), pytest.approx(hp))
-        bound = 0.0 if h == 0 else a / (1 - a) * h  # no transit: nothing to make up for
+        # no transit: nothing to make up for; a = 1 (every deposit in a hole): no dwell is enough
+        bound = 0.0 if h == 0 else (np.inf if a >= 1 else a / (1 - a) * h)
         assert v.theorem1_ok == (hp > bound)
