@@ -121,6 +121,7 @@ METHODS = {
     "planned-theorem1": ("planned", "paper", "theorem1"),
     "planned-free": ("planned", "paper", "free"),
     "greedy-mpc": ("greedy", "mpc", None),
+    "planned-theorem1-mpc": ("planned", "mpc", "theorem1"),
     "planned-free-mpc": ("planned", "mpc", "free"),
     "smc": ("none", "smc", None),
 }
