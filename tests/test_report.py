@@ -341,8 +341,10 @@ def test_killed_report_takes_its_workers_with_it(tiny_file, tmp_path):
     while not any(p.name.startswith(".killed_runs.") for p in tmp_path.iterdir()):
         assert time.monotonic() < deadline and proc.poll() is None
         time.sleep(0.05)
-    time.sleep(1.5)
-    assert len(_processes_mentioning(str(out))) == 3      # the report and its two run processes
+    # wait for the moment the report and both its run processes are alive (runs end and start all the time)
+    while len(_processes_mentioning(str(out))) < 3:
+        assert time.monotonic() < deadline and proc.poll() is None
+        time.sleep(0.02)
     proc.kill()                                           # SIGKILL: no clean-up code runs in the parent
     proc.wait()
     deadline = time.monotonic() + 20
