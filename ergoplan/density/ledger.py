@@ -109,14 +109,6 @@ class DensityLedger:
         """φ_k = ρ_k − ρ* on the grid (eq. 5), a new (nx, ny) array."""
         return self.rho() - self.grid.rho_star
 
-    def phi_window(self, ix0: int, ix1: int, iy0: int, iy1: int) -> np.ndarray:
-        """φ_k on cells [ix0, ix1) × [iy0, iy1) (clipped to the grid)."""
-        self._require()
-        nx, ny = self.grid.shape
-        ix0, ix1, iy0, iy1 = max(ix0, 0), min(ix1, nx), max(iy0, 0), min(iy1, ny)
-        S = self._S.reshape(self.grid.shape)[ix0:ix1, iy0:iy1]
-        return S / self._M - self.grid.rho_star[ix0:ix1, iy0:iy1]
-
     def recompute_V(self) -> float:
         """V_k from the whole grid, O(grid): an independent check of the incremental value."""
         return float(np.abs(self.phi()).sum() * self.grid.cell_area)
