@@ -139,38 +139,28 @@ def simulate(problem: Problem, *, schedule: str = "greedy", motion: str = "paper
     positions = np.empty((K + 1, N, 2))
     target = np.zeros(K + 1, dtype=np.int64)
     phase = np.zeros(K + 1, dtype=np.int8)
-    pos = problem.starts(N).copy()
-    positions[0] = pos
-    V[0] = ledger.deposit(pos)
-
-    tracker = VisitTracker(grid, N)
-    first = None
-    if sched is not None:
-        first = sched.first_hole(ledger, pos)
-        tracker.begin(0, first, 0, ledger.omega2_mass(), pos)
-        target[0], phase[0] = first, tracker.all_arrived
+    mission = Mission.begin(problem, grid, ledger, sched, mover, N)
+    if sched is not None and hasattr(sched, "attach"):
+        sched.attach(mission)   # a schedule that looks ahead simulates clones of this mission
+    tracker = mission.tracker
+    positions[0], V[0] = mission.pos, mission.V
+    first = tracker.target if sched is not None else None
+    target[0], phase[0] = tracker.target, tracker.all_arrived
 
     bar = progress_bar(K, progress)
     try:
         with interrupts_deferred() as interrupt:
+            mission.interrupt = interrupt
             for k in range(K):
                 if interrupt.requested:  # Ctrl-C, taken between steps (never inside a kernel)
                     raise KeyboardInterrupt
-                if sched is not None:
-                    leave = sched.decide(k, ledger, tracker)
-                    if leave is not None:
-                        tracker.close(k, capped=leave.capped)
-                        tracker.begin(k, leave.hole, leave.cycle, ledger.omega2_mass(), pos)
-                pos = mover.step(ledger, pos, tracker.in_hole, tracker.target)
                 try:
-                    V[k + 1] = ledger.deposit(pos)
+                    V[k + 1] = mission.advance(sched.decide(k, ledger, tracker) if sched is not None else None)
                 except FloatingPointError as exc:
                     raise SolverError(f"motion {motion!r} gave a non-finite position at step {k + 1} "
                                       f"({exc}); nothing was written") from None
-                positions[k + 1] = pos
-                if sched is not None:
-                    tracker.observe(k + 1, pos)
-                    target[k + 1], phase[k + 1] = tracker.target, tracker.all_arrived
+                positions[k + 1] = mission.pos
+                target[k + 1], phase[k + 1] = tracker.target, tracker.all_arrived
                 if bar is not None and (k + 1) % 100 == 0:
                     bar.update(100)
     finally:
@@ -189,6 +179,58 @@ def simulate(problem: Problem, *, schedule: str = "greedy", motion: str = "paper
                  grid={"lower": list(lower), "upper": list(upper), "resolution": problem.domain.resolution,
                        "shape": list(grid.shape)},
                  wall_seconds=time.perf_counter() - t0, extra=extra)
+
+
+class Mission:
+    """The state one step of the flow changes: the ledger, the positions and the visit tracker.
+
+    ``advance(leave)`` is the whole step k → k+1 (apply the schedule's departure, move, deposit,
+    classify); ``simulate`` drives it and records the trace, and a schedule that looks ahead runs
+    ``clone()``s of it — so a look-ahead is the very same computation as the run it predicts.
+    """
+
+    __slots__ = ("ledger", "mover", "tracker", "pos", "k", "V", "V_sum", "scheduled", "interrupt")
+
+    def __init__(self, ledger, mover, tracker, pos, k, V, V_sum, scheduled, interrupt=None):
+        self.ledger, self.mover, self.tracker, self.pos = ledger, mover, tracker, pos
+        self.k, self.V, self.V_sum, self.scheduled = k, V, V_sum, scheduled
+        self.interrupt = interrupt   # the run's Ctrl-C flag, for loops that simulate clones
+
+    def check_interrupt(self) -> None:
+        if self.interrupt is not None and self.interrupt.requested:
+            raise KeyboardInterrupt
+
+    @classmethod
+    def begin(cls, problem: Problem, grid: Grid, ledger, sched, mover, n_agents: int) -> "Mission":
+        """Step 0: deposit the starts; the schedule (if any) picks the first hole."""
+        pos = problem.starts(n_agents).copy()
+        V0 = ledger.deposit(pos)
+        tracker = VisitTracker(grid, n_agents)
+        if sched is not None:
+            tracker.begin(0, sched.first_hole(ledger, pos), 0, ledger.omega2_mass(), pos)
+        return cls(ledger, mover, tracker, pos, 0, V0, V0, sched is not None)
+
+    def advance(self, leave) -> float:
+        """One step: leave for ``leave.hole`` first if given, move, deposit; returns V_{k+1}."""
+        tracker = self.tracker
+        if leave is not None:
+            tracker.close(self.k, capped=leave.capped)
+            tracker.begin(self.k, leave.hole, leave.cycle, self.ledger.omega2_mass(), self.pos)
+        self.pos = self.mover.step(self.ledger, self.pos, tracker.in_hole, tracker.target)
+        self.V = self.ledger.deposit(self.pos)
+        self.k += 1
+        self.V_sum += self.V
+        if self.scheduled:
+            tracker.observe(self.k, self.pos)
+        return self.V
+
+    def clone(self) -> "Mission":
+        """An independent copy (the grid and the motion model are shared; a stateful motion cannot
+        be cloned and says so)."""
+        if getattr(self.mover, "stateful", False):
+            raise TypeError(f"motion {self.mover.name!r} keeps state between steps and cannot be cloned")
+        return Mission(self.ledger.copy(), self.mover, self.tracker.copy(), self.pos.copy(), self.k,
+                       self.V, self.V_sum, self.scheduled, self.interrupt)
 
 
 class _Interrupt:

@@ -408,3 +408,82 @@ def test_plan_cli_exits_2_on_an_infeasible_horizon(tmp_path, tiny_toml):
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "infeasible" in lines[0] and "tiny.toml" in lines[0]
     assert not out.exists()
+
+
+# ---------------------------------------------------------------------------------------------
+# look-ahead by simulation (rollouts on clones of the run)
+# ---------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("mode", ["theorem1", "free"])
+def test_rollout_is_exact_never_rises_and_never_loses_to_greedy(tiny_problem, mode):
+    """Every prediction is a full simulation of a clone, and the candidates include the previous
+    decision's continuation: the predicted Σ V never rises and the run ends exactly on the last one.
+    Algorithm 1 itself is one of the candidates at step 0, so the independent greedy run bounds it."""
+    from ergoplan.simulator import simulate
+
+    steps = 500
+    s = simulate(tiny_problem, schedule="planned", steps=steps, agents=2, progress=False,
+                 schedule_options={"mode": mode, "rollout_offsets": (0, 20, 60)}).summary()
+    greedy = simulate(tiny_problem, schedule="greedy", steps=steps, agents=2, progress=False).summary()
+    predicted = s["plan_rollout_predicted"]
+    assert s["plan_rollout"] and s["plan_rollout_decisions"] == len(predicted) >= 3
+    assert s["plan_rollout_orders"] >= 2 and s["plan_rollout_runs"] > s["plan_rollout_orders"]
+    assert all(b <= a + 1e-9 for a, b in zip(predicted, predicted[1:]))
+    assert s["V_integral"] == pytest.approx(predicted[-1], rel=1e-12)
+    assert s["V_integral"] <= greedy["V_integral"] + 1e-9
+    if mode == "theorem1":
+        assert all(v["theorem1_ok"] for v in s["visits"] if v["complete"])
+
+
+def test_rollout_off_follows_the_plan_and_a_stateful_motion_is_not_cloned(tiny_problem):
+    from ergoplan.density import DensityLedger, Grid
+    from ergoplan.motion.paper import PaperMotion
+    from ergoplan.simulator import Mission, simulate
+
+    s = simulate(tiny_problem, schedule="planned", steps=300, agents=2, progress=False,
+                 schedule_options={"rollout": False}).summary()
+    assert s["plan_rollout"] is False and s["plan_rollout_runs"] == 0
+
+    grid = Grid.from_problem(tiny_problem)
+
+    class Stateful(PaperMotion):
+        stateful = True
+
+    sched = P.PlannedSchedule.from_problem(tiny_problem, grid, 2, 300)
+    mission = Mission.begin(tiny_problem, grid, DensityLedger(grid, 2, 300), sched,
+                            Stateful(grid, tiny_problem.agents.v_max), 2)
+    sched.attach(mission)
+    assert sched.stats()["plan_rollout"] is False
+    with pytest.raises(TypeError, match="cannot be cloned"):
+        mission.clone()
+
+
+def test_a_clone_runs_the_same_numbers_as_the_run(tiny_problem):
+    """Mission.clone() is independent of the original and replays it bit for bit."""
+    from ergoplan.density import DensityLedger, Grid
+    from ergoplan.motion.paper import PaperMotion
+    from ergoplan.schedule.greedy import GreedySchedule
+    from ergoplan.simulator import Mission
+
+    grid = Grid.from_problem(tiny_problem)
+    runs = []
+    for _ in range(2):
+        g = GreedySchedule.from_problem(tiny_problem, grid)
+        runs.append((g, Mission.begin(tiny_problem, grid, DensityLedger(grid, 2, 300), g,
+                                      PaperMotion(grid, tiny_problem.agents.v_max), 2)))
+    (g1, a), (g2, b) = runs
+    for _ in range(120):
+        a.advance(g1.decide(a.k, a.ledger, a.tracker))
+        b.advance(g2.decide(b.k, b.ledger, b.tracker))
+    c = a.clone()
+    c_sched = GreedySchedule.from_problem(tiny_problem, grid)
+    c_sched.tour, c_sched._visit_start = list(g1.tour), g1._visit_start
+    c_sched._theorem_met, c_sched._deficit_met = g1._theorem_met, g1._deficit_met
+    Vs_a, Vs_c = [], []
+    for _ in range(150):
+        Vs_c.append(c.advance(c_sched.decide(c.k, c.ledger, c.tracker)))
+    for _ in range(150):
+        Vs_a.append(a.advance(g1.decide(a.k, a.ledger, a.tracker)))
+        b.advance(g2.decide(b.k, b.ledger, b.tracker))
+    assert Vs_a == Vs_c and a.V_sum == c.V_sum == b.V_sum
+    assert [v.depart for v in a.tracker.visits] == [v.depart for v in c.tracker.visits]
+    assert np.array_equal(a.ledger.deposits, c.ledger.deposits)

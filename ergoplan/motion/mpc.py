@@ -503,6 +503,7 @@ class MPCMotion:
     """
 
     name = "mpc"
+    stateful = True   # warm starts and look-ahead memory: a Mission with this motion cannot be cloned
 
     def __init__(self, problem, grid, n_agents: int, law: str = "combined", *, solver: str = "sqp",
                  max_iter: int | None = None, trust_radius: float | None = None, seed_every: int = 10,

@@ -116,6 +116,7 @@ class SMCMotion:
     """
 
     name = "smc"
+    stateful = True
 
     def __init__(self, problem, grid, n_agents: int):
         self.grid = grid

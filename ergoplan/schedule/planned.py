@@ -11,11 +11,16 @@ visit-count search, the order search and every re-plan) and executes the plan:
   it calibrates the model on the measured ledger (per-hole fill efficiency η_i, the spill ζ of the first
   transit steps, the measured transit times) and re-solves the rest of the plan from the measured
   state. A visit ends when the team-mean dwell reaches the planned one and (``theorem1``) Theorem 1 holds
-  with the *measured* a — so every visit the tracker records meets the bound;
+  with the *measured* a — so every visit the tracker records meets the bound. With a motion that keeps
+  no state (the paper's laws) the executor also looks ahead by exact simulation: at step 0 it simulates
+  Algorithm 1's rule on every candidate order and keeps the best, and at each arrival it simulates the
+  candidate departures (the planned h′, Theorem 1's least dwell + offsets, the rule's own) to the
+  horizon on clones of the run and takes the lowest Σ V_k (see ``PlanSettings``);
 - ``plan_command`` — ``ergoplan plan``: writes schedule.json, or exits 2 with one line when infeasible.
 """
 from __future__ import annotations
 
+import itertools
 import math
 import sys
 import time
@@ -25,7 +30,7 @@ import numpy as np
 
 from ..errors import FlagError, SolverError
 from . import plan_model as pm
-from .base import Departure
+from .base import Departure, first_hole_eq15, nearest_neighbour_tour
 
 MODES = ("theorem1", "free")
 RULES = ("dwell", "mass", "error")
@@ -56,6 +61,15 @@ class PlanSettings:
     steps — always only once Theorem 1 holds with the measured a (``mode="theorem1"``). ``replan``
     re-solve the rest of the plan at every departure. ``cap``: a visit longer than its planned dwell +
     cap steps is cut and flagged ``capped``.
+
+    Look-ahead (``rollout``, on by default; only with a motion that keeps no state between steps, i.e.
+    the paper's laws): when the team has arrived, each candidate departure of this visit — the planned
+    h′, Theorem 1's least dwell + each of ``rollout_offsets`` steps, and Algorithm 1's own rule — is
+    simulated to the horizon on a clone of the run (the same ledger arithmetic and motion), the
+    following visits by Algorithm 1's rule on the planned order, and the visit ends as the lowest
+    simulated Σ V_k says. The candidates include that continuation's own choice, so the value never
+    rises from one decision to the next and the run ends exactly at the last predicted Σ V_k: no worse
+    than Algorithm 1's rule on the planned order.
     """
 
     quad: int = 1
@@ -77,6 +91,8 @@ class PlanSettings:
     shape_slope: bool = True
     overfill_share: float = 0.05
     overfill_weight: float = 0.0
+    rollout: bool = True
+    rollout_offsets: tuple = (0, 15, 30, 60, 100, 150, 220, 320, 450)
 
     def __post_init__(self):
         if self.rule not in RULES:
@@ -548,6 +564,17 @@ class Planner:
                 "first_transit": first_transit}
         return tour, best, info
 
+    def plan_for(self, ledger, positions: np.ndarray, tour: tuple[int, ...]) -> Outcome:
+        """The full plan from the starts (step ``ledger.k``) for a given order."""
+        t0 = time.perf_counter()
+        inp = self.inputs(ledger.k, region_masses(ledger, self.labels), tour,
+                          _starts_transit(self.grid, positions, tour[0], self.v_max), 0)
+        solver = self._solver_for(inp)
+        won = search_visits(solver, inp, iterations=self.settings.search_iterations)
+        best = solver.solve(inp, won.n_visits, won.D, self.settings.sqp_iterations, final=True)
+        self.solve_seconds += time.perf_counter() - t0
+        return best if best.score <= won.score else won
+
     def replan(self, k0: int, ledger, tour: tuple[int, ...], leaving: int, previous: Outcome | None) -> Outcome:
         """The rest of the plan from the measured state at ``k0``, the team leaving ``leaving`` for
         ``tour[0]``; warm-started from the previous plan shifted by one visit."""
@@ -651,6 +678,13 @@ class PlannedSchedule:
         self._err_k = 0
         self._previous = 0
         self._planned_mass = math.inf
+        self._mission = None          # set by attach(): look-ahead by simulation
+        self._choice_visit = -1
+        self._choice = None
+        self.rollout_runs = self.rollout_steps = self.rollout_tours = 0
+        self.rollout_seconds = 0.0
+        self.rollout_predicted: list[float] = []
+        self.rollout_choices: list = []
 
     @classmethod
     def from_problem(cls, problem, grid, n_agents: int, steps: int, mode: str = "theorem1",
@@ -689,7 +723,11 @@ class PlannedSchedule:
         return self.tour[0]
 
     def decide(self, k: int, ledger, tracker) -> Departure | None:
-        if not tracker.all_arrived or len(self.tour) == 1 or self.is_last:
+        if not tracker.all_arrived or len(self.tour) == 1:
+            return None
+        if self._mission is not None:
+            return self._decide_by_rollout(k, ledger, tracker)
+        if self.is_last:
             return None
         hole = tracker.target
         dwell = tracker.dwell_steps(k)
@@ -717,15 +755,25 @@ class PlannedSchedule:
                 return None
             if self.mode == "theorem1" and not tracker.theorem1_holds(k):
                 return None
-        # leave: calibrate on the visit just made, then re-plan the rest from the measured state
+        return self._depart(k, ledger, tracker, capped=capped and not reached)
+
+    def _next(self, tracker) -> Departure:
+        """Leave the current hole for the next one of the planned order."""
+        i = self.tour.index(tracker.target)
+        nxt = self.tour[(i + 1) % len(self.tour)]
+        return Departure(nxt, tracker.cycle + (nxt == self.tour[0]))
+
+    def _depart(self, k: int, ledger, tracker, *, capped: bool = False) -> Departure:
+        """Leave now: calibrate on the visit just made, then re-plan the rest from the measured state."""
+        hole = tracker.target
+        dwell = tracker.dwell_steps(k)
         Z = region_masses(ledger, self.planner.labels)
         if self._Z_start is not None:
             self.planner.calibration.observe(hole, self._previous, tracker.transit_steps(k), dwell, Z - self._Z_start)
         if self.settings.shape:
             self.planner.calibration.observe_shape(hole, np.array(self._shape_fill), np.array(self._shape_err))
+        leave = self._next(tracker)
         i = self.tour.index(hole)
-        nxt = self.tour[(i + 1) % len(self.tour)]
-        cycle = tracker.cycle + (nxt == self.tour[0])
         rotated = self.tour[(i + 1) % len(self.tour):] + self.tour[:(i + 1) % len(self.tour)]
         self._previous = hole
         self._Z_start = Z
@@ -740,7 +788,115 @@ class PlannedSchedule:
             self._set_plan(out)
         else:
             self._set_plan(self._shifted(self.plan))
-        return Departure(nxt, cycle, capped=capped and not reached)
+        return Departure(leave.hole, leave.cycle, capped=capped)
+
+    # -- look-ahead by simulation -----------------------------------------------------------------
+    def attach(self, mission) -> None:
+        """The simulator hands over its Mission at step 0: with ``rollout`` on and a motion that keeps
+        no state, the order and then every departure are chosen by simulating clones of it."""
+        stateless = not getattr(mission.mover, "stateful", False)
+        self._mission = mission if self.settings.rollout and stateless and len(self.tour) > 1 else None
+        if self._mission is not None:
+            self._choose_tour(mission)
+
+    def _choose_tour(self, mission) -> None:
+        """Step 0: simulate Algorithm 1's rule to the horizon on each candidate order — the plan's, the
+        order search's candidates (every cyclic order from every hole for m ≤ 4, else the shortest cycle
+        from every hole both ways) and Algorithm 1's own (eq. 15 + nearest neighbour) — and keep the
+        best; the plan is re-solved for it."""
+        t0 = time.perf_counter()
+        grid, problem = self.grid, self.planner.problem
+        tours = pm.candidate_tours(self.planner.calibration.transit)
+        first = first_hole_eq15(grid.means, problem.weights, mission.pos)
+        tours = [self.tour, tuple(nearest_neighbour_tour(grid.means, first))] + tours
+        scores: dict[tuple, float] = {}
+        for tour in dict.fromkeys(tours):   # unique, the plan's first: it wins ties
+            scores[tour] = self._simulate_tour(mission, tour)
+        best = min(scores, key=lambda t: (scores[t], t != self.tour))
+        self.rollout_tours = len(scores)
+        self.rollout_predicted.append(scores[best])
+        self.rollout_choices.append("order " + "-".join(map(str, best)))
+        if best != self.tour:
+            self.tour = best
+            mission.tracker.begin(0, best[0], 0, mission.ledger.omega2_mass(), mission.pos)
+            out = self.planner.plan_for(mission.ledger, mission.pos, best)
+            self.initial_plan = out
+            self._set_plan(out)
+        self.rollout_seconds += time.perf_counter() - t0
+
+    def _simulate_tour(self, mission, tour: tuple[int, ...]) -> float:
+        """Σ V_k of Algorithm 1's rule on ``tour`` from step 0 (a clone of the run, re-begun)."""
+        saved = self.tour
+        self.tour = tuple(tour)
+        try:
+            m = mission.clone()
+            m.tracker.begin(0, tour[0], 0, m.ledger.omega2_mass(), m.pos)
+            rule = self._rule()
+            return self._run_clone(m, rule.decide, rule)
+        finally:
+            self.tour = saved
+
+    def _rule(self):
+        """Algorithm 1's departure rule (eq. 16 and Theorem 1, the problem's β, γ, dwell cap) on the
+        planned order — in both modes: in free mode it is one allowed policy among the candidates."""
+        from .greedy import GreedySchedule
+        g = self.planner.problem.greedy
+        rule = GreedySchedule(self.grid, self.planner.problem.weights, g.beta, g.gamma, g.max_dwell)
+        rule.tour = list(self.tour)
+        return rule
+
+    def _dwell_rule(self, d: float):
+        """Leave once the team-mean dwell reaches d (steps) and, in theorem1 mode, Theorem 1 holds."""
+        theorem1 = self.mode == "theorem1"
+
+        def decide(k, ledger, tracker):
+            if tracker.dwell_steps(k) >= d and (not theorem1 or tracker.theorem1_holds(k)):
+                return self._next(tracker)
+            return None
+        return decide
+
+    def _simulate(self, first) -> float:
+        """Σ_{k=0..K} V_k of a clone of the run: this visit left by ``first``, the rest by the rule."""
+        return self._run_clone(self._mission.clone(), first, self._rule())
+
+    def _run_clone(self, m, first, rule) -> float:
+        K, start, k0 = self.planner.steps, m.tracker.start, m.k
+        while m.k < K:
+            if (m.k - k0) % 256 == 0:
+                m.check_interrupt()
+            tracker = m.tracker
+            decide = first if tracker.start == start else rule.decide
+            m.advance(decide(m.k, m.ledger, tracker))
+        self.rollout_runs += 1
+        self.rollout_steps += m.k - k0
+        return m.V_sum
+
+    def _choose(self, k: int, tracker) -> None:
+        """Simulate every candidate departure of the visit the team has just completed arriving at."""
+        t0 = time.perf_counter()
+        least = 0.0 if self.mode == "free" else math.ceil(tracker.bound(k))
+        dwells = {float(least + o) for o in self.settings.rollout_offsets}
+        if math.isfinite(self.planned_dwell):
+            dwells.add(float(math.ceil(self.planned_dwell)))
+        best_value, best = self._simulate(self._rule().decide), ("rule", None)
+        for d in sorted(dwells):
+            value = self._simulate(self._dwell_rule(d))
+            if value < best_value:
+                best_value, best = value, ("dwell", d)
+        self._choice = ("rule", self._rule()) if best[0] == "rule" else best   # fresh, as simulated
+        self.rollout_predicted.append(best_value)
+        self.rollout_choices.append("rule" if best[0] == "rule" else float(best[1]))
+        self.rollout_seconds += time.perf_counter() - t0
+
+    def _decide_by_rollout(self, k: int, ledger, tracker) -> Departure | None:
+        if tracker.start != self._choice_visit:   # the team has just arrived: choose by simulation
+            self._choice_visit = tracker.start
+            self._choose(k, tracker)
+        kind, how = self._choice
+        if kind == "rule":
+            leave = how.decide(k, ledger, tracker)
+            return None if leave is None else self._depart(k, ledger, tracker, capped=leave.capped)
+        return None if self._dwell_rule(how)(k, ledger, tracker) is None else self._depart(k, ledger, tracker)
 
     def _hole_error(self, ledger, hole: int) -> float:
         """∫_{X_hole} |φ_k| dx (mass), from the hole's cells only."""
@@ -773,4 +929,12 @@ class PlannedSchedule:
             "plan_replan_seconds": self.replan_seconds,
             "plan_infeasible_replans": self.infeasible_replans,
             "plan_calibration": self.planner.calibration.to_json(self.settings.shape),
+            "plan_rollout": self._mission is not None,
+            "plan_rollout_decisions": len(self.rollout_predicted),
+            "plan_rollout_orders": self.rollout_tours,
+            "plan_rollout_runs": self.rollout_runs,
+            "plan_rollout_steps": self.rollout_steps,
+            "plan_rollout_seconds": self.rollout_seconds,
+            "plan_rollout_predicted": self.rollout_predicted,
+            "plan_rollout_choices": self.rollout_choices,
         }

@@ -79,6 +79,14 @@ class VisitTracker:
             self.arrive_j[new] = k
             self._all = bool(self.in_hole.all())
 
+    def copy(self) -> "VisitTracker":
+        """An independent copy (visits recorded so far are shared: they are never mutated)."""
+        new = object.__new__(VisitTracker)
+        new.__dict__.update(self.__dict__)
+        new.visits = list(self.visits)
+        new.in_hole, new.arrive_j = self.in_hole.copy(), self.arrive_j.copy()
+        return new
+
     @property
     def all_arrived(self) -> bool:
         return self._all
