@@ -139,18 +139,20 @@ def simulate(problem: Problem, *, schedule: str = "greedy", motion: str = "paper
     positions = np.empty((K + 1, N, 2))
     target = np.zeros(K + 1, dtype=np.int64)
     phase = np.zeros(K + 1, dtype=np.int8)
-    mission = Mission.begin(problem, grid, ledger, sched, mover, N)
-    if sched is not None and hasattr(sched, "attach"):
-        sched.attach(mission)   # a schedule that looks ahead simulates clones of this mission
-    tracker = mission.tracker
-    positions[0], V[0] = mission.pos, mission.V
-    first = tracker.target if sched is not None else None
-    target[0], phase[0] = tracker.target, tracker.all_arrived
-
-    bar = progress_bar(K, progress)
+    bar = None
     try:
         with interrupts_deferred() as interrupt:
+            mission = Mission.begin(problem, grid, ledger, sched, mover, N)
             mission.interrupt = interrupt
+            if sched is not None and hasattr(sched, "attach"):
+                sched.attach(mission)   # a schedule that looks ahead simulates clones of this mission
+            if interrupt.requested:
+                raise KeyboardInterrupt
+            tracker = mission.tracker
+            positions[0], V[0] = mission.pos, mission.V
+            first = tracker.target if sched is not None else None
+            target[0], phase[0] = tracker.target, tracker.all_arrived
+            bar = progress_bar(K, progress)
             for k in range(K):
                 if interrupt.requested:  # Ctrl-C, taken between steps (never inside a kernel)
                     raise KeyboardInterrupt

@@ -400,3 +400,21 @@ def test_invariants_on_random_problems(oracle_for, problem, law, K):
         # no transit: nothing to make up for; a = 1 (every deposit in a hole): no dwell is enough
         bound = 0.0 if h == 0 else (np.inf if a >= 1 else a / (1 - a) * h)
         assert v.theorem1_ok == (hp > bound)
+
+
+def test_sigint_during_the_planned_look_ahead_exits_130_promptly(tmp_path):
+    """Ctrl-C while the planned schedule simulates clones (order choice at step 0, ~20 s on the paper
+    scenario) is taken within a few hundred simulated steps, not at the end of the look-ahead."""
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "ergoplan", "run", str(PROBLEMS / "paper_4holes.toml"),
+                             "--schedule", "planned", "--quiet", "--out", str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    time.sleep(6.0)
+    assert proc.poll() is None, proc.communicate()
+    t0 = time.monotonic()
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert time.monotonic() - t0 < 5.0
+    assert len(err.strip().splitlines()) == 1 and "interrupted" in err
+    assert not out.exists() or not any(out.iterdir())

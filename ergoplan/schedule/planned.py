@@ -92,6 +92,7 @@ class PlanSettings:
     overfill_share: float = 0.05
     overfill_weight: float = 0.0
     rollout: bool = True
+    rollout_plan: bool = True
     rollout_offsets: tuple = (0, 15, 30, 60, 100, 150, 220, 320, 450)
 
     def __post_init__(self):
@@ -651,6 +652,23 @@ def plan_command(problem, steps: int | None, agents: int | None, mode: str, out)
 # ---------------------------------------------------------------------------------------------
 # executing a plan on the real ledger
 # ---------------------------------------------------------------------------------------------
+class _DwellPolicy:
+    """A look-ahead continuation: the given team-mean dwells for the visits it is handed, in order
+    (Theorem 1 kept in theorem1 mode), then Algorithm 1's rule."""
+
+    def __init__(self, owner: "PlannedSchedule", dwells: tuple):
+        self.owner, self.dwells = owner, tuple(dwells)
+        self.rule = owner._rule()
+        self._visit, self._index = None, -1
+
+    def decide(self, k: int, ledger, tracker):
+        if tracker.start != self._visit:
+            self._visit, self._index = tracker.start, self._index + 1
+        if self._index < len(self.dwells):
+            return self.owner._dwell_rule(self.dwells[self._index])(k, ledger, tracker)
+        return self.rule.decide(k, ledger, tracker)
+
+
 class PlannedSchedule:
     """The schedule interface over a receding-horizon plan (see the module docstring)."""
 
@@ -681,6 +699,7 @@ class PlannedSchedule:
         self._mission = None          # set by attach(): look-ahead by simulation
         self._choice_visit = -1
         self._choice = None
+        self._incumbent = ("rule",)   # the continuation the last choice was simulated with
         self.rollout_runs = self.rollout_steps = self.rollout_tours = 0
         self.rollout_seconds = 0.0
         self.rollout_predicted: list[float] = []
@@ -855,9 +874,26 @@ class PlannedSchedule:
             return None
         return decide
 
-    def _simulate(self, first) -> float:
-        """Σ_{k=0..K} V_k of a clone of the run: this visit left by ``first``, the rest by the rule."""
-        return self._run_clone(self._mission.clone(), first, self._rule())
+    def _policy(self, spec: tuple):
+        """A fresh continuation: ``("rule",)`` Algorithm 1's rule; ``("dwells", (h′₀, h′₁, …))`` the
+        given team-mean dwells for the visits it is handed (Theorem 1 still kept in theorem1 mode),
+        then the rule."""
+        return self._rule() if spec[0] == "rule" else _DwellPolicy(self, spec[1])
+
+    @staticmethod
+    def _shift(spec: tuple) -> tuple:
+        """The continuation ``spec`` left for the visits after the one it decided."""
+        if spec[0] == "rule":
+            return spec
+        rest = spec[1][1:]
+        return ("dwells", rest) if rest else ("rule",)
+
+    def _simulate(self, first: float | None, spec: tuple) -> float:
+        """Σ_{k=0..K} V_k of a clone of the run: this visit left at dwell ``first`` (None: by the
+        continuation itself), the rest by the continuation ``spec``."""
+        policy = self._policy(spec)
+        decide = policy.decide if first is None else self._dwell_rule(first)
+        return self._run_clone(self._mission.clone(), decide, policy)
 
     def _run_clone(self, m, first, rule) -> float:
         K, start, k0 = self.planner.steps, m.tracker.start, m.k
@@ -872,31 +908,39 @@ class PlannedSchedule:
         return m.V_sum
 
     def _choose(self, k: int, tracker) -> None:
-        """Simulate every candidate departure of the visit the team has just completed arriving at."""
+        """Simulate every candidate departure of the visit the team has just completed arriving at:
+        the previous choice's own continuation (so the value never rises), the rule, Theorem 1's least
+        dwell + each offset then the rule, and the current plan followed open loop."""
         t0 = time.perf_counter()
         least = 0.0 if self.mode == "free" else math.ceil(tracker.bound(k))
-        dwells = {float(least + o) for o in self.settings.rollout_offsets}
-        if math.isfinite(self.planned_dwell):
-            dwells.add(float(math.ceil(self.planned_dwell)))
-        best_value, best = self._simulate(self._rule().decide), ("rule", None)
-        for d in sorted(dwells):
-            value = self._simulate(self._dwell_rule(d))
+        dwells = sorted({float(least + o) for o in self.settings.rollout_offsets}
+                        | ({float(math.ceil(self.planned_dwell))} if math.isfinite(self.planned_dwell) else set()))
+        rule = ("rule",)
+        candidates = [(None, self._incumbent), (None, rule)] + [(d, rule) for d in dwells]
+        dec = self.plan.decoded if self.plan is not None else None
+        if self.settings.rollout_plan and dec is not None and len(dec.dwell):
+            candidates.append((None, ("dwells", tuple(float(math.ceil(h)) for h in dec.dwell))))
+        best_value, best = math.inf, None
+        for cand in dict.fromkeys(candidates):   # unique, in order: the incumbent wins ties
+            value = self._simulate(*cand)
             if value < best_value:
-                best_value, best = value, ("dwell", d)
-        self._choice = ("rule", self._rule()) if best[0] == "rule" else best   # fresh, as simulated
+                best_value, best = value, cand
+        first, spec = best
+        self._choice = (first, self._policy(spec) if first is None else None)   # fresh, as simulated
+        self._incumbent = self._shift(spec) if first is None else spec
         self.rollout_predicted.append(best_value)
-        self.rollout_choices.append("rule" if best[0] == "rule" else float(best[1]))
+        self.rollout_choices.append(("by " + spec[0]) if first is None else first)
         self.rollout_seconds += time.perf_counter() - t0
 
     def _decide_by_rollout(self, k: int, ledger, tracker) -> Departure | None:
         if tracker.start != self._choice_visit:   # the team has just arrived: choose by simulation
             self._choice_visit = tracker.start
             self._choose(k, tracker)
-        kind, how = self._choice
-        if kind == "rule":
-            leave = how.decide(k, ledger, tracker)
+        first, policy = self._choice
+        if first is None:
+            leave = policy.decide(k, ledger, tracker)
             return None if leave is None else self._depart(k, ledger, tracker, capped=leave.capped)
-        return None if self._dwell_rule(how)(k, ledger, tracker) is None else self._depart(k, ledger, tracker)
+        return None if self._dwell_rule(first)(k, ledger, tracker) is None else self._depart(k, ledger, tracker)
 
     def _hole_error(self, ledger, hole: int) -> float:
         """∫_{X_hole} |φ_k| dx (mass), from the hole's cells only."""
