@@ -63,13 +63,17 @@ class PlanSettings:
     cap steps is cut and flagged ``capped``.
 
     Look-ahead (``rollout``, on by default; only with a motion that keeps no state between steps, i.e.
-    the paper's laws): when the team has arrived, each candidate departure of this visit — the planned
-    h′, Theorem 1's least dwell + each of ``rollout_offsets`` steps, and Algorithm 1's own rule — is
-    simulated to the horizon on a clone of the run (the same ledger arithmetic and motion), the
-    following visits by Algorithm 1's rule on the planned order, and the visit ends as the lowest
-    simulated Σ V_k says. The candidates include that continuation's own choice, so the value never
-    rises from one decision to the next and the run ends exactly at the last predicted Σ V_k: no worse
-    than Algorithm 1's rule on the planned order.
+    the paper's laws). At step 0 Algorithm 1's rule is simulated to the horizon on every candidate order
+    and the best order kept. When the team has arrived in a hole, candidate departures are each
+    simulated to the horizon on a clone of the run (the same ledger arithmetic and motion): the last
+    choice's own continuation, Algorithm 1's rule, Theorem 1's least dwell + each of
+    ``rollout_offsets`` steps followed by the rule, and (``rollout_plan``) the current plan's dwells
+    followed open loop, and Algorithm 1's rule with each β of ``rollout_betas`` (none by default: on
+    the paper scenario four extra β moved Σ V_k by −0.7 % for +27 % time); the visit ends as the lowest
+    simulated Σ V_k says. Because the last choice's
+    continuation is always a candidate, the value never rises from one decision to the next and the
+    run ends exactly on the last prediction; Algorithm 1 itself is a candidate at step 0, so a planned
+    run is never worse than greedy on the same ledger. Cost: one simulation per candidate per visit.
     """
 
     quad: int = 1
@@ -93,6 +97,7 @@ class PlanSettings:
     overfill_weight: float = 0.0
     rollout: bool = True
     rollout_plan: bool = True
+    rollout_betas: tuple = ()
     rollout_offsets: tuple = (0, 15, 30, 60, 100, 150, 220, 320, 450)
 
     def __post_init__(self):
@@ -699,7 +704,7 @@ class PlannedSchedule:
         self._mission = None          # set by attach(): look-ahead by simulation
         self._choice_visit = -1
         self._choice = None
-        self._incumbent = ("rule",)   # the continuation the last choice was simulated with
+        self._incumbent = ("rule", None)   # the continuation the last choice was simulated with
         self.rollout_runs = self.rollout_steps = self.rollout_tours = 0
         self.rollout_seconds = 0.0
         self.rollout_predicted: list[float] = []
@@ -855,12 +860,13 @@ class PlannedSchedule:
         finally:
             self.tour = saved
 
-    def _rule(self):
-        """Algorithm 1's departure rule (eq. 16 and Theorem 1, the problem's β, γ, dwell cap) on the
-        planned order — in both modes: in free mode it is one allowed policy among the candidates."""
+    def _rule(self, beta: float | None = None):
+        """Algorithm 1's departure rule (eq. 16 and Theorem 1, the problem's γ and dwell cap; its β unless
+        given) on the planned order — in both modes: in free mode it is one allowed policy of many."""
         from .greedy import GreedySchedule
         g = self.planner.problem.greedy
-        rule = GreedySchedule(self.grid, self.planner.problem.weights, g.beta, g.gamma, g.max_dwell)
+        rule = GreedySchedule(self.grid, self.planner.problem.weights, g.beta if beta is None else beta,
+                              g.gamma, g.max_dwell)
         rule.tour = list(self.tour)
         return rule
 
@@ -875,10 +881,10 @@ class PlannedSchedule:
         return decide
 
     def _policy(self, spec: tuple):
-        """A fresh continuation: ``("rule",)`` Algorithm 1's rule; ``("dwells", (h′₀, h′₁, …))`` the
-        given team-mean dwells for the visits it is handed (Theorem 1 still kept in theorem1 mode),
-        then the rule."""
-        return self._rule() if spec[0] == "rule" else _DwellPolicy(self, spec[1])
+        """A fresh continuation: ``("rule", β)`` Algorithm 1's rule (β None: the problem's);
+        ``("dwells", (h′₀, h′₁, …))`` the given team-mean dwells for the visits it is handed (Theorem 1
+        still kept in theorem1 mode), then the rule."""
+        return self._rule(spec[1]) if spec[0] == "rule" else _DwellPolicy(self, spec[1])
 
     @staticmethod
     def _shift(spec: tuple) -> tuple:
@@ -886,7 +892,7 @@ class PlannedSchedule:
         if spec[0] == "rule":
             return spec
         rest = spec[1][1:]
-        return ("dwells", rest) if rest else ("rule",)
+        return ("dwells", rest) if rest else ("rule", None)
 
     def _simulate(self, first: float | None, spec: tuple) -> float:
         """Σ_{k=0..K} V_k of a clone of the run: this visit left at dwell ``first`` (None: by the
@@ -915,8 +921,9 @@ class PlannedSchedule:
         least = 0.0 if self.mode == "free" else math.ceil(tracker.bound(k))
         dwells = sorted({float(least + o) for o in self.settings.rollout_offsets}
                         | ({float(math.ceil(self.planned_dwell))} if math.isfinite(self.planned_dwell) else set()))
-        rule = ("rule",)
+        rule = ("rule", None)
         candidates = [(None, self._incumbent), (None, rule)] + [(d, rule) for d in dwells]
+        candidates += [(None, ("rule", float(b))) for b in self.settings.rollout_betas]
         dec = self.plan.decoded if self.plan is not None else None
         if self.settings.rollout_plan and dec is not None and len(dec.dwell):
             candidates.append((None, ("dwells", tuple(float(math.ceil(h)) for h in dec.dwell))))
