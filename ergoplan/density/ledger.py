@@ -41,6 +41,9 @@ class DensityLedger:
         self._hole_S = np.zeros(grid.n_holes)
         win = grid.window
         self._work = np.zeros((2 * win[0] + 1, 2 * win[1] + 1))
+        # the kernel's scalar arguments, read once (the grid is read-only)
+        self._geometry = (float(grid.lower[0]), float(grid.lower[1]), float(grid.resolution), int(grid.shape[0]),
+                          int(grid.shape[1]), grid.mass_inv_cov, int(win[0]), int(win[1]))
         self._M = 0.0
         self._M_last = np.inf if max_steps is None else float(n_agents * (max_steps + 1))
         self.k = -1
@@ -56,10 +59,10 @@ class DensityLedger:
         self._M += self.n_agents
         if self._M > self._M_last:
             self._lift_bound()
+        lx, ly, res, nx, ny, inv_cov, wx, wy = self._geometry
         num = K.deposit_step(self._S, self._rs, self._positive, self._heap, self._hpos, self._key,
                              self._hsize, self._sums, self._hole_S, g.hole_mask, positions,
-                             g.lower[0], g.lower[1], g.resolution, g.shape[0], g.shape[1],
-                             g.mass_inv_cov, g.window[0], g.window[1], self._M, self._M_last,
+                             lx, ly, res, nx, ny, inv_cov, wx, wy, self._M, self._M_last,
                              self._work, self._popped)
         if num != num:  # NaN: a non-finite position; nothing was deposited
             self._M -= self.n_agents
@@ -126,6 +129,12 @@ class DensityLedger:
     def hole_deficits(self) -> np.ndarray:
         """(m,) signed deficit ∫_{X_i} (ρ* − ρ_k) dx (mass); > 0 while the hole wants mass."""
         return self.grid.hole_target - self.hole_masses()
+
+    def hole_deficit(self, hole: int) -> float:
+        """∫_{X_hole} (ρ* − ρ_k) dx for one 1-based hole (the same arithmetic as ``hole_deficits``)."""
+        self._require()
+        i = hole - 1
+        return float(self.grid.hole_target[i] - self._hole_S[i] * self.grid.cell_area / self._M)
 
     def region_bound(self) -> float:
         """Σ over Ω_1 and each (disjointly labelled) hole of |mass(ρ_k) − mass(ρ*)|: a lower bound on V_k."""

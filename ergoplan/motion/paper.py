@@ -80,11 +80,16 @@ class PaperMotion:
         self.v_max = float(v_max)
         self.law = law
         self._law = LAWS[law]
+        self._geometry = (float(grid.lower[0]), float(grid.lower[1]), float(grid.upper[0]), float(grid.upper[1]),
+                          float(grid.resolution), int(grid.shape[0]), int(grid.shape[1]))
+        self._holes = {}   # target → (mean, cells), read once
 
     def step(self, ledger, positions: np.ndarray, in_hole: np.ndarray, target: int) -> np.ndarray:
         """Next (N, 2) positions; ``in_hole[j]`` says agent j has reached hole ``target`` (1-based)."""
-        g = self.grid
-        out = np.empty_like(positions)
-        return paper_step(ledger._S, ledger._rs, ledger.M, positions, in_hole, g.means[target - 1],
-                          g.hole_cell_indices(target), self._law, self.v_max, g.lower[0], g.lower[1],
-                          g.upper[0], g.upper[1], g.resolution, g.shape[0], g.shape[1], out)
+        hole = self._holes.get(target)
+        if hole is None:
+            g = self.grid
+            hole = self._holes[target] = (g.means[target - 1], g.hole_cell_indices(target))
+        lx, ly, ux, uy, res, nx, ny = self._geometry
+        return paper_step(ledger._S, ledger._rs, ledger.M, positions, in_hole, hole[0], hole[1], self._law,
+                          self.v_max, lx, ly, ux, uy, res, nx, ny, np.empty_like(positions))

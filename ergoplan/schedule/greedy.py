@@ -50,7 +50,7 @@ class GreedySchedule:
         hole = tracker.target
         self._theorem_met = self._theorem_met or tracker.theorem1_holds(k)
         self._deficit_met = self._deficit_met or (
-            ledger.hole_deficits()[hole - 1] <= self.c_N(tracker.cycle))
+            ledger.hole_deficit(hole) <= self.c_N(tracker.cycle))
         capped = k - tracker.team_arrive + 1 >= self.max_dwell
         if (self._theorem_met and self._deficit_met) or capped:
             i = self.tour.index(hole) + 1

@@ -20,6 +20,7 @@ visit-count search, the order search and every re-plan) and executes the plan:
 """
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 import sys
@@ -833,9 +834,9 @@ class PlannedSchedule:
         tours = pm.candidate_tours(self.planner.calibration.transit)
         first = first_hole_eq15(grid.means, problem.weights, mission.pos)
         tours = [self.tour, tuple(nearest_neighbour_tour(grid.means, first))] + tours
-        scores: dict[tuple, float] = {}
-        for tour in dict.fromkeys(tours):   # unique, the plan's first: it wins ties
-            scores[tour] = self._simulate_tour(mission, tour)
+        tours = list(dict.fromkeys(tours))   # unique, the plan's first: it wins ties
+        values = self._evaluate([functools.partial(self._simulate_tour, mission, t) for t in tours])
+        scores = dict(zip(tours, values))
         best = min(scores, key=lambda t: (scores[t], t != self.tour))
         self.rollout_tours = len(scores)
         self.rollout_predicted.append(scores[best])
@@ -848,26 +849,29 @@ class PlannedSchedule:
             self._set_plan(out)
         self.rollout_seconds += time.perf_counter() - t0
 
-    def _simulate_tour(self, mission, tour: tuple[int, ...]) -> float:
+    def _simulate_tour(self, mission, tour: tuple[int, ...]) -> tuple[float, int]:
         """Σ V_k of Algorithm 1's rule on ``tour`` from step 0 (a clone of the run, re-begun)."""
-        saved = self.tour
-        self.tour = tuple(tour)
-        try:
-            m = mission.clone()
-            m.tracker.begin(0, tour[0], 0, m.ledger.omega2_mass(), m.pos)
-            rule = self._rule()
-            return self._run_clone(m, rule.decide, rule)
-        finally:
-            self.tour = saved
+        m = mission.clone()
+        m.tracker.begin(0, tour[0], 0, m.ledger.omega2_mass(), m.pos)
+        rule = self._rule(tour=tour)
+        return self._run_clone(m, rule.decide, rule)
 
-    def _rule(self, beta: float | None = None):
+    def _evaluate(self, tasks: list) -> list[float]:
+        """Run the simulations ``tasks`` (each → (Σ V_k, steps)), counting them. Serial: on two threads
+        (the kernels release the GIL) the paper scenario took 89.5 s instead of 93.6 s, not worth it."""
+        results = [task() for task in tasks]
+        self.rollout_runs += len(results)
+        self.rollout_steps += sum(steps for _, steps in results)
+        return [value for value, _ in results]
+
+    def _rule(self, beta: float | None = None, tour: tuple[int, ...] | None = None):
         """Algorithm 1's departure rule (eq. 16 and Theorem 1, the problem's γ and dwell cap; its β unless
         given) on the planned order — in both modes: in free mode it is one allowed policy of many."""
         from .greedy import GreedySchedule
         g = self.planner.problem.greedy
         rule = GreedySchedule(self.grid, self.planner.problem.weights, g.beta if beta is None else beta,
                               g.gamma, g.max_dwell)
-        rule.tour = list(self.tour)
+        rule.tour = list(self.tour if tour is None else tour)
         return rule
 
     def _dwell_rule(self, d: float):
@@ -894,14 +898,15 @@ class PlannedSchedule:
         rest = spec[1][1:]
         return ("dwells", rest) if rest else ("rule", None)
 
-    def _simulate(self, first: float | None, spec: tuple) -> float:
+    def _simulate(self, first: float | None, spec: tuple) -> tuple[float, int]:
         """Σ_{k=0..K} V_k of a clone of the run: this visit left at dwell ``first`` (None: by the
         continuation itself), the rest by the continuation ``spec``."""
         policy = self._policy(spec)
         decide = policy.decide if first is None else self._dwell_rule(first)
         return self._run_clone(self._mission.clone(), decide, policy)
 
-    def _run_clone(self, m, first, rule) -> float:
+    def _run_clone(self, m, first, rule) -> tuple[float, int]:
+        """Run the clone ``m`` to the horizon: its current visit by ``first``, the rest by ``rule``."""
         K, start, k0 = self.planner.steps, m.tracker.start, m.k
         while m.k < K:
             if (m.k - k0) % 256 == 0:
@@ -909,9 +914,7 @@ class PlannedSchedule:
             tracker = m.tracker
             decide = first if tracker.start == start else rule.decide
             m.advance(decide(m.k, m.ledger, tracker))
-        self.rollout_runs += 1
-        self.rollout_steps += m.k - k0
-        return m.V_sum
+        return m.V_sum, m.k - k0
 
     def _choose(self, k: int, tracker) -> None:
         """Simulate every candidate departure of the visit the team has just completed arriving at:
@@ -927,9 +930,10 @@ class PlannedSchedule:
         dec = self.plan.decoded if self.plan is not None else None
         if self.settings.rollout_plan and dec is not None and len(dec.dwell):
             candidates.append((None, ("dwells", tuple(float(math.ceil(h)) for h in dec.dwell))))
+        candidates = list(dict.fromkeys(candidates))   # unique, in order: the incumbent wins ties
+        values = self._evaluate([functools.partial(self._simulate, *c) for c in candidates])
         best_value, best = math.inf, None
-        for cand in dict.fromkeys(candidates):   # unique, in order: the incumbent wins ties
-            value = self._simulate(*cand)
+        for cand, value in zip(candidates, values):
             if value < best_value:
                 best_value, best = value, cand
         first, spec = best

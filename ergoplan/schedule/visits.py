@@ -59,6 +59,10 @@ class VisitTracker:
         self.in_hole = np.zeros(n_agents, dtype=bool)
         self.arrive_j = np.full(n_agents, -1, dtype=np.int64)
         self._all = False
+        self._arrived_sum = 0      # Σ_j arrive^j once every agent has arrived (integer)
+        self._team_arrive = -1     # max_j arrive^j then
+        self._h = 0.0              # h and the bound, fixed from then on
+        self._bound = 0.0
 
     def begin(self, k: int, hole: int, cycle: int, a: float, positions: np.ndarray) -> None:
         """Start a visit to ``hole`` at step k (the team's decision step), with Theorem 1's a."""
@@ -78,6 +82,11 @@ class VisitTracker:
             self.in_hole |= new
             self.arrive_j[new] = k
             self._all = bool(self.in_hole.all())
+            if self._all:   # from now on h, the bound and Σ arrive^j are constants
+                self._arrived_sum = int(self.arrive_j.sum())
+                self._team_arrive = int(self.arrive_j.max())
+                self._h = float(np.maximum(self.arrive_j - self.start - 1, 0).mean())
+                self._bound = theorem1_bound(self.a, self._h)
 
     def copy(self) -> "VisitTracker":
         """An independent copy (visits recorded so far are shared: they are never mutated)."""
@@ -93,18 +102,24 @@ class VisitTracker:
 
     @property
     def team_arrive(self) -> int | None:
-        return int(self.arrive_j.max()) if self.all_arrived else None
+        return self._team_arrive if self._all else None
 
     def transit_steps(self, k: int) -> float:
         """h at step k: mean transit deposits so far (final once every agent has arrived)."""
+        if self._all:
+            return self._h
         h = np.where(self.in_hole, self.arrive_j - self.start - 1, k - self.start)
         return float(np.maximum(h, 0).mean())
 
     def dwell_steps(self, k: int) -> float:
         """h' at step k: mean in-hole deposits so far, the arrival step included."""
+        if self._all:   # Σ_j (k − arrive^j + 1) / N, the same integer sum and division as below
+            return (self.n * (k + 1) - self._arrived_sum) / self.n
         return float(np.where(self.in_hole, k - self.arrive_j + 1, 0).mean())
 
     def bound(self, k: int) -> float:
+        if self._all:
+            return self._bound
         return theorem1_bound(self.a, self.transit_steps(k))
 
     def theorem1_holds(self, k: int) -> bool:
