@@ -74,6 +74,10 @@ class NumpyLedger:
     def hole_deficits(self) -> np.ndarray:
         return self.grid.hole_target - self.hole_masses()
 
+    def hole_deficit(self, hole: int) -> float:
+        g = self.grid
+        return float(g.hole_target[hole - 1] - self._S[g.hole_cell_indices(hole)].sum() * g.cell_area / self._M)
+
 
 class NaiveLedger(NumpyLedger):
     """The straightforward version: each deposit f (eq. 2) evaluated on the whole grid, V_k on the

@@ -182,3 +182,16 @@ def tiny_grid_cache():
     from conftest import TINY_TOML
     from ergoplan.problem import parse_problem
     return Grid.from_problem(parse_problem(TINY_TOML, "tiny.toml"))
+
+
+def test_benchmark_runs_and_its_baselines_agree_with_the_ledger():
+    """`python -m ergoplan.bench` end to end on a short horizon: the numpy baselines are drop-in
+    ledgers, so a missing method shows here and not only when someone benchmarks."""
+    import subprocess
+    import sys
+
+    from conftest import ROOT
+    r = subprocess.run([sys.executable, "-m", "ergoplan.bench", "--steps", "300", "--baseline-steps", "60",
+                        "--repeat", "1"], capture_output=True, text=True, cwd=ROOT, timeout=600)
+    assert r.returncode == 0, r.stderr
+    assert "steps/s" in r.stdout
