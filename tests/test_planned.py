@@ -421,8 +421,9 @@ def test_rollout_is_exact_never_rises_and_never_loses_to_greedy(tiny_problem, mo
     from ergoplan.simulator import simulate
 
     steps = 500
+    verify = mode == "theorem1"   # re-simulate the incumbent, whose value is otherwise taken as known
     s = simulate(tiny_problem, schedule="planned", steps=steps, agents=2, progress=False,
-                 schedule_options={"mode": mode, "rollout_offsets": (0, 20, 60)}).summary()
+                 schedule_options={"mode": mode, "rollout_offsets": (0, 20, 60), "rollout_verify": verify}).summary()
     greedy = simulate(tiny_problem, schedule="greedy", steps=steps, agents=2, progress=False).summary()
     predicted = s["plan_rollout_predicted"]
     assert s["plan_rollout"] and s["plan_rollout_decisions"] == len(predicted) >= 3
@@ -430,6 +431,7 @@ def test_rollout_is_exact_never_rises_and_never_loses_to_greedy(tiny_problem, mo
     assert all(b <= a + 1e-9 for a, b in zip(predicted, predicted[1:]))
     assert s["V_integral"] == pytest.approx(predicted[-1], rel=1e-12)
     assert s["V_integral"] <= greedy["V_integral"] + 1e-9
+    assert s["plan_rollout_verify_error"] == (0.0 if verify else None)
     if mode == "theorem1":
         assert all(v["theorem1_ok"] for v in s["visits"] if v["complete"])
 

@@ -71,7 +71,8 @@ class PlanSettings:
     ``rollout_offsets`` steps followed by the rule, and (``rollout_plan``) the current plan's dwells
     followed open loop, and Algorithm 1's rule with each β of ``rollout_betas`` (none by default: on
     the paper scenario four extra β moved Σ V_k by −0.7 % for +27 % time); the visit ends as the lowest
-    simulated Σ V_k says. Because the last choice's
+    simulated Σ V_k says (the last choice's continuation is not simulated again: its value is the last
+    prediction; ``rollout_verify`` simulates it anyway and records the difference). Because the last choice's
     continuation is always a candidate, the value never rises from one decision to the next and the
     run ends exactly on the last prediction; Algorithm 1 itself is a candidate at step 0, so a planned
     run is never worse than greedy on the same ledger. Cost: one simulation per candidate per visit.
@@ -99,6 +100,7 @@ class PlanSettings:
     rollout: bool = True
     rollout_plan: bool = True
     rollout_betas: tuple = ()
+    rollout_verify: bool = False
     rollout_offsets: tuple = (0, 15, 30, 60, 100, 150, 220, 320, 450)
 
     def __post_init__(self):
@@ -708,6 +710,7 @@ class PlannedSchedule:
         self._incumbent = ("rule", None)   # the continuation the last choice was simulated with
         self.rollout_runs = self.rollout_steps = self.rollout_tours = 0
         self.rollout_seconds = 0.0
+        self.rollout_verify_error = 0.0   # largest |re-simulated incumbent − its prediction| (rollout_verify)
         self.rollout_predicted: list[float] = []
         self.rollout_choices: list = []
 
@@ -931,7 +934,13 @@ class PlannedSchedule:
         if self.settings.rollout_plan and dec is not None and len(dec.dwell):
             candidates.append((None, ("dwells", tuple(float(math.ceil(h)) for h in dec.dwell))))
         candidates = list(dict.fromkeys(candidates))   # unique, in order: the incumbent wins ties
-        values = self._evaluate([functools.partial(self._simulate, *c) for c in candidates])
+        # The incumbent continues the run the last prediction simulated, so its value is that
+        # prediction: simulated again only with ``rollout_verify`` (which records the difference).
+        known = self.rollout_predicted[-1]
+        skip = 0 if self.settings.rollout_verify else 1
+        values = [known] * skip + self._evaluate([functools.partial(self._simulate, *c) for c in candidates[skip:]])
+        if not skip:
+            self.rollout_verify_error = max(self.rollout_verify_error, abs(values[0] - known))
         best_value, best = math.inf, None
         for cand, value in zip(candidates, values):
             if value < best_value:
@@ -991,5 +1000,6 @@ class PlannedSchedule:
             "plan_rollout_steps": self.rollout_steps,
             "plan_rollout_seconds": self.rollout_seconds,
             "plan_rollout_predicted": self.rollout_predicted,
+            "plan_rollout_verify_error": self.rollout_verify_error if self.settings.rollout_verify else None,
             "plan_rollout_choices": self.rollout_choices,
         }
