@@ -58,6 +58,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("run", help="simulate one mission; writes summary.json, trace.npz, waypoints.csv")
     p.add_argument("problem")
     _run_flags(p)
+    p.add_argument("--look-ahead", choices=("on", "off"), default="on",
+                   help="planned schedule with the paper's laws: choose the order and each departure by "
+                        "simulating candidates (default on; off follows the plan's dwell times, ~50x faster)")
     p.add_argument("--out", default="out", help="output folder (default ./out)")
 
     p = sub.add_parser("plan", help="solve the planned schedule up front; writes schedule.json")
@@ -133,7 +136,8 @@ def cmd_run(args) -> int:
     check_writable(args.out, folder=True)
     trace = simulate(problem, schedule=args.schedule, motion=args.motion, law=args.law, steps=args.steps,
                      agents=args.agents, progress=False if args.quiet else None,
-                     schedule_options={"mode": args.mode} if args.schedule == "planned" else None,
+                     schedule_options={"mode": args.mode, "rollout": args.look_ahead == "on"}
+                     if args.schedule == "planned" else None,
                      max_cells=args.max_cells or MAX_CELLS)
     s = write_run(trace, args.out)
     print(f"{s['schedule']}/{s['motion']}/{s['law']}: N={s['agents']} K={s['steps']} "

@@ -78,3 +78,21 @@ def test_console_script_is_installed():
         pytest.skip("not installed through make install")
     r = subprocess.run([exe, "check", PROBLEMS / "fig2_3holes.toml"], capture_output=True, text=True)
     assert r.returncode == 0 and "fig2-3holes" in r.stdout
+
+
+def test_run_planned_look_ahead_flag(tmp_path, tiny_toml):
+    """`--look-ahead off` follows the plan's dwell times without simulating candidates; on (the
+    default) simulates them, and its run is never worse than greedy's on the same problem."""
+    src = tmp_path / "tiny.toml"
+    src.write_text(tiny_toml)
+    from ergoplan.cli import main
+    sums = {}
+    for name, extra in (("on", []), ("off", ["--look-ahead", "off"]), ("greedy", None)):
+        flags = ["--schedule", "planned", *extra] if extra is not None else []
+        assert main(["run", str(src), "--agents", "2", "--steps", "300", "--quiet", *flags,
+                     "--out", str(tmp_path / name)]) == 0
+        sums[name] = json.loads((tmp_path / name / "summary.json").read_text())
+    assert sums["on"]["plan_rollout"] is True and sums["on"]["plan_rollout_runs"] > 0
+    assert sums["off"]["plan_rollout"] is False and sums["off"]["plan_rollout_runs"] == 0
+    assert sums["on"]["V_integral"] <= sums["greedy"]["V_integral"] + 1e-9
+    assert main(["run", str(src), "--look-ahead", "maybe", "--out", str(tmp_path / "bad")]) == 2
