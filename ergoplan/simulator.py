@@ -146,16 +146,13 @@ def simulate(problem: Problem, *, schedule: str = "greedy", motion: str = "paper
             mission.interrupt = interrupt
             if sched is not None and hasattr(sched, "attach"):
                 sched.attach(mission)   # a schedule that looks ahead simulates clones of this mission
-            if interrupt.requested:
-                raise KeyboardInterrupt
             tracker = mission.tracker
             positions[0], V[0] = mission.pos, mission.V
             first = tracker.target if sched is not None else None
             target[0], phase[0] = tracker.target, tracker.all_arrived
             bar = progress_bar(K, progress)
             for k in range(K):
-                if interrupt.requested:  # Ctrl-C, taken between steps (never inside a kernel)
-                    raise KeyboardInterrupt
+                mission.check_interrupt()   # Ctrl-C, taken between steps (never inside a kernel)
                 try:
                     V[k + 1] = mission.advance(sched.decide(k, ledger, tracker) if sched is not None else None)
                 except FloatingPointError as exc:
@@ -207,10 +204,14 @@ class Mission:
         """Step 0: deposit the starts; the schedule (if any) picks the first hole."""
         pos = problem.starts(n_agents).copy()
         V0 = ledger.deposit(pos)
-        tracker = VisitTracker(grid, n_agents)
+        mission = cls(ledger, mover, VisitTracker(grid, n_agents), pos, 0, V0, V0, sched is not None)
         if sched is not None:
-            tracker.begin(0, sched.first_hole(ledger, pos), 0, ledger.omega2_mass(), pos)
-        return cls(ledger, mover, tracker, pos, 0, V0, V0, sched is not None)
+            mission.first_visit(sched.first_hole(ledger, pos))
+        return mission
+
+    def first_visit(self, hole: int) -> None:
+        """(Re)start the mission's first visit, at step 0, for ``hole``."""
+        self.tracker.begin(0, hole, 0, self.ledger.omega2_mass(), self.pos)
 
     def advance(self, leave) -> float:
         """One step: leave for ``leave.hole`` first if given, move, deposit; returns V_{k+1}."""

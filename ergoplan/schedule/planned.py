@@ -32,6 +32,7 @@ import numpy as np
 from ..errors import FlagError, SolverError
 from . import plan_model as pm
 from .base import Departure, first_hole_eq15, nearest_neighbour_tour
+from .greedy import GreedySchedule
 
 MODES = ("theorem1", "free")
 RULES = ("dwell", "mass", "error")
@@ -667,14 +668,14 @@ class _DwellPolicy:
     def __init__(self, owner: "PlannedSchedule", dwells: tuple):
         self.owner, self.dwells = owner, tuple(dwells)
         self.rule = owner._rule()
-        self._visit, self._index = None, -1
+        self._visit, self._index, self._decide = None, -1, None
 
     def decide(self, k: int, ledger, tracker):
-        if tracker.start != self._visit:
+        if tracker.start != self._visit:   # a new visit: its dwell, or the rule once they run out
             self._visit, self._index = tracker.start, self._index + 1
-        if self._index < len(self.dwells):
-            return self.owner._dwell_rule(self.dwells[self._index])(k, ledger, tracker)
-        return self.rule.decide(k, ledger, tracker)
+            self._decide = (self.owner._dwell_rule(self.dwells[self._index]) if self._index < len(self.dwells)
+                            else self.rule.decide)
+        return self._decide(k, ledger, tracker)
 
 
 class PlannedSchedule:
@@ -801,8 +802,8 @@ class PlannedSchedule:
         if self.settings.shape:
             self.planner.calibration.observe_shape(hole, np.array(self._shape_fill), np.array(self._shape_err))
         leave = self._next(tracker)
-        i = self.tour.index(hole)
-        rotated = self.tour[(i + 1) % len(self.tour):] + self.tour[:(i + 1) % len(self.tour)]
+        j = self.tour.index(leave.hole)
+        rotated = self.tour[j:] + self.tour[:j]
         self._previous = hole
         self._Z_start = Z
         if self.settings.replan:
@@ -816,7 +817,7 @@ class PlannedSchedule:
             self._set_plan(out)
         else:
             self._set_plan(self._shifted(self.plan))
-        return Departure(leave.hole, leave.cycle, capped=capped)
+        return replace(leave, capped=capped)
 
     # -- look-ahead by simulation -----------------------------------------------------------------
     def attach(self, mission) -> None:
@@ -840,13 +841,13 @@ class PlannedSchedule:
         tours = list(dict.fromkeys(tours))   # unique, the plan's first: it wins ties
         values = self._evaluate([functools.partial(self._simulate_tour, mission, t) for t in tours])
         scores = dict(zip(tours, values))
-        best = min(scores, key=lambda t: (scores[t], t != self.tour))
+        best = min(tours, key=scores.__getitem__)   # the first of equals: the plan's order wins ties
         self.rollout_tours = len(scores)
         self.rollout_predicted.append(scores[best])
         self.rollout_choices.append("order " + "-".join(map(str, best)))
         if best != self.tour:
             self.tour = best
-            mission.tracker.begin(0, best[0], 0, mission.ledger.omega2_mass(), mission.pos)
+            mission.first_visit(best[0])
             out = self.planner.plan_for(mission.ledger, mission.pos, best)
             self.initial_plan = out
             self._set_plan(out)
@@ -855,7 +856,7 @@ class PlannedSchedule:
     def _simulate_tour(self, mission, tour: tuple[int, ...]) -> tuple[float, int]:
         """Σ V_k of Algorithm 1's rule on ``tour`` from step 0 (a clone of the run, re-begun)."""
         m = mission.clone()
-        m.tracker.begin(0, tour[0], 0, m.ledger.omega2_mass(), m.pos)
+        m.first_visit(tour[0])
         rule = self._rule(tour=tour)
         return self._run_clone(m, rule.decide, rule)
 
@@ -870,7 +871,6 @@ class PlannedSchedule:
     def _rule(self, beta: float | None = None, tour: tuple[int, ...] | None = None):
         """Algorithm 1's departure rule (eq. 16 and Theorem 1, the problem's γ and dwell cap; its β unless
         given) on the planned order — in both modes: in free mode it is one allowed policy of many."""
-        from .greedy import GreedySchedule
         g = self.planner.problem.greedy
         rule = GreedySchedule(self.grid, self.planner.problem.weights, g.beta if beta is None else beta,
                               g.gamma, g.max_dwell)
@@ -946,7 +946,7 @@ class PlannedSchedule:
             if value < best_value:
                 best_value, best = value, cand
         first, spec = best
-        self._choice = (first, self._policy(spec) if first is None else None)   # fresh, as simulated
+        self._choice = self._policy(spec).decide if first is None else self._dwell_rule(first)   # fresh, as simulated
         self._incumbent = self._shift(spec) if first is None else spec
         self.rollout_predicted.append(best_value)
         self.rollout_choices.append(("by " + spec[0]) if first is None else first)
@@ -956,11 +956,8 @@ class PlannedSchedule:
         if tracker.start != self._choice_visit:   # the team has just arrived: choose by simulation
             self._choice_visit = tracker.start
             self._choose(k, tracker)
-        first, policy = self._choice
-        if first is None:
-            leave = policy.decide(k, ledger, tracker)
-            return None if leave is None else self._depart(k, ledger, tracker, capped=leave.capped)
-        return None if self._dwell_rule(first)(k, ledger, tracker) is None else self._depart(k, ledger, tracker)
+        leave = self._choice(k, ledger, tracker)
+        return None if leave is None else self._depart(k, ledger, tracker, capped=leave.capped)
 
     def _hole_error(self, ledger, hole: int) -> float:
         """∫_{X_hole} |φ_k| dx (mass), from the hole's cells only."""

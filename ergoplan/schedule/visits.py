@@ -61,8 +61,7 @@ class VisitTracker:
         self._all = False
         self._arrived_sum = 0      # Σ_j arrive^j once every agent has arrived (integer)
         self._team_arrive = -1     # max_j arrive^j then
-        self._h = 0.0              # h and the bound, fixed from then on
-        self._bound = 0.0
+        self._h = 0.0              # h, fixed from then on
 
     def begin(self, k: int, hole: int, cycle: int, a: float, positions: np.ndarray) -> None:
         """Start a visit to ``hole`` at step k (the team's decision step), with Theorem 1's a."""
@@ -81,12 +80,11 @@ class VisitTracker:
         if new.any():
             self.in_hole |= new
             self.arrive_j[new] = k
-            self._all = bool(self.in_hole.all())
-            if self._all:   # from now on h, the bound and Σ arrive^j are constants
+            if self.in_hole.all():   # from now on h and the arrival steps are constants
+                self._h = self.transit_steps(k)
                 self._arrived_sum = int(self.arrive_j.sum())
                 self._team_arrive = int(self.arrive_j.max())
-                self._h = float(np.maximum(self.arrive_j - self.start - 1, 0).mean())
-                self._bound = theorem1_bound(self.a, self._h)
+                self._all = True
 
     def copy(self) -> "VisitTracker":
         """An independent copy (visits recorded so far are shared: they are never mutated)."""
@@ -118,8 +116,6 @@ class VisitTracker:
         return float(np.where(self.in_hole, k - self.arrive_j + 1, 0).mean())
 
     def bound(self, k: int) -> float:
-        if self._all:
-            return self._bound
         return theorem1_bound(self.a, self.transit_steps(k))
 
     def theorem1_holds(self, k: int) -> bool:
