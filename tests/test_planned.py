@@ -413,6 +413,18 @@ def test_plan_cli_exits_2_on_an_infeasible_horizon(tmp_path, tiny_toml):
 # ---------------------------------------------------------------------------------------------
 # look-ahead by simulation (rollouts on clones of the run)
 # ---------------------------------------------------------------------------------------------
+def test_candidate_dwells_by_hand():
+    """Theorem 1's least whole dwell ⌈bound⌉ + offsets and the plan's ⌈h′⌉; free mode adds fractions of
+    the least dwell (below the bound); an infinite bound leaves theorem1 mode only the plan's."""
+    offsets, fractions = (0, 10, 50), (0.0, 0.5)
+    assert P.candidate_dwells(120.2, 200.5, "theorem1", offsets, fractions) == [121.0, 131.0, 171.0, 201.0]
+    assert P.candidate_dwells(120.2, 200.5, "free", offsets, fractions) == [0.0, 60.0, 121.0, 131.0, 171.0, 201.0]
+    assert P.candidate_dwells(120.2, math.inf, "theorem1", offsets, fractions) == [121.0, 131.0, 171.0]
+    assert P.candidate_dwells(0.0, 131.0, "theorem1", offsets, fractions) == [0.0, 10.0, 50.0, 131.0]
+    assert P.candidate_dwells(math.inf, 90.2, "theorem1", offsets, fractions) == [91.0]
+    assert P.candidate_dwells(math.inf, math.inf, "free", offsets, fractions) == [0.0, 10.0, 50.0]
+
+
 @pytest.mark.parametrize("mode", ["theorem1", "free"])
 def test_rollout_is_exact_never_rises_and_never_loses_to_greedy(tiny_problem, mode):
     """Every prediction is a full simulation of a clone, and the candidates include the previous

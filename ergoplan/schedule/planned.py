@@ -69,9 +69,11 @@ class PlanSettings:
     and the best order kept. When the team has arrived in a hole, candidate departures are each
     simulated to the horizon on a clone of the run (the same ledger arithmetic and motion): the last
     choice's own continuation, Algorithm 1's rule, Theorem 1's least dwell + each of
-    ``rollout_offsets`` steps followed by the rule, and (``rollout_plan``) the current plan's dwells
-    followed open loop, and Algorithm 1's rule with each β of ``rollout_betas`` (none by default: on
-    the paper scenario four extra β moved Σ V_k by −0.7 % for +27 % time); the visit ends as the lowest
+    ``rollout_offsets`` steps followed by the rule (in free mode also each of
+    ``rollout_free_fractions`` of that least dwell: shorter than the bound allows), and
+    (``rollout_plan``) the current plan's dwells followed open loop, and Algorithm 1's rule with each
+    β of ``rollout_betas`` (none by default: on the paper scenario four extra β moved Σ V_k by −0.7 %
+    for +27 % time); the visit ends as the lowest
     simulated Σ V_k says (the last choice's continuation is not simulated again: its value is the last
     prediction; ``rollout_verify`` simulates it anyway and records the difference). Because the last choice's
     continuation is always a candidate, the value never rises from one decision to the next and the
@@ -103,6 +105,7 @@ class PlanSettings:
     rollout_betas: tuple = ()
     rollout_verify: bool = False
     rollout_offsets: tuple = (0, 15, 30, 60, 100, 150, 220, 320, 450)
+    rollout_free_fractions: tuple = (0.0, 0.5)
 
     def __post_init__(self):
         if self.rule not in RULES:
@@ -661,6 +664,21 @@ def plan_command(problem, steps: int | None, agents: int | None, mode: str, out)
 # ---------------------------------------------------------------------------------------------
 # executing a plan on the real ledger
 # ---------------------------------------------------------------------------------------------
+def candidate_dwells(bound: float, planned: float, mode: str, offsets: tuple, fractions: tuple) -> list[float]:
+    """The team-mean dwells (steps) the look-ahead tries for one visit, sorted: Theorem 1's least whole
+    dwell ⌈bound⌉ + each offset, the plan's ⌈h′⌉ (if finite), and in free mode also ⌊f·⌈bound⌉⌋ for each
+    fraction f — shorter than the bound allows. With an infinite bound (a = 1: no dwell meets Theorem 1)
+    theorem1 mode has only the plan's, and free mode takes the offsets from 0."""
+    least = math.ceil(bound) if math.isfinite(bound) else None
+    dwells = {float(least + o) for o in offsets} if least is not None else set()
+    if mode == "free":
+        dwells |= ({float(math.floor(f * least)) for f in fractions} if least is not None
+                   else {float(o) for o in offsets})
+    if math.isfinite(planned):
+        dwells.add(float(math.ceil(planned)))
+    return sorted(dwells)
+
+
 class _DwellPolicy:
     """A look-ahead continuation: the given team-mean dwells for the visits it is handed, in order
     (Theorem 1 kept in theorem1 mode), then Algorithm 1's rule."""
@@ -784,7 +802,7 @@ class PlannedSchedule:
                 return None
             if self.mode == "theorem1" and not tracker.theorem1_holds(k):
                 return None
-        return self._depart(k, ledger, tracker, capped=capped and not reached)
+        return self._depart(k, ledger, tracker, replace(self._next(tracker), capped=capped and not reached))
 
     def _next(self, tracker) -> Departure:
         """Leave the current hole for the next one of the planned order."""
@@ -792,8 +810,9 @@ class PlannedSchedule:
         nxt = self.tour[(i + 1) % len(self.tour)]
         return Departure(nxt, tracker.cycle + (nxt == self.tour[0]))
 
-    def _depart(self, k: int, ledger, tracker, *, capped: bool = False) -> Departure:
-        """Leave now: calibrate on the visit just made, then re-plan the rest from the measured state."""
+    def _depart(self, k: int, ledger, tracker, leave: Departure) -> Departure:
+        """Leave now as ``leave`` says: calibrate on the visit just made, then re-plan the rest from the
+        measured state."""
         hole = tracker.target
         dwell = tracker.dwell_steps(k)
         Z = region_masses(ledger, self.planner.labels)
@@ -801,7 +820,6 @@ class PlannedSchedule:
             self.planner.calibration.observe(hole, self._previous, tracker.transit_steps(k), dwell, Z - self._Z_start)
         if self.settings.shape:
             self.planner.calibration.observe_shape(hole, np.array(self._shape_fill), np.array(self._shape_err))
-        leave = self._next(tracker)
         j = self.tour.index(leave.hole)
         rotated = self.tour[j:] + self.tour[:j]
         self._previous = hole
@@ -817,7 +835,7 @@ class PlannedSchedule:
             self._set_plan(out)
         else:
             self._set_plan(self._shifted(self.plan))
-        return replace(leave, capped=capped)
+        return leave
 
     # -- look-ahead by simulation -----------------------------------------------------------------
     def attach(self, mission) -> None:
@@ -922,11 +940,11 @@ class PlannedSchedule:
     def _choose(self, k: int, tracker) -> None:
         """Simulate every candidate departure of the visit the team has just completed arriving at:
         the previous choice's own continuation (so the value never rises), the rule, Theorem 1's least
-        dwell + each offset then the rule, and the current plan followed open loop."""
+        dwell + each offset then the rule (free mode: also shorter dwells), and the current plan followed
+        open loop."""
         t0 = time.perf_counter()
-        least = 0.0 if self.mode == "free" else math.ceil(tracker.bound(k))
-        dwells = sorted({float(least + o) for o in self.settings.rollout_offsets}
-                        | ({float(math.ceil(self.planned_dwell))} if math.isfinite(self.planned_dwell) else set()))
+        dwells = candidate_dwells(tracker.bound(k), self.planned_dwell, self.mode, self.settings.rollout_offsets,
+                                  self.settings.rollout_free_fractions)
         rule = ("rule", None)
         candidates = [(None, self._incumbent), (None, rule)] + [(d, rule) for d in dwells]
         candidates += [(None, ("rule", float(b))) for b in self.settings.rollout_betas]
@@ -957,7 +975,7 @@ class PlannedSchedule:
             self._choice_visit = tracker.start
             self._choose(k, tracker)
         leave = self._choice(k, ledger, tracker)
-        return None if leave is None else self._depart(k, ledger, tracker, capped=leave.capped)
+        return None if leave is None else self._depart(k, ledger, tracker, leave)
 
     def _hole_error(self, ledger, hole: int) -> float:
         """∫_{X_hole} |φ_k| dx (mass), from the hole's cells only."""
