@@ -448,6 +448,40 @@ def test_rollout_is_exact_never_rises_and_never_loses_to_greedy(tiny_problem, mo
         assert all(v["theorem1_ok"] for v in s["visits"] if v["complete"])
 
 
+def test_look_ahead_on_forked_workers_gives_the_serial_numbers(tiny_problem):
+    """The candidates simulated in two forked processes give the very run the serial look-ahead gives."""
+    from ergoplan.simulator import fork_workers, simulate
+
+    runs = [simulate(tiny_problem, schedule="planned", steps=400, agents=2, progress=False,
+                     schedule_options={"rollout_workers": w, "rollout_offsets": (0, 20, 60)}).summary()
+            for w in (1, 2)]
+    serial, forked = runs
+    assert serial["plan_rollout_workers"] == 1 and forked["plan_rollout_workers"] == fork_workers(2)
+    for key in ("V_integral", "V_final", "visits", "plan_rollout_predicted", "plan_rollout_choices",
+                "plan_rollout_runs", "plan_rollout_steps"):
+        assert serial[key] == forked[key], key
+
+
+def test_run_tasks_keeps_order_and_is_serial_where_forking_is_unsafe():
+    import os
+    import threading
+
+    from ergoplan.simulator import fork_workers, run_tasks
+
+    tasks = [lambda i=i: (i * i, os.getpid()) for i in range(7)]
+    values = run_tasks(tasks, 2)
+    assert [v for v, _ in values] == [i * i for i in range(7)]
+    assert os.getpid() not in {pid for _, pid in values}   # they ran in the forked workers
+    assert run_tasks(tasks, 1) == [(i * i, os.getpid()) for i in range(7)]
+    assert run_tasks(tasks[:1], 2) == [(0, os.getpid())]   # one task: no workers
+    assert fork_workers(1) == 1
+    seen = []
+    worker = threading.Thread(target=lambda: seen.append(fork_workers(2)))
+    worker.start()
+    worker.join()
+    assert seen == [1]   # not from a thread other than the main one
+
+
 def test_rollout_off_follows_the_plan_and_a_stateful_motion_is_not_cloned(tiny_problem):
     from ergoplan.density import DensityLedger, Grid
     from ergoplan.motion.paper import PaperMotion

@@ -30,6 +30,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from ..errors import FlagError, SolverError
+from ..simulator import fork_workers, run_tasks
 from . import plan_model as pm
 from .base import Departure, first_hole_eq15, nearest_neighbour_tour
 from .greedy import GreedySchedule
@@ -106,6 +107,7 @@ class PlanSettings:
     rollout_verify: bool = False
     rollout_offsets: tuple = (0, 15, 30, 60, 100, 150, 220, 320, 450)
     rollout_free_fractions: tuple = (0.0, 0.5)
+    rollout_workers: int | None = None
 
     def __post_init__(self):
         if self.rule not in RULES:
@@ -727,6 +729,7 @@ class PlannedSchedule:
         self._choice_visit = -1
         self._choice = None
         self._incumbent = ("rule", None)   # the continuation the last choice was simulated with
+        self._workers = None          # forked look-ahead workers, decided at the first look-ahead
         self.rollout_runs = self.rollout_steps = self.rollout_tours = 0
         self.rollout_seconds = 0.0
         self.rollout_verify_error = 0.0   # largest |re-simulated incumbent − its prediction| (rollout_verify)
@@ -879,9 +882,13 @@ class PlannedSchedule:
         return self._run_clone(m, rule.decide, rule)
 
     def _evaluate(self, tasks: list) -> list[float]:
-        """Run the simulations ``tasks`` (each → (Σ V_k, steps)), counting them. Serial: on two threads
-        (the kernels release the GIL) the paper scenario took 89.5 s instead of 93.6 s, not worth it."""
-        results = [task() for task in tasks]
+        """Run the simulations ``tasks`` (each → (Σ V_k, steps)) on ``rollout_workers`` forked processes
+        where that is safe (``fork_workers``), else serially — the same numbers either way — and count
+        them. (Threads do not pay: the Python part of a step holds the GIL; two threads took 89.5 s for
+        the paper scenario's 93.6 s.)"""
+        if self._workers is None:
+            self._workers = fork_workers(self.settings.rollout_workers)
+        results = run_tasks(tasks, self._workers, self._mission.interrupt)
         self.rollout_runs += len(results)
         self.rollout_steps += sum(steps for _, steps in results)
         return [value for value, _ in results]
@@ -1012,6 +1019,7 @@ class PlannedSchedule:
             "plan_rollout_decisions": len(self.rollout_predicted),
             "plan_rollout_orders": self.rollout_tours,
             "plan_rollout_runs": self.rollout_runs,
+            "plan_rollout_workers": self._workers if self._workers is not None else 0,
             "plan_rollout_steps": self.rollout_steps,
             "plan_rollout_seconds": self.rollout_seconds,
             "plan_rollout_predicted": self.rollout_predicted,
