@@ -79,7 +79,9 @@ class PlanSettings:
     prediction; ``rollout_verify`` simulates it anyway and records the difference). Because the last choice's
     continuation is always a candidate, the value never rises from one decision to the next and the
     run ends exactly on the last prediction; Algorithm 1 itself is a candidate at step 0, so a planned
-    run is never worse than greedy on the same ledger. Cost: one simulation per candidate per visit.
+    run is never worse than greedy on the same ledger. Cost: one simulation per candidate per visit,
+    spread over ``rollout_workers`` forked processes (None: one per core; serial where forking is unsafe
+    or the cores are already taken, see ``simulator.fork_workers``) — the same numbers either way.
     """
 
     quad: int = 1
