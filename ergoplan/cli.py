@@ -60,7 +60,7 @@ def build_parser() -> argparse.ArgumentParser:
     _run_flags(p)
     p.add_argument("--look-ahead", choices=("on", "off"), default="on",
                    help="planned schedule with the paper's laws: choose the order and each departure by "
-                        "simulating candidates (default on; off follows the plan's dwell times, ~50x faster)")
+                        "simulating candidates (default on; off follows the plan's dwell times, ~25x faster)")
     p.add_argument("--out", default="out", help="output folder (default ./out)")
 
     p = sub.add_parser("plan", help="solve the planned schedule up front; writes schedule.json")

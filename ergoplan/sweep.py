@@ -40,7 +40,6 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 import logging
 import os
 import time
@@ -53,7 +52,7 @@ from typing import Any
 from .errors import ErgoplanError, FlagError
 from .problem import Problem, _Checker, _show, load_problem, read_file, toml_document
 from .simulator import LAWS, progress_bar
-from .trace import write_files_atomic, write_run
+from .trace import json_bytes, write_files_atomic, write_run
 
 GRID_CHOICES = {
     "schedule": ("greedy", "planned"),
@@ -298,7 +297,7 @@ def run_sweep(sweep_path: str | Path, out_dir: str | Path, workers: int | None =
     result = {"sweep": sweep.source, "workers": workers, "scheduler": scheduler,
               "wall_seconds": time.perf_counter() - t0, "runs": rows}
     write_files_atomic(out_dir, {  # the table in both forms, renamed together
-        "sweep.json": (json.dumps(result, indent=2, allow_nan=False) + "\n").encode(),
+        "sweep.json": json_bytes(result),
         "sweep.csv": sweep_csv(rows)})
     return result
 

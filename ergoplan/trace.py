@@ -119,8 +119,13 @@ def write_bytes_atomic(path: str | Path, data: bytes) -> None:
         tmp.write_bytes(data)
 
 
+def json_bytes(obj) -> bytes:
+    """The JSON every output file is written as: indented, strict (NaN/inf refused), a final newline."""
+    return (json.dumps(obj, indent=2, allow_nan=False) + "\n").encode()
+
+
 def write_json_atomic(path: str | Path, obj) -> None:
-    write_bytes_atomic(path, (json.dumps(obj, indent=2, allow_nan=False) + "\n").encode())
+    write_bytes_atomic(path, json_bytes(obj))
 
 
 def trace_arrays(trace: Trace) -> dict[str, np.ndarray]:
@@ -199,7 +204,7 @@ def write_run(trace: Trace, out_dir: str | Path, *, waypoints: bool = True) -> d
     payload = {"trace.npz": buf.getvalue()}
     if waypoints:
         payload["waypoints.csv"] = waypoints_csv(trace)
-    payload["summary.json"] = (json.dumps(summary, indent=2, allow_nan=False) + "\n").encode()
+    payload["summary.json"] = json_bytes(summary)
     write_files_atomic(out_dir, payload)
     return summary
 

@@ -31,13 +31,21 @@ def first_hole_eq15(means: np.ndarray, weights: np.ndarray, starts: np.ndarray) 
     return int(np.argmin(d.sum(axis=0) / weights)) + 1
 
 
-def nearest_neighbour_tour(means: np.ndarray, first: int) -> list[int]:
-    """Cyclic tour (1-based holes) from ``first``, always on to the nearest unvisited hole mean."""
-    m = len(means)
+def nearest_tour(cost: np.ndarray, first: int = 1) -> tuple[int, ...]:
+    """Cyclic tour (1-based holes) from ``first``, always on to the unvisited hole of least ``cost``
+    (an (m, m) matrix); ties go to the lower hole number."""
+    m = len(cost)
     tour, left = [first], set(range(1, m + 1)) - {first}
     while left:
-        here = means[tour[-1] - 1]
-        nxt = min(sorted(left), key=lambda i: float(np.linalg.norm(means[i - 1] - here)))
+        nxt = min(sorted(left), key=lambda j: cost[tour[-1] - 1, j - 1])
         tour.append(nxt)
         left.remove(nxt)
-    return tour
+    return tuple(tour)
+
+
+def nearest_neighbour_tour(means: np.ndarray, first: int) -> list[int]:
+    """Cyclic tour (1-based holes) from ``first``, always on to the nearest unvisited hole mean (eq. 15's
+    tour for Algorithm 1)."""
+    m = len(means)
+    dist = np.array([[float(np.linalg.norm(means[j] - means[i])) for j in range(m)] for i in range(m)])
+    return list(nearest_tour(dist, first))

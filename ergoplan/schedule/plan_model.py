@@ -42,6 +42,8 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
+from .base import nearest_tour
+
 INF = 1e30  # "no bound" for OSQP (it clips at OSQP_INFTY)
 
 
@@ -899,16 +901,6 @@ def two_opt(tour: tuple[int, ...], cost: np.ndarray) -> tuple[int, ...]:
                 if length < best_len - 1e-9:
                     best, best_len, improved = cand, length, True
     return tuple(best)
-
-
-def nearest_tour(cost: np.ndarray, first: int = 1) -> tuple[int, ...]:
-    m = len(cost)
-    tour, left = [first], set(range(1, m + 1)) - {first}
-    while left:
-        nxt = min(sorted(left), key=lambda j: cost[tour[-1] - 1, j - 1])
-        tour.append(nxt)
-        left.remove(nxt)
-    return tuple(tour)
 
 
 def candidate_tours(cost: np.ndarray, exact_limit: int = 8) -> list[tuple[int, ...]]:

@@ -300,26 +300,6 @@ def search_visits(solver: PlanSolver, inputs: pm.PlanInputs, guess: int | None =
     return best
 
 
-def _stretch(D: np.ndarray, V: int) -> np.ndarray:
-    """A warm start for V visits from a solution with another count: the same dwell profile
-    resampled over V slots, scaled to the same total."""
-    D = np.asarray(D, dtype=float)
-    if len(D) == V or len(D) < 2:
-        return _pad(D, V)
-    x = np.linspace(0.0, 1.0, len(D))
-    out = np.interp(np.linspace(0.0, 1.0, V), x, D)
-    return out * D.sum() / max(out.sum(), 1e-12)
-
-
-def _pad(D: np.ndarray, V: int) -> np.ndarray:
-    out = np.zeros(V)
-    n = min(V, len(D))
-    out[:n] = D[:n]
-    if V > n:
-        out[n:] = max(float(D[-1]) if len(D) else 1.0, 1.0)
-    return out
-
-
 def map_dwell(D: np.ndarray, tour_from: tuple[int, ...], tour_to: tuple[int, ...]) -> np.ndarray:
     """A warm start for another order: visit n of ``tour_to`` takes the dwell of the same hole in the
     same pass of ``tour_from`` (the nearest pass when it has fewer)."""
@@ -741,9 +721,7 @@ class PlannedSchedule:
     @classmethod
     def from_problem(cls, problem, grid, n_agents: int, steps: int, mode: str = "theorem1",
                      **options) -> "PlannedSchedule":
-        if mode not in MODES:
-            raise FlagError("--mode", f"found {mode!r}, expected one of {', '.join(MODES)}")
-        settings = replace(PlanSettings(), **options) if options else None
+        settings = replace(PlanSettings(), **options) if options else None   # the Planner checks the mode
         return cls(problem, grid, n_agents, steps, mode, settings)
 
     # -- the plan's current visit ---------------------------------------------------------------
