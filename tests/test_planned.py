@@ -425,6 +425,14 @@ def test_candidate_dwells_by_hand():
     assert P.candidate_dwells(math.inf, math.inf, "free", offsets, fractions) == [0.0, 10.0, 50.0]
 
 
+def test_plan_continuations_by_hand():
+    """The plan's dwells rounded up, then each scaled copy rounded up: same visits, same order."""
+    dwell = np.array([120.2, 40.0, 301.5])
+    assert P.plan_continuations(dwell, (0.8, 1.25)) == [(121.0, 40.0, 302.0), (97.0, 32.0, 242.0),
+                                                      (151.0, 50.0, 377.0)]
+    assert P.plan_continuations(dwell, ()) == [(121.0, 40.0, 302.0)]
+
+
 @pytest.mark.parametrize("mode", ["theorem1", "free"])
 def test_rollout_is_exact_never_rises_and_never_loses_to_greedy(tiny_problem, mode):
     """Every prediction is a full simulation of a clone, and the candidates include the previous

@@ -72,7 +72,9 @@ class PlanSettings:
     choice's own continuation, Algorithm 1's rule, Theorem 1's least dwell + each of
     ``rollout_offsets`` steps followed by the rule (in free mode also each of
     ``rollout_free_fractions`` of that least dwell: shorter than the bound allows), and
-    (``rollout_plan``) the current plan's dwells followed open loop, and Algorithm 1's rule with each
+    (``rollout_plan``) the current plan's dwells followed open loop, and also with every dwell scaled by
+    each of ``rollout_plan_scales`` (a shorter or longer cycle than the model's: on the four benchmark
+    problems (0.8, 1.25) moved Σ V_k by −6.6, −3.1, +0.3 and −2.3 %), and Algorithm 1's rule with each
     β of ``rollout_betas`` (none by default: on the paper scenario four extra β moved Σ V_k by −0.7 %
     for +27 % time); the visit ends as the lowest
     simulated Σ V_k says (the last choice's continuation is not simulated again: its value is the last
@@ -105,6 +107,7 @@ class PlanSettings:
     overfill_weight: float = 0.0
     rollout: bool = True
     rollout_plan: bool = True
+    rollout_plan_scales: tuple = (0.8, 1.25)
     rollout_betas: tuple = ()
     rollout_verify: bool = False
     rollout_offsets: tuple = (0, 15, 30, 60, 100, 150, 220, 320, 450)
@@ -663,6 +666,13 @@ def candidate_dwells(bound: float, planned: float, mode: str, offsets: tuple, fr
     return sorted(dwells)
 
 
+def plan_continuations(dwell, scales: tuple) -> list[tuple]:
+    """The open-loop continuations the look-ahead tries from a plan's team-mean dwells h′ (steps): the
+    plan's own ⌈h′⌉, then ⌈s·h′⌉ for each scale s (the same order and visit count, a shorter or longer
+    cycle)."""
+    return [tuple(float(math.ceil(s * h)) for h in dwell) for s in (1.0,) + tuple(scales)]
+
+
 class _DwellPolicy:
     """A look-ahead continuation: the given team-mean dwells for the visits it is handed, in order
     (Theorem 1 kept in theorem1 mode), then Algorithm 1's rule."""
@@ -928,7 +938,7 @@ class PlannedSchedule:
         """Simulate every candidate departure of the visit the team has just completed arriving at:
         the previous choice's own continuation (so the value never rises), the rule, Theorem 1's least
         dwell + each offset then the rule (free mode: also shorter dwells), and the current plan followed
-        open loop."""
+        open loop, as solved and rescaled."""
         t0 = time.perf_counter()
         dwells = candidate_dwells(tracker.bound(k), self.planned_dwell, self.mode, self.settings.rollout_offsets,
                                   self.settings.rollout_free_fractions)
@@ -937,7 +947,8 @@ class PlannedSchedule:
         candidates += [(None, ("rule", float(b))) for b in self.settings.rollout_betas]
         dec = self.plan.decoded if self.plan is not None else None
         if self.settings.rollout_plan and dec is not None and len(dec.dwell):
-            candidates.append((None, ("dwells", tuple(float(math.ceil(h)) for h in dec.dwell))))
+            scales = self.settings.rollout_plan_scales
+            candidates += [(None, ("dwells", d)) for d in plan_continuations(dec.dwell, scales)]
         candidates = list(dict.fromkeys(candidates))   # unique, in order: the incumbent wins ties
         # The incumbent continues the run the last prediction simulated, so its value is that
         # prediction: simulated again only with ``rollout_verify`` (which records the difference).
