@@ -74,9 +74,9 @@ class PlanSettings:
     ``rollout_free_fractions`` of that least dwell: shorter than the bound allows), and
     (``rollout_plan``) the current plan's dwells followed open loop, and also with every dwell scaled by
     each of ``rollout_plan_scales`` (a shorter or longer cycle than the model's: on the four benchmark
-    problems (0.8, 1.25) moved theorem1 mode's Σ V_k by −6.6, −3.1, +0.3 and −2.3 %), and Algorithm 1's rule with each
-    β of ``rollout_betas`` (none by default: on the paper scenario four extra β moved Σ V_k by −0.7 %
-    for +27 % time); the visit ends as the lowest
+    problems (0.8, 1.25) moved theorem1 mode's Σ V_k by −6.6, −3.1, +0.3 and −2.3 %), and Algorithm 1's
+    rule with each β of ``rollout_betas`` (none by default: on the paper scenario four extra β moved
+    Σ V_k by −0.7 % for +27 % time); the visit ends as the lowest
     simulated Σ V_k says (the last choice's continuation is not simulated again: its value is the last
     prediction; ``rollout_verify`` simulates it anyway and records the difference). Because the last choice's
     continuation is always a candidate, the value never rises from one decision to the next and the
