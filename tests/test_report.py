@@ -390,6 +390,19 @@ def test_comparison_table_shows_unavailable_methods(tmp_path):
     assert "planned free: not available: ModuleNotFoundError: No module named 'ergoplan.schedule.planned'" in text
 
 
+def test_mode_note_only_where_free_ends_above_theorem1():
+    """The note names both runs and their V_integral, for the motion where free > theorem1 only."""
+    def planned(motion, mode, V):
+        return RunResult(make_spec("planned", motion, "combined", 3, 2, mode=mode), summary={"V_integral": V})
+    results = [planned("paper", "theorem1", 3815.7), planned("paper", "free", 4088.6),
+               planned("mpc", "theorem1", 2341.4), planned("mpc", "free", 2262.3)]
+    notes = F.mode_notes(results)
+    assert len(notes) == 1
+    assert notes[0].startswith("planned free ends above planned theorem1 (4088.6 vs 3815.7)")
+    assert "look-ahead" in notes[0]
+    assert F.mode_notes(results[2:]) == [] and F.mode_notes(results[1:2]) == []
+
+
 def test_cli_report_bad_problem_is_one_line_exit_2(tmp_path):
     r = subprocess.run([PYTHON, "-m", "ergoplan", "report", str(tmp_path / "missing.toml"), "--out",
                         str(tmp_path / "x.pdf")], cwd=ROOT, capture_output=True, text=True, timeout=60)

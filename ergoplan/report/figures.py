@@ -242,6 +242,25 @@ def comparison_rows(results: list[RunResult], greedy: RunResult) -> list[list[st
     return rows
 
 
+def mode_notes(results: list[RunResult]) -> list[str]:
+    """A line for each motion whose executed planned (free) run ends above planned (theorem1): each run
+    chooses its own departures on its own run (the look-ahead with the paper laws, the re-solved plan
+    with MPC), so lifting Theorem 1 need not lower the executed V_integral — on the plan model it does."""
+    planned = {(r.spec.motion, r.spec.mode): r for r in results if r.ok and r.spec.schedule == "planned"}
+    notes = []
+    for (motion, mode), free in planned.items():
+        th1 = planned.get((motion, "theorem1"))
+        if mode != "free" or th1 is None:
+            continue
+        f, t = free.summary["V_integral"], th1.summary["V_integral"]
+        if f > t:
+            how = "a look-ahead over simulated candidates" if motion == "paper" else "the re-solved plan's dwell times"
+            notes.append(f"{free.label} ends above {th1.label} ({f:.1f} vs {t:.1f}): each chooses its departures "
+                         f"by {how} on its own run, so lifting Theorem 1 need not lower the executed V_integral; "
+                         f"on the plan model free is never above theorem1 (plan_predicted_V_integral in each summary.json).")
+    return notes
+
+
 def compare_page(results: list[RunResult], greedy: RunResult) -> Figure:
     fig = new_figure()
     page_heading(fig, "Planned vs greedy - V_k of every method on the same ledger",
@@ -253,7 +272,7 @@ def compare_page(results: list[RunResult], greedy: RunResult) -> Figure:
     col_x = [0.05, 0.26, 0.33, 0.43, 0.53, 0.64, 0.73, 0.78]
     align = ["left", "right", "right", "right", "right", "right", "right", "left"]
     y = draw_table(fig, 0.34, header, comparison_rows(results, greedy), col_x, fontsize=9, align=align)
-    notes = [f"{r.label}: not available: {r.error}" for r in results if not r.ok]
+    notes = [f"{r.label}: not available: {r.error}" for r in results if not r.ok] + mode_notes(results)
     for line in notes:
         for part in wrap(line, 150):
             fig.text(0.05, y, part, fontsize=7, va="top", color="0.3")
