@@ -29,8 +29,7 @@ sys.path.insert(0, str(ROOT))
 from ergoplan.density.grid import Grid  # noqa: E402
 from ergoplan.density.ledger import DensityLedger  # noqa: E402
 from ergoplan.problem import load_problem  # noqa: E402
-from ergoplan.schedule.base import Departure  # noqa: E402
-from ergoplan.schedule.greedy import GreedySchedule  # noqa: E402
+from ergoplan.schedule.planned import PlannedSchedule  # noqa: E402
 from ergoplan.simulator import Mission, fork_workers, make_motion, run_tasks, simulate  # noqa: E402
 
 LATE = 3000          # steps: where the late mean starts
@@ -56,40 +55,20 @@ def split_late(problem, grid, trace) -> dict:
     return {"omega1_excess": r[0], "hole_mass_mismatch": r[1], "hole_shape_error": r[2], "omega1_shape": r[3]}
 
 
-class _Sequence:
-    """Open-loop schedule: the n-th visit lasts ``dwells[n]`` team-mean steps (Theorem 1 kept if asked),
-    along ``tour``; Algorithm 1's rule once the dwells run out, or the pattern ``periodic`` by hole."""
-
-    def __init__(self, problem, grid, tour, dwells=(), periodic=None, theorem1=True):
-        self.tour, self.dwells, self.periodic, self.theorem1 = tuple(tour), list(dwells), periodic, theorem1
-        self.rule = GreedySchedule.from_problem(problem, grid)
-        self.rule.tour = list(tour)
-
-    def dwell(self, n: int, hole: int):
-        if n < len(self.dwells):
-            return self.dwells[n]
-        return None if self.periodic is None else self.periodic[hole - 1]
-
-    def decide(self, k, ledger, tracker):
-        if not tracker.all_arrived:
-            return None
-        d = self.dwell(len(tracker.visits), tracker.target)
-        if d is None:
-            return self.rule.decide(k, ledger, tracker)
-        if tracker.dwell_steps(k) >= d and (not self.theorem1 or tracker.theorem1_holds(k)):
-            i = self.tour.index(tracker.target) + 1
-            nxt = self.tour[i % len(self.tour)]
-            return Departure(nxt, tracker.cycle + (nxt == self.tour[0]))
-        return None
+def look_ahead(problem, grid, n_agents, steps, tour, mode: str) -> PlannedSchedule:
+    """A planned schedule on ``tour`` whose look-ahead continuations this script runs: ``("dwells", D)``
+    gives the n-th visit handed to it D[n] team-mean steps (Theorem 1 kept in theorem1 mode), then
+    Algorithm 1's rule — the very policies the look-ahead simulates."""
+    sched = PlannedSchedule.from_problem(problem, grid, n_agents, steps, mode)
+    sched.tour = tuple(tour)
+    return sched
 
 
-def _finish(mission, sequence, steps: int, until_visit: int | None = None):
-    """Advance ``mission`` by ``sequence`` to the horizon (→ Σ V_k) or until visit ``until_visit`` begins."""
-    while mission.k < steps:
-        if until_visit is not None and len(mission.tracker.visits) >= until_visit:
-            return mission
-        mission.advance(sequence.decide(mission.k, mission.ledger, mission.tracker))
-    return mission if until_visit is not None else mission.V_sum
+def _until_visit(mission, policy, visit: int, steps: int):
+    """Advance ``mission`` by ``policy`` until visit ``visit`` (0-based) begins, or to the horizon."""
+    while mission.k < steps and len(mission.tracker.visits) < visit:
+        mission.advance(policy.decide(mission.k, mission.ledger, mission.tracker))
+    return mission
 
 
 def start(problem, grid, n_agents, steps, tour) -> Mission:
@@ -103,13 +82,14 @@ def start(problem, grid, n_agents, steps, tour) -> Mission:
 def periodic_search(problem, grid, n_agents, steps, tour, workers) -> dict:
     """Coordinate search over a fixed dwell per hole (no Theorem 1), scored by the late mean of V_k."""
     base = start(problem, grid, n_agents, steps, tour)
+    sched = look_ahead(problem, grid, n_agents, steps, tour, "free")
 
     def late_mean(pattern):
         m = base.clone()
         V = [m.V]
-        seq = _Sequence(problem, grid, tour, periodic=pattern, theorem1=False)
+        policy = sched._policy(("dwells", tuple(pattern[tour[n % len(tour)] - 1] for n in range(steps))))
         while m.k < steps:
-            V.append(m.advance(seq.decide(m.k, m.ledger, m.tracker)))
+            V.append(m.advance(policy.decide(m.k, m.ledger, m.tracker)))
         return float(np.mean(V[LATE:]))
 
     w = np.asarray(problem.weights)
@@ -130,20 +110,26 @@ def periodic_search(problem, grid, n_agents, steps, tour, workers) -> dict:
 
 def local_search(problem, grid, n_agents, steps, tour, dwells, workers) -> dict:
     """One forward pass: each visit's dwell ± 15…60 steps, the others kept; accept what lowers Σ V_k."""
-    dwells = list(dwells)
+    dwells = tuple(dwells)
+    sched = look_ahead(problem, grid, n_agents, steps, tour, "theorem1")
+
+    def total(mission, rest):
+        """Σ_{k=0..K} V_k from ``mission`` (at a visit's start) with the dwells ``rest`` for it and the next."""
+        policy = sched._policy(("dwells", rest))
+        return sched._run_clone(mission.clone(), policy.decide, policy)[0]
+
     state = start(problem, grid, n_agents, steps, tour)
-    best = _finish(state.clone(), _Sequence(problem, grid, tour, dwells), steps)
+    best = total(state, dwells)
     replay, accepted, tried = best, 0, 0
     for n in range(len(dwells)):
-        cands = [dwells[:n] + [dwells[n] + d] + dwells[n + 1:] for d in (-60, -30, -15, 15, 30, 60)
+        cands = [dwells[:n] + (dwells[n] + d,) + dwells[n + 1:] for d in (-60, -30, -15, 15, 30, 60)
                  if dwells[n] + d >= 0]
-        values = run_tasks([functools.partial(_finish, state.clone(), _Sequence(problem, grid, tour, c), steps)
-                            for c in cands], workers)
+        values = run_tasks([functools.partial(total, state, c[n:]) for c in cands], workers)
         tried += len(cands)
         j = int(np.argmin(values))
         if values[j] < best - 1e-9:
             best, dwells, accepted = values[j], cands[j], accepted + 1
-        state = _finish(state, _Sequence(problem, grid, tour, dwells), steps, until_visit=n + 1)
+        state = _until_visit(state, sched._policy(("dwells", dwells[n:])), n + 1, steps)
         if state.k >= steps:
             break
     return {"replayed_V_integral": replay, "best_V_integral": best, "moves_tried": tried, "moves_accepted": accepted}
@@ -184,7 +170,7 @@ def main() -> int:
           f"mean {per['best_late_mean']:.3f} with dwells by hole {per['dwells_by_hole']}")
     out["periodic"] = per
     if not args.skip_local:
-        loc = local_search(problem, grid, args.agents, steps, tour, [v.dwell_steps for v in planned.visits],
+        loc = local_search(problem, grid, args.agents, steps, tour, [float(v.dwell_steps) for v in planned.visits],
                            workers)
         print(f"local search on the executed schedule: replayed {loc['replayed_V_integral']:.1f}, best "
               f"{loc['best_V_integral']:.1f} ({loc['moves_accepted']} of {loc['moves_tried']} moves accepted)")
