@@ -61,7 +61,7 @@ class RunSpec:
         """Rough relative cost, to start the long runs first."""
         base = {"mpc": 100.0, "smc": 10.0}.get(self.motion, 1.0)
         if self.schedule == "planned" and self.motion == "paper":
-            base = 50.0   # the look-ahead: ~300 simulations of the rest of the run on the paper scenario
+            base = 50.0   # the look-ahead: ~400 simulations of the rest of the run on the paper scenario
         return base * self.agents * self.steps
 
 
