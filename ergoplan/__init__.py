@@ -23,7 +23,7 @@ Python use::
 from .density import DensityLedger, Grid
 from .errors import ErgoplanError, FlagError, ProblemError, ResourceError, SolverError
 from .problem import Problem, load_problem, parse_problem
-from .simulator import simulate
+from .sim import simulate
 from .trace import Trace, summarize, write_run
 
 __all__ = [

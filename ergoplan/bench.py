@@ -15,7 +15,7 @@ import numpy as np
 
 from .density.grid import Grid
 from .problem import load_problem
-from .simulator import simulate
+from .sim import simulate
 
 PAPER = Path(__file__).resolve().parent.parent / "problems" / "paper_4holes.toml"
 

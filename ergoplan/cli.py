@@ -106,7 +106,7 @@ def build_parser() -> argparse.ArgumentParser:
 def cmd_check(args) -> int:
     from .density import Grid
     from .problem import load_problem
-    from .simulator import check_resources
+    from .resources import check_resources
 
     problem = load_problem(args.problem)
     nx, ny = problem.domain.shape
@@ -129,8 +129,10 @@ def cmd_check(args) -> int:
 
 def cmd_run(args) -> int:
     from .problem import load_problem
-    from .simulator import MAX_CELLS, simulate
-    from .trace import check_writable, write_run
+    from .io import check_writable
+    from .resources import MAX_CELLS
+    from .sim import simulate
+    from .trace import write_run
 
     problem = load_problem(args.problem)
     check_writable(args.out, folder=True)

@@ -27,7 +27,7 @@ PEER_METHODS = (("smc", "none", None),)
 def run_method(problem, method: str, schedule: str, options: dict | None, *, motion: str, law: str,
                steps: int, agents: int, progress: bool | None):
     """One method's run: (trace, None), or (None, error message) for a peer that cannot run."""
-    from .simulator import simulate
+    from .sim import simulate
 
     if method in dict((m, s) for m, s, _ in PEER_METHODS):
         try:
@@ -44,7 +44,7 @@ def compare(problem, steps: int | None = None, agents: int | None = None, *, mot
     """Run every method and return the comparison document (``comparison.json``'s content).
 
     ``on_trace(method, trace)`` is called after each successful run (e.g. to write its files)."""
-    from .simulator import resolve_agents, resolve_steps
+    from .resources import resolve_agents, resolve_steps
     from .trace import summarize
 
     K = resolve_steps(problem, steps)
@@ -93,7 +93,8 @@ def format_table(comparison: dict) -> str:
 def compare_command(problem, steps: int | None, agents: int | None, motion: str, law: str, peers: bool,
                     out, progress: bool | None) -> int:
     """``ergoplan compare``: OUT/comparison.json, OUT/<method>/ run files, and the table on stdout."""
-    from .trace import check_writable, write_json_atomic, write_run
+    from .io import check_writable, write_json_atomic
+    from .trace import write_run
 
     out = Path(out)
     check_writable(out, folder=True)

@@ -51,8 +51,9 @@ from typing import Any
 
 from .errors import ErgoplanError, FlagError
 from .problem import Problem, _Checker, _show, load_problem, read_file, toml_document
-from .simulator import LAWS, progress_bar
-from .trace import json_bytes, write_files_atomic, write_run
+from .io import json_bytes, progress_bar, write_files_atomic
+from .options import LAWS
+from .trace import write_run
 
 GRID_CHOICES = {
     "schedule": ("greedy", "planned"),
@@ -225,7 +226,7 @@ def _cross(problem_file: str, agents: int, steps: int, lists: dict) -> list[RunS
 def execute_run(problem: Problem, spec: RunSpec):
     """Simulate one run as ``ergoplan run`` would. Returns (Trace, None), or (None, error dict) on failure:
     the failure never propagates, so one bad run cannot stop a sweep."""
-    from .simulator import simulate
+    from .sim import simulate
 
     try:
         trace = simulate(problem, schedule=spec.schedule, motion=spec.motion, law=spec.law,

@@ -24,7 +24,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from ergoplan import simulator  # noqa: E402
+from ergoplan.sim import loop as simulator  # noqa: E402
 from ergoplan.motion.mpc import LocalModels, cost_window  # noqa: E402
 from ergoplan.problem import load_problem  # noqa: E402
 

@@ -30,7 +30,10 @@ from ergoplan.density.grid import Grid  # noqa: E402
 from ergoplan.density.ledger import DensityLedger  # noqa: E402
 from ergoplan.problem import load_problem  # noqa: E402
 from ergoplan.schedule.planned import PlannedSchedule  # noqa: E402
-from ergoplan.simulator import Mission, fork_workers, make_motion, run_tasks, simulate  # noqa: E402
+from ergoplan.parallel import fork_workers, run_tasks  # noqa: E402
+from ergoplan.sim import simulate  # noqa: E402
+from ergoplan.sim.loop import make_motion  # noqa: E402
+from ergoplan.sim.mission import Mission  # noqa: E402
 
 LATE = 3000          # steps: where the late mean starts
 EVERY = 100          # steps between the replayed splits

@@ -55,7 +55,7 @@ def test_ratio_and_files_recomputed_from_the_traces(written):
 
 
 def test_the_same_run_as_simulate(tiny, written):
-    from ergoplan.simulator import simulate
+    from ergoplan.sim import simulate
     _, doc = written
     again = simulate(tiny, schedule="planned", steps=STEPS, agents=2, progress=False,
                      schedule_options={"mode": "theorem1"}).summary()

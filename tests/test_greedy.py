@@ -7,8 +7,8 @@ import pytest
 
 from ergoplan.density import Grid
 from ergoplan.schedule.base import first_hole_eq15, nearest_neighbour_tour
-from ergoplan.schedule.visits import VisitTracker, theorem1_bound
-from ergoplan.simulator import simulate
+from ergoplan.sim.visits import VisitTracker, theorem1_bound
+from ergoplan.sim import simulate
 
 
 def test_eq15_picks_hole_3_on_the_paper_scenario(paper_problem):

@@ -20,7 +20,8 @@ from conftest import PROBLEMS, ROOT, TINY_TOML
 from ergoplan.cli import main
 from ergoplan.errors import ProblemError, ResourceError
 from ergoplan.problem import parse_problem, problem_from_dict
-from ergoplan.simulator import check_resources, simulate
+from ergoplan.resources import check_resources
+from ergoplan.sim import simulate
 
 PAPER_TEXT = (PROBLEMS / "paper_4holes.toml").read_text()
 

@@ -13,7 +13,7 @@ from ergoplan.density import DensityLedger, Grid
 from ergoplan.motion import mpc
 from ergoplan.motion.mpc import LocalModels, MPCMotion, classify, cost_window
 from ergoplan.problem import parse_problem
-from ergoplan.simulator import simulate
+from ergoplan.sim import simulate
 
 ONE_HOLE = """
 name = "one-hole"
@@ -228,7 +228,7 @@ def test_objective_counts_the_horizons_own_deposits(tiny_problem):
 def test_lookahead_counts_follow_the_holes_measured_absence(tiny_problem, monkeypatch):
     """The look-ahead values deposits at M_t, M_t + NT/2, M_t + NT with T the hole's last absence, read
     here independently off the trace's target switches."""
-    import ergoplan.simulator as sim
+    import ergoplan.sim.loop as sim
     movers = []
     real = sim.make_motion
 
@@ -301,7 +301,7 @@ def test_single_agent_in_a_single_hole_lowers_V_faster_than_the_combined_law(sol
 def test_minimum_separation_holds_on_every_mpc_step(tiny_problem, monkeypatch):
     """With ``mpc.separation`` on, every step the MPC takes keeps the agents apart (to the 1e-3·v_max the
     solver answer may be off before it is clipped); only a fallback step — the paper's law — may not."""
-    import ergoplan.simulator as sim
+    import ergoplan.sim.loop as sim
     movers = []
     real = sim.make_motion
     monkeypatch.setattr(sim, "make_motion", lambda *a, **k: movers.append(real(*a, **k)) or movers[-1])

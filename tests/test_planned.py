@@ -361,7 +361,7 @@ def test_calibration_pools_fill_efficiency_behind_its_prior():
 
 @pytest.mark.parametrize("mode", ["theorem1", "free"])
 def test_planned_run_meets_theorem1_with_the_measured_a(tiny_problem, mode):
-    from ergoplan.simulator import simulate
+    from ergoplan.sim import simulate
 
     trace = simulate(tiny_problem, schedule="planned", steps=400, agents=2, progress=False,
                      schedule_options={"mode": mode})
@@ -438,7 +438,7 @@ def test_rollout_is_exact_never_rises_and_never_loses_to_greedy(tiny_problem, mo
     """Every prediction is a full simulation of a clone, and the candidates include the previous
     decision's continuation: the predicted Σ V never rises and the run ends exactly on the last one.
     Algorithm 1 itself is one of the candidates at step 0, so the independent greedy run bounds it."""
-    from ergoplan.simulator import simulate
+    from ergoplan.sim import simulate
 
     steps = 500
     verify = mode == "theorem1"   # re-simulate the incumbent, whose value is otherwise taken as known
@@ -458,7 +458,8 @@ def test_rollout_is_exact_never_rises_and_never_loses_to_greedy(tiny_problem, mo
 
 def test_look_ahead_on_forked_workers_gives_the_serial_numbers(tiny_problem):
     """The candidates simulated in two forked processes give the very run the serial look-ahead gives."""
-    from ergoplan.simulator import fork_workers, simulate
+    from ergoplan.parallel import fork_workers
+    from ergoplan.sim import simulate
 
     runs = [simulate(tiny_problem, schedule="planned", steps=400, agents=2, progress=False,
                      schedule_options={"rollout_workers": w, "rollout_offsets": (0, 20, 60)}).summary()
@@ -474,7 +475,7 @@ def test_run_tasks_keeps_order_and_is_serial_where_forking_is_unsafe():
     import os
     import threading
 
-    from ergoplan.simulator import fork_workers, run_tasks
+    from ergoplan.parallel import fork_workers, run_tasks
 
     tasks = [lambda i=i: (i * i, os.getpid()) for i in range(7)]
     values = run_tasks(tasks, 2)
@@ -493,7 +494,8 @@ def test_run_tasks_keeps_order_and_is_serial_where_forking_is_unsafe():
 def test_rollout_off_follows_the_plan_and_a_stateful_motion_is_not_cloned(tiny_problem):
     from ergoplan.density import DensityLedger, Grid
     from ergoplan.motion.paper import PaperMotion
-    from ergoplan.simulator import Mission, simulate
+    from ergoplan.sim import simulate
+    from ergoplan.sim.mission import Mission
 
     s = simulate(tiny_problem, schedule="planned", steps=300, agents=2, progress=False,
                  schedule_options={"rollout": False}).summary()
@@ -518,7 +520,7 @@ def test_a_clone_runs_the_same_numbers_as_the_run(tiny_problem):
     from ergoplan.density import DensityLedger, Grid
     from ergoplan.motion.paper import PaperMotion
     from ergoplan.schedule.greedy import GreedySchedule
-    from ergoplan.simulator import Mission
+    from ergoplan.sim.mission import Mission
 
     grid = Grid.from_problem(tiny_problem)
     runs = []

@@ -75,7 +75,7 @@ def test_missing_file(tmp_path):
 
 
 def test_default_team_is_agents_team_else_every_start(paper_problem, tiny_toml):
-    from ergoplan.simulator import resolve_agents
+    from ergoplan.resources import resolve_agents
     assert paper_problem.team_size == 3 and resolve_agents(paper_problem, None) == 3
     assert resolve_agents(paper_problem, 8) == 8
     assert parse_problem(tiny_toml, "t").team_size == 3  # no team: all three starts

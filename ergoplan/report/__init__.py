@@ -25,8 +25,8 @@ from pathlib import Path
 from ..density import Grid
 from ..errors import FlagError
 from ..problem import Problem, load_problem
-from ..simulator import check_resources, resolve_steps
-from ..trace import DIR_MODE, atomic_path
+from ..io import DIR_MODE, atomic_path
+from ..resources import check_resources, resolve_steps
 from . import figures as F
 from .claims import evaluate_claims, is_paper_problem
 from .runs import METHODS, PAPER_K, ReportPlan, RunResult, default_budgets, plan_runs, replay, run_all, stderr_log

@@ -14,8 +14,7 @@ from pathlib import Path
 from ..density import DensityLedger, Grid
 from ..errors import FlagError
 from ..problem import Problem
-from ..simulator import progress_bar
-from ..trace import atomic_path
+from ..io import atomic_path, progress_bar
 from . import figures as F
 from .runs import downsample
 
@@ -126,7 +125,7 @@ def animate_command(problem: Problem, out: str | Path, schedule: str = "greedy",
                     motion: str = "paper", law: str = "combined", steps: int | None = None,
                     agents: int | None = None, progress: bool | None = None) -> int:
     """Simulate one run (the flags of ``ergoplan run``) and write its GIF to ``out``; exit code 0."""
-    from ..simulator import simulate
+    from ..sim import simulate
 
     out = Path(out)
     if out.suffix.lower() != ".gif":

@@ -27,7 +27,7 @@ import numpy as np
 
 from ..density import DensityLedger, Grid
 from ..problem import Problem
-from ..trace import write_json_atomic
+from ..io import write_json_atomic
 
 #: The paper's horizon and its Fig. 3 snapshot steps (Section VI).
 PAPER_K = 10_000
@@ -192,7 +192,7 @@ class RunResult:
 def run_one(problem: Problem, spec: RunSpec, runs_dir: str | Path) -> None:
     """Run ``spec`` and write ``runs_dir/spec.key/``: summary.json and trace.npz, or error.json
     when the method raises (shown in the report as "not available: <reason>")."""
-    from ..simulator import simulate
+    from ..sim import simulate
     from ..trace import write_run
 
     t0 = time.perf_counter()

@@ -30,7 +30,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from ..errors import FlagError, SolverError
-from ..simulator import fork_workers, run_tasks
+from ..parallel import fork_workers, run_tasks
 from . import plan_model as pm
 from .base import Departure, first_hole_eq15, nearest_neighbour_tour
 from .greedy import GreedySchedule
@@ -596,7 +596,7 @@ def solve_plan(problem, steps: int | None = None, agents: int | None = None, mod
                settings: PlanSettings | None = None) -> PlanResult:
     """The up-front plan for ``problem`` over K = ``steps`` with the first N = ``agents`` starts."""
     from ..density import DensityLedger, Grid
-    from ..simulator import check_resources, resolve_agents, resolve_steps
+    from ..resources import check_resources, resolve_agents, resolve_steps
 
     K = resolve_steps(problem, steps)
     N = resolve_agents(problem, agents)
@@ -631,7 +631,7 @@ def solve_plan(problem, steps: int | None = None, agents: int | None = None, mod
 
 def plan_command(problem, steps: int | None, agents: int | None, mode: str, out) -> int:
     """``ergoplan plan``: solve, write ``out`` (schedule.json) atomically; 2 without writing when infeasible."""
-    from ..trace import check_writable, write_json_atomic
+    from ..io import check_writable, write_json_atomic
 
     check_writable(out, folder=False)
     result = solve_plan(problem, steps, agents, mode)

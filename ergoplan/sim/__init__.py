@@ -1,0 +1,5 @@
+"""The mission loop: the visit bookkeeping (visits), the state one step changes (mission) and the loop
+that drives schedule → motion → ledger (loop)."""
+from .loop import simulate
+
+__all__ = ["simulate"]

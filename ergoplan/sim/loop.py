@@ -1,0 +1,117 @@
+"""The simulator loop: schedule → motion → ledger, one step at a time.
+
+    k = 0:      deposit the starts; the schedule picks the first hole
+    k → k+1:    the schedule says stay or leave (reading ρ_k), the motion gives positions[k+1],
+                the ledger deposits them and returns V_{k+1}
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from ..density import DensityLedger, Grid
+from ..errors import FlagError, SolverError
+from ..io import interrupts_deferred, progress_bar
+from ..options import LAWS, MOTIONS, SCHEDULES
+from ..problem import Problem
+from ..resources import MAX_CELLS, check_resources, resolve_agents, resolve_steps
+from ..trace import Trace
+from .mission import Mission
+
+
+def make_schedule(name: str, problem: Problem, grid: Grid, n_agents: int, steps: int, **options):
+    if name == "greedy":
+        from ..schedule.greedy import GreedySchedule
+        return GreedySchedule.from_problem(problem, grid)
+    if name == "planned":
+        from ..schedule.planned import PlannedSchedule
+        return PlannedSchedule.from_problem(problem, grid, n_agents, steps, **options)
+    if name == "none":
+        return None
+    raise FlagError("--schedule", f"found {name!r}, expected one of {', '.join(SCHEDULES)}")
+
+
+def make_motion(name: str, problem: Problem, grid: Grid, n_agents: int, law: str, **options):
+    if law not in LAWS:
+        raise FlagError("--law", f"found {law!r}, expected one of {', '.join(LAWS)}")
+    if name == "paper":
+        from ..motion.paper import PaperMotion
+        return PaperMotion(grid, problem.agents.v_max, law)
+    if name == "mpc":
+        from ..motion.mpc import MPCMotion
+        return MPCMotion(problem, grid, n_agents, law=law, **options)
+    if name == "smc":
+        from ..motion.smc import SMCMotion
+        return SMCMotion(problem, grid, n_agents)
+    raise FlagError("--motion", f"found {name!r}, expected one of {', '.join(MOTIONS)}")
+
+
+def simulate(problem: Problem, *, schedule: str = "greedy", motion: str = "paper", law: str = "combined",
+             steps: int | None = None, agents: int | None = None, progress: bool | None = None,
+             schedule_options: dict | None = None, motion_options: dict | None = None,
+             max_cells: int = MAX_CELLS, ledger_class=DensityLedger) -> Trace:
+    """Run one mission on ``problem`` and return its Trace.
+
+    ``steps`` (K) and ``agents`` (N, the first N starts) default to the problem file's (run.steps,
+    agents.team). The SMC peer
+    (``motion="smc"``) has no schedule; ``schedule`` is then ignored and reported as "none".
+    ``progress``: a tqdm bar on stderr (default: when stderr is a terminal). ``ledger_class`` swaps
+    the density core for a drop-in reimplementation (the benchmark's numpy baseline).
+    """
+    t0 = time.perf_counter()
+    K = resolve_steps(problem, steps)
+    N = resolve_agents(problem, agents)
+    if motion == "smc":
+        schedule, law = "none", None
+    elif schedule == "none":
+        raise FlagError("--schedule", f"found 'none', expected one of greedy, planned with --motion {motion}")
+    check_resources(problem, K, N, max_cells=max_cells)
+    grid = Grid.from_problem(problem)
+    ledger = ledger_class(grid, N, max_steps=K)
+    sched = make_schedule(schedule, problem, grid, N, K, **(schedule_options or {}))
+    mover = make_motion(motion, problem, grid, N, law or "combined", **(motion_options or {}))
+
+    V = np.empty(K + 1)
+    positions = np.empty((K + 1, N, 2))
+    target = np.zeros(K + 1, dtype=np.int64)
+    phase = np.zeros(K + 1, dtype=np.int8)
+    bar = None
+    try:
+        with interrupts_deferred() as interrupt:
+            mission = Mission.begin(problem, grid, ledger, sched, mover, N)
+            mission.interrupt = interrupt
+            if sched is not None and hasattr(sched, "attach"):
+                sched.attach(mission)   # a schedule that looks ahead simulates clones of this mission
+            tracker = mission.tracker
+            positions[0], V[0] = mission.pos, mission.V
+            first = tracker.target if sched is not None else None
+            target[0], phase[0] = tracker.target, tracker.all_arrived
+            bar = progress_bar(K, progress)
+            for k in range(K):
+                mission.check_interrupt()   # Ctrl-C, taken between steps (never inside a kernel)
+                try:
+                    V[k + 1] = mission.advance(sched.decide(k, ledger, tracker) if sched is not None else None)
+                except FloatingPointError as exc:
+                    raise SolverError(f"motion {motion!r} gave a non-finite position at step {k + 1} "
+                                      f"({exc}); nothing was written") from None
+                positions[k + 1] = mission.pos
+                target[k + 1], phase[k + 1] = tracker.target, tracker.all_arrived
+                if bar is not None and (k + 1) % 100 == 0:
+                    bar.update(100)
+    finally:
+        if bar is not None:
+            bar.close()
+    if sched is not None:
+        tracker.close(K, complete=False)
+
+    extra = {}
+    for part in (sched, mover):
+        if part is not None and hasattr(part, "stats"):
+            extra.update(part.stats())
+    lower, upper = problem.domain.lower, problem.domain.upper
+    return Trace(problem=problem.name, schedule=schedule, motion=motion, law=law, V=V, positions=positions,
+                 target=target, phase=phase, visits=tracker.visits, first_hole=first,
+                 grid={"lower": list(lower), "upper": list(upper), "resolution": problem.domain.resolution,
+                       "shape": list(grid.shape)},
+                 wall_seconds=time.perf_counter() - t0, extra=extra)

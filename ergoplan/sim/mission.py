@@ -1,0 +1,62 @@
+"""The mission state one step of the flow changes, and the step itself (the only code that deposits)."""
+from __future__ import annotations
+
+from ..density import Grid
+from ..problem import Problem
+from .visits import VisitTracker
+
+
+class Mission:
+    """The state one step of the flow changes: the ledger, the positions and the visit tracker.
+
+    ``advance(leave)`` is the whole step k → k+1 (apply the schedule's departure, move, deposit,
+    classify); ``simulate`` drives it and records the trace, and a schedule that looks ahead runs
+    ``clone()``s of it — so a look-ahead is the very same computation as the run it predicts.
+    """
+
+    __slots__ = ("ledger", "mover", "tracker", "pos", "k", "V", "V_sum", "scheduled", "interrupt")
+
+    def __init__(self, ledger, mover, tracker, pos, k, V, V_sum, scheduled, interrupt=None):
+        self.ledger, self.mover, self.tracker, self.pos = ledger, mover, tracker, pos
+        self.k, self.V, self.V_sum, self.scheduled = k, V, V_sum, scheduled
+        self.interrupt = interrupt   # the run's Ctrl-C flag, for loops that simulate clones
+
+    def check_interrupt(self) -> None:
+        if self.interrupt is not None and self.interrupt.requested:
+            raise KeyboardInterrupt
+
+    @classmethod
+    def begin(cls, problem: Problem, grid: Grid, ledger, sched, mover, n_agents: int) -> "Mission":
+        """Step 0: deposit the starts; the schedule (if any) picks the first hole."""
+        pos = problem.starts(n_agents).copy()
+        V0 = ledger.deposit(pos)
+        mission = cls(ledger, mover, VisitTracker(grid, n_agents), pos, 0, V0, V0, sched is not None)
+        if sched is not None:
+            mission.first_visit(sched.first_hole(ledger, pos))
+        return mission
+
+    def first_visit(self, hole: int) -> None:
+        """(Re)start the mission's first visit, at step 0, for ``hole``."""
+        self.tracker.begin(0, hole, 0, self.ledger.omega2_mass(), self.pos)
+
+    def advance(self, leave) -> float:
+        """One step: leave for ``leave.hole`` first if given, move, deposit; returns V_{k+1}."""
+        tracker = self.tracker
+        if leave is not None:
+            tracker.close(self.k, capped=leave.capped)
+            tracker.begin(self.k, leave.hole, leave.cycle, self.ledger.omega2_mass(), self.pos)
+        self.pos = self.mover.step(self.ledger, self.pos, tracker.in_hole, tracker.target)
+        self.V = self.ledger.deposit(self.pos)
+        self.k += 1
+        self.V_sum += self.V
+        if self.scheduled:
+            tracker.observe(self.k, self.pos)
+        return self.V
+
+    def clone(self) -> "Mission":
+        """An independent copy (the grid and the motion model are shared; a stateful motion cannot
+        be cloned and says so)."""
+        if getattr(self.mover, "stateful", False):
+            raise TypeError(f"motion {self.mover.name!r} keeps state between steps and cannot be cloned")
+        return Mission(self.ledger.copy(), self.mover, self.tracker.copy(), self.pos.copy(), self.k,
+                       self.V, self.V_sum, self.scheduled, self.interrupt)
