@@ -5,10 +5,26 @@ Schedules and motions read it (or a ``copy()`` to look ahead); only the simulato
 """
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 from . import kernels as K
 from .grid import Grid
+
+
+class KernelView(NamedTuple):
+    """Read-only arrays of the ledger for compiled motion kernels: S = Σ f and ρ* (flat, cells), M = N(k+1)."""
+
+    S: np.ndarray
+    rho_star: np.ndarray
+    M: float
+
+
+def _read_only(a: np.ndarray) -> np.ndarray:
+    view = a.view()
+    view.setflags(write=False)
+    return view
 
 
 class DensityLedger:
@@ -95,9 +111,11 @@ class DensityLedger:
     @property
     def deposits(self) -> np.ndarray:
         """(nx, ny) read-only view of S = Σ f (each f has unit mass): ρ_k = S/M."""
-        view = self._S.reshape(self.grid.shape).view()
-        view.setflags(write=False)
-        return view
+        return _read_only(self._S.reshape(self.grid.shape))
+
+    def kernel_view(self) -> KernelView:
+        """The flat arrays a compiled motion kernel reads (read-only views, no copy)."""
+        return KernelView(_read_only(self._S), _read_only(self._rs), self._M)
 
     @property
     def rho_star(self) -> np.ndarray:
@@ -135,6 +153,11 @@ class DensityLedger:
         self._require()
         i = hole - 1
         return float(self.grid.hole_target[i] - self._hole_S[i] * self.grid.cell_area / self._M)
+
+    def region_team_steps(self) -> np.ndarray:
+        """(m+1,) Z_r = (k+1)·∫_r ρ_k dx over Ω_1 (r = 0) and each disjointly labelled hole (team steps), O(grid)."""
+        g = self.grid
+        return np.bincount(g.region_labels(), self._S * g.cell_area / self.n_agents, g.n_holes + 1)
 
     def region_bound(self) -> float:
         """Σ over Ω_1 and each (disjointly labelled) hole of |mass(ρ_k) − mass(ρ*)|: a lower bound on V_k."""
