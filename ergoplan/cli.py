@@ -6,46 +6,79 @@ interrupted. Errors are one line on stderr, without a traceback, naming the file
 from __future__ import annotations
 
 import argparse
+import math
+import re
 import shlex
 import sys
+from pathlib import Path
 
-from .errors import ErgoplanError, FlagError
+from .errors import ErgoplanError, FlagError, one_line
+from .options import LAWS, MODES, MOTIONS, SCHEDULES, RunSpec
+from .resources import MAX_CELLS
 
 
 class _Parser(argparse.ArgumentParser):
-    """argparse that reports bad flags as one line and exit code 2 (its own convention too)."""
+    """argparse whose errors are FlagErrors: one line naming the flag, exit code 2."""
 
     def error(self, message: str):  # noqa: D401 - argparse API
-        raise FlagError(self.prog, message)
+        match = re.match(r"argument (\S+?)(?:/\S+)?: (.*)", message)
+        if match:
+            flag, text = match.groups()
+            choice = re.match(r"invalid choice: (.*) \(choose from (.*)\)", text)
+            if choice:
+                text = f"found {choice.group(1)}, expected one of {choice.group(2).replace(chr(39), '')}"
+            raise FlagError(flag, text)
+        match = re.match(r"the following arguments are required: (.*)", message)
+        if match:
+            raise FlagError(match.group(1).split(", ")[0], "missing, it is required")
+        raise FlagError(self.prog.split()[-1], message)
 
 
-def _positive_int(flag: str):
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise FlagError(flag, f"found {text!r}, expected an integer >= 1") from None
-        if value < 1:
-            raise FlagError(flag, f"found {value}, expected an integer >= 1")
-        return value
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"found {text!r}, expected an integer ≥ 1") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"found {value}, expected an integer ≥ 1")
+    return value
+
+
+def _choice(choices):
+    def parse(text: str) -> str:
+        if text not in choices:
+            raise argparse.ArgumentTypeError(f"found {text!r}, expected one of {', '.join(choices)}")
+        return text
     return parse
 
 
-def _run_flags(p: argparse.ArgumentParser, *, schedule: bool = True) -> None:
-    if schedule:
-        p.add_argument("--schedule", choices=("greedy", "planned"), default="greedy",
-                       help="greedy Algorithm 1 (default) or the planned schedule")
-        p.add_argument("--mode", choices=("theorem1", "free"), default="theorem1",
-                       help="planned schedule: enforce Theorem 1 (default) or not")
-    p.add_argument("--motion", choices=("paper", "mpc", "smc"), default="paper",
-                   help="paper laws (default), CasADi MPC, or the SMC peer (no schedule)")
-    p.add_argument("--law", choices=("nearest", "gradient", "combined"), default="combined",
-                   help="in-hole law of the paper (default combined, eqs. 13-14)")
-    p.add_argument("--steps", type=_positive_int("--steps"), help="horizon K (default: the problem's run.steps)")
-    p.add_argument("--agents", type=_positive_int("--agents"), help="team size N: the first N starts (default: the problem's agents.team, else all)")
-    p.add_argument("--max-cells", type=_positive_int("--max-cells"), default=None,
-                   help="refuse grids above this many cells (default 2e7)")
+def _add_choice(p, flag: str, choices, default: str, help: str) -> None:
+    p.add_argument(flag, type=_choice(choices), default=default, metavar="|".join(choices), help=help)
+
+
+def _team_flags(p) -> None:
+    p.add_argument("--steps", type=_positive_int, metavar="K", help="horizon K (default: the problem's run.steps)")
+    p.add_argument("--agents", type=_positive_int, metavar="N",
+                   help="team size N: the first N starts (default: the problem's agents.team, else all)")
+
+
+def _run_flags(p: argparse.ArgumentParser) -> None:
+    _add_choice(p, "--schedule", SCHEDULES[:2], "greedy", "greedy Algorithm 1 (default) or the planned schedule")
+    _add_choice(p, "--mode", MODES, "theorem1", "planned schedule: enforce Theorem 1 (default) or not")
+    _add_choice(p, "--motion", MOTIONS, "paper", "paper laws (default), CasADi MPC, or the SMC peer (no schedule)")
+    _add_choice(p, "--law", LAWS, "combined", "in-hole law of the paper (default combined, eqs. 13-14)")
+    _add_choice(p, "--look-ahead", ("on", "off"), "on",
+                "planned schedule with the paper's laws: choose the order and each departure by simulating "
+                "candidates (default on; off follows the plan's dwell times)")
+    _team_flags(p)
+    p.add_argument("--max-cells", type=_positive_int, default=None, metavar="C",
+                   help=f"refuse grids above this many cells (default {MAX_CELLS:.0e})")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _spec(args) -> RunSpec:
+    """The run the flags ask for."""
+    return RunSpec(args.schedule, args.motion, args.law, args.mode, args.look_ahead == "on", args.agents, args.steps)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -58,32 +91,27 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("run", help="simulate one mission; writes summary.json, trace.npz, waypoints.csv")
     p.add_argument("problem")
     _run_flags(p)
-    p.add_argument("--look-ahead", choices=("on", "off"), default="on",
-                   help="planned schedule with the paper's laws: choose the order and each departure by "
-                        "simulating candidates (default on; off follows the plan's dwell times, ~25x faster)")
     p.add_argument("--out", default="out", help="output folder (default ./out)")
 
     p = sub.add_parser("plan", help="solve the planned schedule up front; writes schedule.json")
     p.add_argument("problem")
-    p.add_argument("--steps", type=_positive_int("--steps"))
-    p.add_argument("--agents", type=_positive_int("--agents"))
-    p.add_argument("--mode", choices=("theorem1", "free"), default="theorem1")
+    _team_flags(p)
+    _add_choice(p, "--mode", MODES, "theorem1", "enforce Theorem 1 (default) or not")
     p.add_argument("--out", required=True, help="schedule.json path")
 
     p = sub.add_parser("compare", help="planned vs greedy (and peers) on the same ledger; writes comparison.json")
     p.add_argument("problem")
-    p.add_argument("--steps", type=_positive_int("--steps"))
-    p.add_argument("--agents", type=_positive_int("--agents"))
-    p.add_argument("--motion", choices=("paper", "mpc"), default="paper")
-    p.add_argument("--law", choices=("nearest", "gradient", "combined"), default="combined")
+    _team_flags(p)
+    _add_choice(p, "--motion", MOTIONS[:2], "paper", "motion of every schedule method (default paper)")
+    _add_choice(p, "--law", LAWS, "combined", "in-hole law of the paper (default combined)")
     p.add_argument("--peers", action="store_true", help="also run the SMC peer")
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--out", default="out", help="output folder (default ./out)")
 
     p = sub.add_parser("report", help="the paper report PDF")
     p.add_argument("problem")
-    p.add_argument("--steps", type=_positive_int("--steps"))
-    p.add_argument("--workers", type=_positive_int("--workers"), default=None,
+    p.add_argument("--steps", type=_positive_int, metavar="K", help="horizon K (default: the problem's run.steps)")
+    p.add_argument("--workers", type=_positive_int, default=None, metavar="N",
                    help="parallel processes for the report's runs (default: the cores)")
     p.add_argument("--out", required=True, help="PDF path")
 
@@ -95,11 +123,15 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("sweep", help="a parameter sweep on Dask")
     p.add_argument("sweep")
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--workers", type=_positive_int("--workers"), help="start a local cluster of N workers")
+    g.add_argument("--workers", type=_positive_int, metavar="N", help="start a local cluster of N workers")
     g.add_argument("--scheduler", help="address of an existing Dask scheduler")
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--out", required=True, help="output folder")
     return parser
+
+
+def _progress(args) -> bool | None:
+    return False if getattr(args, "quiet", False) else None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -128,41 +160,60 @@ def cmd_check(args) -> int:
 
 
 def cmd_run(args) -> int:
-    from .problem import load_problem
     from .io import check_writable
-    from .resources import MAX_CELLS
-    from .sim import simulate
+    from .problem import load_problem
     from .trace import write_run
 
     problem = load_problem(args.problem)
+    spec = _spec(args)
     check_writable(args.out, folder=True)
-    trace = simulate(problem, schedule=args.schedule, motion=args.motion, law=args.law, steps=args.steps,
-                     agents=args.agents, progress=False if args.quiet else None,
-                     schedule_options={"mode": args.mode, "rollout": args.look_ahead == "on"}
-                     if args.schedule == "planned" else None,
-                     max_cells=args.max_cells or MAX_CELLS)
+    trace = spec.run(problem, progress=_progress(args), max_cells=args.max_cells or MAX_CELLS)
     s = write_run(trace, args.out)
-    print(f"{s['schedule']}/{s['motion']}/{s['law']}: N={s['agents']} K={s['steps']} "
+    print(f"{spec.label}, law {s['law'] or '-'}: N={s['agents']} K={s['steps']} "
           f"V_final={s['V_final']:.4f} V_integral={s['V_integral']:.1f} first_hole={s['first_hole']} "
           f"wall={s['wall_seconds']:.2f}s -> {args.out}")
     return 0
 
 
 def cmd_plan(args) -> int:
+    from .io import check_writable, write_json_atomic
     from .problem import load_problem
-    from .schedule.planned import plan_command
+    from .schedule.plan import solve_plan
 
-    return plan_command(load_problem(args.problem), steps=args.steps, agents=args.agents, mode=args.mode,
-                        out=args.out)
+    problem = load_problem(args.problem)
+    check_writable(args.out, folder=False)
+    result = solve_plan(problem, args.steps, args.agents, args.mode)
+    if not result.feasible:   # nothing written
+        where = f"--steps {args.steps}" if args.steps is not None else f"{problem.source}: run.steps"
+        print(f"ergoplan: {where}: {result.message} (problem {problem.source}, N={result.agents})",
+              file=sys.stderr)
+        return 2
+    write_json_atomic(args.out, result.to_json())
+    s = result.solver
+    print(f"plan/{args.mode}: N={result.agents} K={result.steps} order={'-'.join(map(str, result.order))} "
+          f"visits={len(result.visits)} predicted V_integral={result.predicted_V_integral:.1f} "
+          f"solver={s['name']} {s['status']} in {s['solve_seconds']:.2f}s -> {args.out}")
+    return 0
 
 
 def cmd_compare(args) -> int:
-    from .compare import compare_command
+    from .compare import compare, format_table
+    from .io import check_writable, write_json_atomic
     from .problem import load_problem
+    from .trace import write_run
 
-    return compare_command(load_problem(args.problem), steps=args.steps, agents=args.agents,
-                           motion=args.motion, law=args.law, peers=args.peers, out=args.out,
-                           progress=False if args.quiet else None)
+    problem = load_problem(args.problem)
+    out = Path(args.out)
+    check_writable(out, folder=True)
+    comparison = compare(problem, args.steps, args.agents, motion=args.motion, law=args.law, peers=args.peers,
+                         progress=_progress(args), on_trace=lambda method, trace: write_run(trace, out / method))
+    write_json_atomic(out / "comparison.json", comparison)
+    print(format_table(comparison))
+    planned = next(m for m in comparison["methods"] if m["method"] == "planned-theorem1")
+    if planned["ratio_to_greedy"] is not None and math.isfinite(planned["ratio_to_greedy"]):
+        print(f"planned (theorem1) / greedy V_integral = {planned['ratio_to_greedy']:.3f} -> "
+              f"{out / 'comparison.json'}")
+    return 0
 
 
 def cmd_report(args) -> int:
@@ -175,18 +226,21 @@ def cmd_report(args) -> int:
 
 def cmd_animate(args) -> int:
     from .problem import load_problem
-    from .report.animate import animate_command
+    from .report.animate import animate
 
-    return animate_command(load_problem(args.problem), out=args.out, schedule=args.schedule, mode=args.mode,
-                           motion=args.motion, law=args.law, steps=args.steps, agents=args.agents,
-                           progress=False if args.quiet else None)
+    spec = _spec(args)
+    gif, trace = animate(load_problem(args.problem), spec, args.out, progress=_progress(args),
+                         max_cells=args.max_cells or MAX_CELLS)
+    print(f"animate: {gif.frames} frames, one every {gif.stride} steps, of {spec.label}, law "
+          f"{trace.law or '-'} N={trace.agents} K={trace.steps} -> {gif.path} ({gif.bytes / 1e6:.2f} MB)")
+    return 0
 
 
 def cmd_sweep(args) -> int:
     from .sweep import run_sweep
 
     result = run_sweep(args.sweep, args.out, workers=args.workers, scheduler=args.scheduler,
-                       progress=False if args.quiet else None)
+                       progress=_progress(args))
     failed = sum(1 for r in result["runs"] if r.get("error"))
     print(f"sweep: {len(result['runs'])} runs, {failed} failed -> {args.out}")
     return 0
@@ -202,10 +256,12 @@ def _command_line() -> str:
 
 def main(argv: list[str] | None = None) -> int:
     try:
-        args = build_parser().parse_args(argv)
+        args, unknown = build_parser().parse_known_args(argv)
+        if unknown:
+            raise FlagError(unknown[0], f"unknown for 'ergoplan {args.command}' (see ergoplan {args.command} --help)")
         return COMMANDS[args.command](args)
     except ErgoplanError as exc:
-        print(f"ergoplan: {_one_line(exc)}", file=sys.stderr)
+        print(f"ergoplan: {one_line(exc)}", file=sys.stderr)
         return exc.exit_code
     except KeyboardInterrupt:
         print("ergoplan: interrupted; no partial output was kept", file=sys.stderr)
@@ -217,12 +273,8 @@ def main(argv: list[str] | None = None) -> int:
             print("ergoplan: interrupted; no partial output was kept", file=sys.stderr)
             return 130
         # an internal failure: still one line, with the kind of error
-        print(f"ergoplan: internal error: {type(exc).__name__}: {_one_line(exc)}", file=sys.stderr)
+        print(f"ergoplan: internal error: {type(exc).__name__}: {one_line(exc)}", file=sys.stderr)
         return 1
-
-
-def _one_line(exc: BaseException) -> str:
-    return " ".join(str(exc).split())
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -49,3 +49,12 @@ class SolverError(ErgoplanError, RuntimeError):
     """A solver failed and no fallback applies; the message carries a hint."""
 
     exit_code = 1
+
+
+def one_line(exc: BaseException, *, kind: bool = False) -> str:
+    """The message of ``exc`` on one line (whitespace collapsed); ``kind``: prefixed with its type
+    unless ergoplan raised it on purpose (then the message already says what is wrong)."""
+    text = " ".join(str(exc).split())
+    if kind and not isinstance(exc, ErgoplanError):
+        return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+    return text

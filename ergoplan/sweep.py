@@ -49,18 +49,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .errors import ErgoplanError, FlagError
-from .problem import Problem, _Checker, _show, load_problem, read_file, toml_document
+from .errors import FlagError, one_line
 from .io import json_bytes, progress_bar, write_files_atomic
-from .options import LAWS
+from .options import LAWS, MODES, MOTIONS, SCHEDULES, RunSpec
+from .problem import Problem, _Checker, _show, load_problem, read_file, toml_document
 from .trace import write_run
 
-GRID_CHOICES = {
-    "schedule": ("greedy", "planned"),
-    "motion": ("paper", "mpc", "smc"),
-    "law": LAWS,
-    "mode": ("theorem1", "free"),
-}
+GRID_CHOICES = {"schedule": SCHEDULES[:2], "motion": MOTIONS, "law": LAWS, "mode": MODES}
 GRID_DEFAULTS = {"schedule": ("greedy",), "motion": ("paper",), "law": ("combined",), "mode": ("theorem1",)}
 _TOP = {"problem", "steps", "grid"}
 _GRID = {"problem", "agents", *GRID_CHOICES}
@@ -69,30 +64,25 @@ RUN_FIELDS = ("name", "problem_file", "agents", "schedule", "motion", "law", "mo
 
 
 @dataclass(frozen=True)
-class RunSpec:
-    """One run of a sweep: the arguments of ``ergoplan run``. ``steps`` in steps, ``agents`` the first N starts."""
+class SweepRun:
+    """One run of a sweep: a problem file and the run's arguments."""
 
     problem_file: str        # as written in the sweep file (resolved against it in Sweep.problems)
-    agents: int
-    schedule: str            # greedy | planned | none (smc)
-    motion: str              # paper | mpc | smc
-    law: str | None          # None for smc
-    mode: str | None         # planned only
-    steps: int
+    spec: RunSpec
 
     @property
     def name(self) -> str:
         """Folder name under DIR/runs/: ``<problem stem>-N<agents>-<schedule>[-<mode>]-<motion>[-<law>]``."""
-        stem = Path(self.problem_file).stem
-        if self.motion == "smc":
-            return f"{stem}-N{self.agents}-smc"
-        sched = self.schedule if self.mode is None else f"{self.schedule}-{self.mode}"
-        return f"{stem}-N{self.agents}-{sched}-{self.motion}-{self.law}"
+        stem, spec = Path(self.problem_file).stem, self.spec
+        if spec.motion == "smc":
+            return f"{stem}-N{spec.agents}-smc"
+        return f"{stem}-N{spec.agents}-{spec.schedule_method}-{spec.motion}-{spec.law}"
 
     def identity(self) -> dict:
-        return {"name": self.name, "problem_file": self.problem_file, "agents": self.agents,
-                "schedule": self.schedule, "motion": self.motion, "law": self.law, "mode": self.mode,
-                "steps": self.steps}
+        spec = self.spec
+        return {"name": self.name, "problem_file": self.problem_file, "agents": spec.agents,
+                "schedule": spec.schedule, "motion": spec.motion, "law": spec.law, "mode": spec.mode,
+                "steps": spec.steps}
 
 
 @dataclass(frozen=True)
@@ -100,8 +90,8 @@ class Sweep:
     """A validated sweep file: the runs in order, and the Problem of every problem file they use."""
 
     source: str
-    runs: tuple[RunSpec, ...]
-    problems: dict[str, Problem] = field(default_factory=dict)   # keyed by RunSpec.problem_file
+    runs: tuple[SweepRun, ...]
+    problems: dict[str, Problem] = field(default_factory=dict)   # keyed by SweepRun.problem_file
 
 
 # ---------------------------------------------------------------------------------------------
@@ -150,7 +140,7 @@ def sweep_from_dict(doc: dict, source: str, base: str | Path = ".") -> Sweep:
     else:
         raise ck.fail("grid", f"found {_show(grid)}, expected a [grid] table or [[grid]] tables of lists to cross")
 
-    runs: dict[tuple, RunSpec] = {}
+    runs: dict[tuple, SweepRun] = {}
     for where, block in blocks:
         ck.known(block, _GRID, where)
         files = ([problem_at(v, f"{where}.problem[{i}]") for i, v in
@@ -181,9 +171,8 @@ def sweep_from_dict(doc: dict, source: str, base: str | Path = ".") -> Sweep:
             problem = problems[f]
             k = problem.run.steps if steps is None else steps
             for n in (agents or [problem.team_size]):
-                for spec in _cross(f, n, k, lists):
-                    key = (spec.problem_file, spec.agents, spec.schedule, spec.motion, spec.law, spec.mode, spec.steps)
-                    runs.setdefault(key, spec)
+                for run in _cross(f, n, k, lists):
+                    runs.setdefault((run.problem_file, run.spec), run)
     stems: dict[str, str] = {}
     for f in problems:   # the stem names the run folders, so two files may not share one
         other = stems.setdefault(Path(f).stem, f)
@@ -206,18 +195,12 @@ def _list(ck: _Checker, value: Any, name: str) -> list:
     return value
 
 
-def _cross(problem_file: str, agents: int, steps: int, lists: dict) -> list[RunSpec]:
-    """The runs of one (problem, agents) cell of a block, meaningless combinations collapsed."""
-    out = []
-    for motion in lists["motion"]:
-        if motion == "smc":
-            out.append(RunSpec(problem_file, agents, "none", "smc", None, None, steps))
-            continue
-        for schedule in lists["schedule"]:
-            for law in lists["law"]:
-                for mode in (lists["mode"] if schedule == "planned" else (None,)):
-                    out.append(RunSpec(problem_file, agents, schedule, motion, law, mode, steps))
-    return out
+def _cross(problem_file: str, agents: int, steps: int, lists: dict) -> list[SweepRun]:
+    """The runs of one (problem, agents) cell of a block; RunSpec collapses meaningless combinations
+    (the SMC peer has no schedule, law or mode; greedy no mode), repeats are dropped by the caller."""
+    return [SweepRun(problem_file, RunSpec(schedule, motion, law, mode, True, agents, steps))
+            for motion in lists["motion"] for schedule in lists["schedule"] for law in lists["law"]
+            for mode in (lists["mode"] if schedule == "planned" else (None,))]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -226,26 +209,18 @@ def _cross(problem_file: str, agents: int, steps: int, lists: dict) -> list[RunS
 def execute_run(problem: Problem, spec: RunSpec):
     """Simulate one run as ``ergoplan run`` would. Returns (Trace, None), or (None, error dict) on failure:
     the failure never propagates, so one bad run cannot stop a sweep."""
-    from .sim import simulate
-
     try:
-        trace = simulate(problem, schedule=spec.schedule, motion=spec.motion, law=spec.law,
-                         steps=spec.steps, agents=spec.agents, progress=False,
-                         schedule_options={"mode": spec.mode} if spec.schedule == "planned" else None)
-        return trace, None
+        return spec.run(problem), None
     except Exception as exc:  # noqa: BLE001 - reported in the run's row
         return None, _error(exc)
 
 
 def _error(exc: BaseException) -> dict:
-    text = " ".join(str(exc).split())
-    if not isinstance(exc, ErgoplanError):
-        text = f"{type(exc).__name__}: {text}" if text else type(exc).__name__
-    return {"error": text, "error_type": type(exc).__name__}
+    return {"error": one_line(exc, kind=True), "error_type": type(exc).__name__}
 
 
-def _row(spec: RunSpec, summary: dict | None, error: dict | None) -> dict:
-    row = spec.identity()
+def _row(run: SweepRun, summary: dict | None, error: dict | None) -> dict:
+    row = run.identity()
     if summary is not None:
         for key, value in summary.items():
             if key == "visits":
@@ -277,16 +252,16 @@ def run_sweep(sweep_path: str | Path, out_dir: str | Path, workers: int | None =
     rows: list[dict | None] = [None] * len(sweep.runs)
 
     def finish(i: int, trace, error: dict | None) -> None:
-        spec = sweep.runs[i]
-        summary = write_run(trace, out_dir / "runs" / spec.name) if trace is not None else None
-        rows[i] = _row(spec, summary, error)
+        run = sweep.runs[i]
+        summary = write_run(trace, out_dir / "runs" / run.name) if trace is not None else None
+        rows[i] = _row(run, summary, error)
 
     # a redraw per finished run (runs are seconds apart, so no throttling is needed)
     bar = progress_bar(len(sweep.runs), progress, unit="run", mininterval=0, miniters=1)
     try:
         if workers is None and scheduler is None:
-            for i, spec in enumerate(sweep.runs):
-                finish(i, *execute_run(sweep.problems[spec.problem_file], spec))
+            for i, run in enumerate(sweep.runs):
+                finish(i, *execute_run(sweep.problems[run.problem_file], run.spec))
                 if bar is not None:
                     bar.update(1)
         else:
@@ -316,14 +291,13 @@ def _run_distributed(sweep: Sweep, workers: int | None, scheduler: str | None, f
             try:
                 client = stack.enter_context(Client(scheduler, timeout=10))
             except (OSError, ValueError, TypeError) as exc:
-                raise FlagError("--scheduler", f"cannot connect to {scheduler!r} "
-                                               f"({' '.join(str(exc).split()) or type(exc).__name__})") from None
+                raise FlagError("--scheduler", f"cannot connect to {scheduler!r} ({one_line(exc, kind=True)})") from None
         tag = uuid.uuid4().hex[:8]
         futures = {}
-        for i, spec in enumerate(sweep.runs):
+        for i, run in enumerate(sweep.runs):
             # larger teams first (longest-processing-time first shortens the tail on few workers)
-            fut = client.submit(execute_run, sweep.problems[spec.problem_file], spec, pure=False,
-                                key=f"ergoplan-{tag}-{i}-{spec.name}", priority=spec.agents * spec.steps)
+            fut = client.submit(execute_run, sweep.problems[run.problem_file], run.spec, pure=False,
+                                key=f"ergoplan-{tag}-{i}-{run.name}", priority=run.spec.agents * run.spec.steps)
             futures[fut] = i
         for fut in as_completed(futures):
             i = futures[fut]

@@ -1,14 +1,14 @@
 """``ergoplan compare``: every method on the same problem and ledger, comparison.json's format, the
-per-method run files, the ratio to greedy, and a missing peer reported as an error row."""
+per-method run files, the ratio to greedy, the peer row."""
 from __future__ import annotations
 
 import json
-import sys
 
 import numpy as np
 import pytest
 
-from ergoplan.compare import compare, compare_command, format_table
+from ergoplan.cli import main
+from ergoplan.compare import compare, format_table
 
 STEPS = 300
 
@@ -21,10 +21,13 @@ def tiny():
 
 
 @pytest.fixture(scope="module")
-def written(tiny, tmp_path_factory):
+def written(tmp_path_factory):
+    from tests.conftest import TINY_TOML
     out = tmp_path_factory.mktemp("cmp")
-    assert compare_command(tiny, STEPS, 2, "paper", "combined", False, out, False) == 0
-    return out, json.loads((out / "comparison.json").read_text())
+    src = out / "tiny.toml"
+    src.write_text(TINY_TOML)
+    assert main(["compare", str(src), "--steps", str(STEPS), "--agents", "2", "--quiet", "--out", str(out / "o")]) == 0
+    return out / "o", json.loads((out / "o" / "comparison.json").read_text())
 
 
 def test_comparison_json_has_the_issue_format(written):
@@ -57,21 +60,19 @@ def test_ratio_and_files_recomputed_from_the_traces(written):
 def test_the_same_run_as_simulate(tiny, written):
     from ergoplan.sim import simulate
     _, doc = written
-    again = simulate(tiny, schedule="planned", steps=STEPS, agents=2, progress=False,
-                     schedule_options={"mode": "theorem1"}).summary()
+    again = simulate(tiny, schedule="planned", mode="theorem1", steps=STEPS, agents=2, progress=False).summary()
     row = doc["methods"][1]
     assert again["V_integral"] == row["V_integral"]
     assert [v["depart"] for v in again["visits"]] == [v["depart"] for v in row["visits"]]
     assert all(v["theorem1_ok"] for v in row["visits"] if v["complete"])
 
 
-def test_missing_peer_is_an_error_row(tiny, monkeypatch):
-    monkeypatch.setitem(sys.modules, "ergoplan.motion.smc", None)   # import of the peer fails
+def test_peer_row_has_no_schedule_and_its_own_ratio(tiny):
     doc = compare(tiny, 120, 2, peers=True, progress=False)
     peer = doc["methods"][-1]
-    assert peer["method"] == "smc" and "ergoplan.motion.smc" in peer["error"] and peer["ratio_to_greedy"] is None
-    table = format_table(doc)
-    assert "smc" in table and "error: ModuleNotFoundError" in table
+    assert peer["method"] == "smc" and peer["schedule"] == "none" and peer["law"] is None
+    assert peer["ratio_to_greedy"] == pytest.approx(peer["V_integral"] / doc["methods"][0]["V_integral"], rel=1e-12)
+    assert "smc" in format_table(doc)
     json.dumps(doc, allow_nan=False)
 
 

@@ -117,7 +117,7 @@ def test_every_class_of_bad_file_is_one_line_exit_2_and_writes_nothing(case, tmp
     (["run", "{p}", "--steps", "1e3"], "--steps"),
     (["run", "{p}", "--schedule", "random"], "--schedule"),
     (["run", "{p}", "--motion", "teleport"], "--motion"),
-    (["run", "{p}", "--bogus"], "unrecognized"),
+    (["run", "{p}", "--bogus"], "--bogus: unknown"),
     (["run"], "problem"),
     (["frobnicate"], "command"),
     (["run", "{missing}"], "no such file"),

@@ -22,7 +22,8 @@ from ergoplan.density import DensityLedger, Grid  # noqa: E402
 from ergoplan.errors import FlagError  # noqa: E402
 from ergoplan.report import build_report  # noqa: E402
 from ergoplan.report import figures as F  # noqa: E402
-from ergoplan.report.animate import MAX_GIF_BYTES, animate_command, frame_stride, frame_steps  # noqa: E402
+from ergoplan.options import RunSpec  # noqa: E402
+from ergoplan.report.animate import MAX_GIF_BYTES, animate, frame_stride, frame_steps  # noqa: E402
 from ergoplan.report.claims import (  # noqa: E402
     NOT_REPRODUCED, PARTLY, REPRODUCED, claim_combined_beats_nearest, claim_keeps_decreasing,
     claim_more_agents, claim_theorem1, window_means)
@@ -427,9 +428,12 @@ def test_frame_stride_bounds_the_size():
 def test_animate_tiny(tmp_path, capsys):
     from PIL import Image
 
-    problem = parse_problem(TINY, "tiny.toml")
+    from ergoplan.cli import main
+
+    src = tmp_path / "tiny.toml"
+    src.write_text(TINY)
     out = tmp_path / "tiny.gif"
-    assert animate_command(problem, out, steps=40, agents=3, progress=False) == 0
+    assert main(["animate", str(src), "--steps", "40", "--agents", "3", "--quiet", "--out", str(out)]) == 0
     with Image.open(out) as im:
         frames = im.n_frames
         assert im.size[0] > 100 and im.size[1] > 100
@@ -437,9 +441,9 @@ def test_animate_tiny(tmp_path, capsys):
     assert frames == len(frame_steps(40, stride)) > 1
     assert out.stat().st_size < MAX_GIF_BYTES
     assert f"{frames} frames" in capsys.readouterr().out
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["tiny.gif"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["tiny.gif", "tiny.toml"]
     with pytest.raises(FlagError, match="--out"):
-        animate_command(problem, tmp_path / "tiny.png", steps=10, progress=False)
+        animate(parse_problem(TINY, "tiny.toml"), RunSpec(steps=10), tmp_path / "tiny.png")
 
 
 # ---------------------------------------------------------------------------------------------

@@ -13,7 +13,8 @@ import pytest
 
 from ergoplan import load_problem, simulate
 from ergoplan.cli import main
-from ergoplan.sweep import RunSpec, load_sweep, run_sweep
+from ergoplan.options import RunSpec
+from ergoplan.sweep import SweepRun, load_sweep, run_sweep
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -91,7 +92,7 @@ law = ["combined"]
 [[grid]]            # all defaults: every start, greedy, paper, combined
 """)
     sweep = load_sweep(path)
-    got = [(r.agents, r.schedule, r.motion, r.law, r.mode, r.steps) for r in sweep.runs]
+    got = [(r.spec.agents, r.spec.schedule, r.spec.motion, r.spec.law, r.spec.mode, r.spec.steps) for r in sweep.runs]
     want = []
     for n in (1, 3):   # the first block, in its order: motion → schedule → law → mode, per agents value
         want += [(n, "greedy", "paper", "nearest", None, 500), (n, "greedy", "paper", "combined", None, 500),
@@ -106,13 +107,13 @@ law = ["combined"]
 
 def test_fig4_sweep_file_lists_the_papers_runs_plus_planned_and_smc():
     sweep = load_sweep(ROOT / "problems" / "paper_fig4.sweep.toml")
-    got = {(r.agents, r.schedule, r.motion, r.law) for r in sweep.runs}
+    got = {(r.spec.agents, r.spec.schedule, r.spec.motion, r.spec.law) for r in sweep.runs}
     fig4 = {(1, "greedy", "paper", "nearest"), (1, "greedy", "paper", "combined"),
             (3, "greedy", "paper", "combined"), (5, "greedy", "paper", "combined"),
             (8, "greedy", "paper", "combined")}
     extra = {(n, "planned", "paper", "combined") for n in (1, 3, 5, 8)} | {(n, "none", "smc", None) for n in (1, 3, 5, 8)}
     assert got == fig4 | extra and len(sweep.runs) == len(got)
-    assert {r.steps for r in sweep.runs} == {10000}
+    assert {r.spec.steps for r in sweep.runs} == {10000}
 
 
 def _check_against_serial(out: Path, expected: dict):
@@ -127,7 +128,7 @@ def _check_against_serial(out: Path, expected: dict):
         assert np.array_equal(data["V"], trace.V)                      # bit-identical
         assert np.array_equal(data["positions"], trace.positions)
         assert row["V_integral"] == float(trace.V.sum()) and row["V_final"] == float(trace.V[-1])
-        assert (row["agents"], row["steps"], row["motion"]) == (spec.agents, STEPS, spec.motion)
+        assert (row["agents"], row["steps"], row["motion"]) == (spec.spec.agents, STEPS, spec.spec.motion)
         assert "error" not in row
         summary = json.loads((out / "runs" / spec.name / "summary.json").read_text())
         assert summary["V_integral"] == row["V_integral"] and row["n_visits"] == len(summary["visits"])
@@ -157,8 +158,8 @@ def test_sweep_on_two_workers_equals_serial_runs(files):
         if spec.problem_file == "huge.toml":
             expected[spec] = None
             continue
-        expected[spec] = simulate(tiny, schedule=spec.schedule, motion=spec.motion, law=spec.law,
-                                  agents=spec.agents, steps=STEPS, progress=False)
+        expected[spec] = simulate(tiny, schedule=spec.spec.schedule, motion=spec.spec.motion, law=spec.spec.law or "combined",
+                                  agents=spec.spec.agents, steps=STEPS, progress=False)
 
     result = run_sweep(files / "s.sweep.toml", files / "dask", workers=2, progress=False)
     assert result["workers"] == 2
@@ -269,7 +270,7 @@ def test_a_bad_problem_named_by_a_sweep_is_reported_with_its_own_file_and_field(
 
 
 @pytest.mark.parametrize("args, message", [
-    (["{sweep}", "--agents", "3"], "unrecognized arguments"),
+    (["{sweep}", "--agents", "3"], "ergoplan: --agents: unknown for 'ergoplan sweep'"),
     (["{sweep}", "--workers", "2", "--scheduler", "tcp://127.0.0.1:1"], "not allowed with argument"),
     (["{sweep}", "--scheduler", "nonsense:://x"], "--scheduler: cannot connect to 'nonsense:://x'"),
     (["{bad}"], "grid.law[1]: found the string 'fastest'"),
@@ -286,6 +287,6 @@ def test_cli_subprocess_exit_2_one_line(tmp_path, args, message):
 
 
 def test_runspec_names_are_the_run_folders():
-    spec = RunSpec("problems/paper_4holes.toml", 3, "planned", "paper", "combined", "free", 10000)
-    assert spec.name == "paper_4holes-N3-planned-free-paper-combined"
-    assert RunSpec("p.toml", 8, "none", "smc", None, None, 10).name == "p-N8-smc"
+    run = SweepRun("problems/paper_4holes.toml", RunSpec("planned", "paper", "combined", "free", agents=3, steps=10000))
+    assert run.name == "paper_4holes-N3-planned-free-paper-combined"
+    assert SweepRun("p.toml", RunSpec("greedy", "smc", "nearest", agents=8, steps=10)).name == "p-N8-smc"

@@ -8,13 +8,16 @@ written under a temporary name and renamed, so a failed run leaves nothing behin
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from pathlib import Path
-
 
 from ..density import DensityLedger, Grid
 from ..errors import FlagError
+from ..io import atomic_path, check_writable, progress_bar
+from ..options import RunSpec
 from ..problem import Problem
-from ..io import atomic_path, progress_bar
+from ..resources import MAX_CELLS
+from ..trace import Trace
 from . import figures as F
 from .runs import downsample
 
@@ -121,25 +124,24 @@ def render_gif(grid: Grid, trace, out: Path, stride: int, progress: bool | None 
     return len(ks)
 
 
-def animate_command(problem: Problem, out: str | Path, schedule: str = "greedy", mode: str = "theorem1",
-                    motion: str = "paper", law: str = "combined", steps: int | None = None,
-                    agents: int | None = None, progress: bool | None = None) -> int:
-    """Simulate one run (the flags of ``ergoplan run``) and write its GIF to ``out``; exit code 0."""
-    from ..sim import simulate
+@dataclass(frozen=True)
+class Animation:
+    path: Path
+    frames: int
+    stride: int      # steps between frames
+    bytes: int
 
+
+def animate(problem: Problem, spec: RunSpec, out: str | Path, progress: bool | None = None,
+            max_cells: int = MAX_CELLS) -> tuple[Animation, "Trace"]:
+    """Simulate ``spec`` (the flags of ``ergoplan run``) and write its GIF to ``out``."""
     out = Path(out)
     if out.suffix.lower() != ".gif":
         raise FlagError("--out", f"found {str(out)!r}, expected a path ending in .gif")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    trace = simulate(problem, schedule=schedule, motion=motion, law=law, steps=steps, agents=agents,
-                     progress=progress, schedule_options={"mode": mode} if schedule == "planned" else None)
+    check_writable(out, folder=False)
+    trace = spec.run(problem, progress=progress, max_cells=max_cells)
     grid = Grid.from_problem(problem)
     width, height = int(FIGSIZE[0] * DPI), int(FIGSIZE[1] * DPI)
     stride = frame_stride(trace.steps, width, height)
     frames = render_gif(grid, trace, out, stride, progress)
-    size = out.stat().st_size
-    print(f"animate: {frames} frames, one every {stride} steps, of {trace.schedule}/{trace.motion}/"
-          f"{trace.law or '-'} N={trace.agents} K={trace.steps} -> {out} ({size / 1e6:.2f} MB)")
-    return 0
-
-
+    return Animation(out, frames, stride, out.stat().st_size), trace

@@ -2,7 +2,7 @@
 
 Every number of the report comes from these runs: each one is an ordinary ``ergoplan.simulate`` call
 whose summary.json and trace.npz are written into the report's runs folder. A method that raises
-(its module not written yet, a solver failure, too few starts) is kept as a ``RunResult`` with an
+(a solver failure, too few starts) is kept as a ``RunResult`` with an
 ``error`` — the report shows it as "not available: <reason>" instead of failing.
 
 Each run is its own process (at most ``workers`` at a time), which writes its folder and
@@ -26,6 +26,8 @@ from pathlib import Path
 import numpy as np
 
 from ..density import DensityLedger, Grid
+from ..errors import one_line
+from ..options import RunSpec
 from ..problem import Problem
 from ..io import write_json_atomic
 
@@ -36,51 +38,18 @@ PAPER_SNAPSHOTS = (20, 2000, 5000, 7500, 10_000)
 FIG4_TEAMS = (1, 3, 5, 8)
 
 
-@dataclass(frozen=True)
-class RunSpec:
-    """One simulation of the report: ``ergoplan.simulate(problem, **spec.simulate_kwargs())``."""
-
-    key: str                 # folder name in the runs folder
-    label: str               # legend / table label
-    schedule: str            # greedy | planned | none
-    motion: str              # paper | mpc | smc
-    law: str | None          # nearest | gradient | combined (None for the SMC peer)
-    agents: int              # N
-    steps: int               # K
-    mode: str | None = None  # planned schedule: theorem1 | free
-
-    def simulate_kwargs(self) -> dict:
-        kw = {"schedule": self.schedule, "motion": self.motion, "law": self.law or "combined",
-              "steps": self.steps, "agents": self.agents, "progress": False}
-        if self.mode is not None:
-            kw["schedule_options"] = {"mode": self.mode}
-        return kw
-
-    @property
-    def cost(self) -> float:
-        """Rough relative cost, to start the long runs first."""
-        base = {"mpc": 100.0, "smc": 10.0}.get(self.motion, 1.0)
-        if self.schedule == "planned" and self.motion == "paper":
-            base = 50.0   # the look-ahead: ~400 simulations of the rest of the run on the paper scenario
-        return base * self.agents * self.steps
-
-
 def make_spec(schedule: str, motion: str, law: str | None, agents: int, steps: int,
               mode: str | None = None, label: str | None = None) -> RunSpec:
-    if motion == "smc":
-        schedule, law, mode = "none", None, None
-    sched = schedule if mode is None else f"{schedule}-{mode}"
-    key = f"{sched}_{motion}_{law or 'none'}_N{agents}"
-    if label is None:
-        label = method_label(schedule, motion, mode)
-    return RunSpec(key, label, schedule, motion, law, agents, steps, mode)
+    """One run of the report (``label``: its legend label, default the method's)."""
+    return RunSpec(schedule, motion, law if motion != "smc" else None, mode, True, agents, steps, label=label or "")
 
 
-def method_label(schedule: str, motion: str, mode: str | None) -> str:
-    if motion == "smc":
-        return "SMC peer (Fourier)"
-    name = "greedy" if schedule == "greedy" else f"planned {mode}"
-    return name + (" + MPC" if motion == "mpc" else "")
+def run_cost(spec: RunSpec) -> float:
+    """Rough relative cost, to start the long runs first."""
+    base = {"mpc": 100.0, "smc": 10.0}.get(spec.motion, 1.0)
+    if spec.schedule == "planned" and spec.motion == "paper":
+        base = 50.0   # the look-ahead simulates the rest of the run many times
+    return base * spec.agents * spec.steps
 
 
 @dataclass(frozen=True)
@@ -117,16 +86,11 @@ def scaled_snapshots(steps: int) -> tuple[int, ...]:
     return tuple(min(steps, max(1, int(round(k * steps / PAPER_K)))) for k in PAPER_SNAPSHOTS)
 
 
-#: The comparison's methods: name → (schedule, motion, planned mode). Greedy is the baseline.
-METHODS = {
-    "greedy": ("greedy", "paper", None),
-    "planned-theorem1": ("planned", "paper", "theorem1"),
-    "planned-free": ("planned", "paper", "free"),
-    "greedy-mpc": ("greedy", "mpc", None),
-    "planned-theorem1-mpc": ("planned", "mpc", "theorem1"),
-    "planned-free-mpc": ("planned", "mpc", "free"),
-    "smc": ("none", "smc", None),
-}
+#: The comparison's methods, by ``RunSpec.method``. Greedy is the baseline.
+METHODS = {spec.method: spec for spec in (
+    RunSpec("greedy"), RunSpec("planned", mode="theorem1"), RunSpec("planned", mode="free"),
+    RunSpec("greedy", "mpc"), RunSpec("planned", "mpc", mode="theorem1"), RunSpec("planned", "mpc", mode="free"),
+    RunSpec(motion="smc"))}
 
 
 def plan_runs(problem: Problem, steps: int | None = None, *, methods=None) -> ReportPlan:
@@ -147,8 +111,7 @@ def plan_runs(problem: Problem, steps: int | None = None, *, methods=None) -> Re
 
     compare = []
     for name in names:
-        schedule, motion, mode = METHODS[name]
-        compare.append(add(make_spec(schedule, motion, "combined", team, K, mode=mode)))
+        compare.append(add(METHODS[name].with_team(team, K)))
 
     fig4, labels, skipped = [], [], []
     teams = sorted(set(FIG4_TEAMS) | {team})  # the comparison's team too, when it is not the paper's 3
@@ -192,15 +155,14 @@ class RunResult:
 def run_one(problem: Problem, spec: RunSpec, runs_dir: str | Path) -> None:
     """Run ``spec`` and write ``runs_dir/spec.key/``: summary.json and trace.npz, or error.json
     when the method raises (shown in the report as "not available: <reason>")."""
-    from ..sim import simulate
     from ..trace import write_run
 
     t0 = time.perf_counter()
     folder = Path(runs_dir) / spec.key
     try:
-        trace = simulate(problem, **spec.simulate_kwargs())
+        trace = spec.run(problem)
     except Exception as exc:
-        reason = f"{type(exc).__name__}: {' '.join(str(exc).split())}"
+        reason = f"{type(exc).__name__}: {one_line(exc)}"
         write_json_atomic(folder / "error.json", {"key": spec.key, "error": reason,
                                                   "elapsed": time.perf_counter() - t0})
         return
@@ -257,7 +219,7 @@ def default_budgets(steps: int) -> tuple[float, float]:
 def run_order(spec: RunSpec) -> tuple:
     """The paper-law runs first (seconds each; Figs. 3-4 and the schedules need them), longest first;
     the MPC runs (minutes each) after them, so a time budget can only cut MPC short."""
-    return (spec.motion == "mpc", -spec.cost)
+    return (spec.motion == "mpc", -run_cost(spec))
 
 
 def run_all(problem: Problem, specs, runs_dir: str | Path, *, workers: int | None = None,

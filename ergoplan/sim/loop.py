@@ -20,13 +20,17 @@ from ..trace import Trace
 from .mission import Mission
 
 
-def make_schedule(name: str, problem: Problem, grid: Grid, n_agents: int, steps: int, **options):
+def make_schedule(name: str, problem: Problem, grid: Grid, n_agents: int, steps: int, *,
+                  mode: str = "theorem1", look_ahead: bool = True, **options):
+    """The schedule ``name`` (None for "none"); ``options`` are PlanSettings fields of the planned one."""
     if name == "greedy":
         from ..schedule.greedy import GreedySchedule
         return GreedySchedule.from_problem(problem, grid)
     if name == "planned":
         from ..schedule.planned import PlannedSchedule
-        return PlannedSchedule.from_problem(problem, grid, n_agents, steps, **options)
+        if not look_ahead:
+            options = {**options, "rollout": False}
+        return PlannedSchedule.from_problem(problem, grid, n_agents, steps, mode=mode, **options)
     if name == "none":
         return None
     raise FlagError("--schedule", f"found {name!r}, expected one of {', '.join(SCHEDULES)}")
@@ -48,14 +52,16 @@ def make_motion(name: str, problem: Problem, grid: Grid, n_agents: int, law: str
 
 
 def simulate(problem: Problem, *, schedule: str = "greedy", motion: str = "paper", law: str = "combined",
+             mode: str = "theorem1", look_ahead: bool = True,
              steps: int | None = None, agents: int | None = None, progress: bool | None = None,
              schedule_options: dict | None = None, motion_options: dict | None = None,
              max_cells: int = MAX_CELLS, ledger_class=DensityLedger) -> Trace:
     """Run one mission on ``problem`` and return its Trace.
 
     ``steps`` (K) and ``agents`` (N, the first N starts) default to the problem file's (run.steps,
-    agents.team). The SMC peer
-    (``motion="smc"``) has no schedule; ``schedule`` is then ignored and reported as "none".
+    agents.team). ``mode`` (theorem1 | free) and ``look_ahead`` apply to the planned schedule;
+    ``schedule_options`` are further PlanSettings fields of it, ``motion_options`` MPCConfig fields.
+    The SMC peer (``motion="smc"``) has no schedule; ``schedule`` is then ignored and reported as "none".
     ``progress``: a tqdm bar on stderr (default: when stderr is a terminal). ``ledger_class`` swaps
     the density core for a drop-in reimplementation (the benchmark's numpy baseline).
     """
@@ -69,7 +75,7 @@ def simulate(problem: Problem, *, schedule: str = "greedy", motion: str = "paper
     check_resources(problem, K, N, max_cells=max_cells)
     grid = Grid.from_problem(problem)
     ledger = ledger_class(grid, N, max_steps=K)
-    sched = make_schedule(schedule, problem, grid, N, K, **(schedule_options or {}))
+    sched = make_schedule(schedule, problem, grid, N, K, mode=mode, look_ahead=look_ahead, **(schedule_options or {}))
     mover = make_motion(motion, problem, grid, N, law or "combined", **(motion_options or {}))
 
     V = np.empty(K + 1)
