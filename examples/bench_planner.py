@@ -21,7 +21,7 @@ sys.path.insert(0, str(ROOT))
 
 from ergoplan.compare import compare  # noqa: E402
 from ergoplan.problem import load_problem  # noqa: E402
-from ergoplan.schedule.planned import solve_plan  # noqa: E402
+from ergoplan.schedule.plan import solve_plan  # noqa: E402
 
 SOLVE_CASES = [("problems/paper_4holes.toml", 3, 1.0), ("problems/eight_holes.toml", 3, 10.0)]
 RUN_CASES = [("problems/paper_4holes.toml", 3, None), ("problems/fig2_3holes.toml", None, None),

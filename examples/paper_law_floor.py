@@ -29,7 +29,7 @@ sys.path.insert(0, str(ROOT))
 from ergoplan.density.grid import Grid  # noqa: E402
 from ergoplan.density.ledger import DensityLedger  # noqa: E402
 from ergoplan.problem import load_problem  # noqa: E402
-from ergoplan.schedule.planned import PlannedSchedule  # noqa: E402
+from ergoplan.schedule.rollout import Continuations, DwellPolicy, run_to_horizon  # noqa: E402
 from ergoplan.parallel import fork_workers, run_tasks  # noqa: E402
 from ergoplan.sim import simulate  # noqa: E402
 from ergoplan.sim.loop import make_motion  # noqa: E402
@@ -58,19 +58,17 @@ def split_late(problem, grid, trace) -> dict:
     return {"omega1_excess": r[0], "hole_mass_mismatch": r[1], "hole_shape_error": r[2], "omega1_shape": r[3]}
 
 
-def look_ahead(problem, grid, n_agents, steps, tour, mode: str) -> PlannedSchedule:
-    """A planned schedule on ``tour`` whose look-ahead continuations this script runs: ``("dwells", D)``
-    gives the n-th visit handed to it D[n] team-mean steps (Theorem 1 kept in theorem1 mode), then
-    Algorithm 1's rule — the very policies the look-ahead simulates."""
-    sched = PlannedSchedule.from_problem(problem, grid, n_agents, steps, mode)
-    sched.tour = tuple(tour)
-    return sched
+def dwells_decider(continuations: Continuations, dwells):
+    """A fresh decider of the look-ahead's ``DwellPolicy(dwells)``: the n-th visit it is handed lasts
+    dwells[n] team-mean steps (Theorem 1 kept in theorem1 mode), then Algorithm 1's rule — the very
+    policy the look-ahead simulates."""
+    return continuations.decider(DwellPolicy(tuple(dwells)))
 
 
-def _until_visit(mission, policy, visit: int, steps: int):
-    """Advance ``mission`` by ``policy`` until visit ``visit`` (0-based) begins, or to the horizon."""
+def _until_visit(mission, decide, visit: int, steps: int):
+    """Advance ``mission`` by the decider ``decide`` until visit ``visit`` (0-based) begins, or to the horizon."""
     while mission.k < steps and len(mission.tracker.visits) < visit:
-        mission.advance(policy.decide(mission.k, mission.ledger, mission.tracker))
+        mission.advance(decide(mission.k, mission.ledger, mission.tracker))
     return mission
 
 
@@ -85,14 +83,14 @@ def start(problem, grid, n_agents, steps, tour) -> Mission:
 def periodic_search(problem, grid, n_agents, steps, tour, workers) -> dict:
     """Coordinate search over a fixed dwell per hole (no Theorem 1), scored by the late mean of V_k."""
     base = start(problem, grid, n_agents, steps, tour)
-    sched = look_ahead(problem, grid, n_agents, steps, tour, "free")
+    continuations = Continuations(problem, grid, "free", tour)
 
     def late_mean(pattern):
         m = base.clone()
         V = [m.V]
-        policy = sched._policy(("dwells", tuple(pattern[tour[n % len(tour)] - 1] for n in range(steps))))
+        decide = dwells_decider(continuations, (pattern[tour[n % len(tour)] - 1] for n in range(steps)))
         while m.k < steps:
-            V.append(m.advance(policy.decide(m.k, m.ledger, m.tracker)))
+            V.append(m.advance(decide(m.k, m.ledger, m.tracker)))
         return float(np.mean(V[LATE:]))
 
     w = np.asarray(problem.weights)
@@ -114,12 +112,12 @@ def periodic_search(problem, grid, n_agents, steps, tour, workers) -> dict:
 def local_search(problem, grid, n_agents, steps, tour, dwells, workers) -> dict:
     """One forward pass: each visit's dwell ± 15…60 steps, the others kept; accept what lowers Σ V_k."""
     dwells = tuple(dwells)
-    sched = look_ahead(problem, grid, n_agents, steps, tour, "theorem1")
+    continuations = Continuations(problem, grid, "theorem1", tour)
 
     def total(mission, rest):
         """Σ_{k=0..K} V_k from ``mission`` (at a visit's start) with the dwells ``rest`` for it and the next."""
-        policy = sched._policy(("dwells", rest))
-        return sched._run_clone(mission.clone(), policy.decide, policy)[0]
+        decide = dwells_decider(continuations, rest)
+        return run_to_horizon(mission.clone(), decide, decide, steps)[0]
 
     state = start(problem, grid, n_agents, steps, tour)
     best = total(state, dwells)
@@ -132,7 +130,7 @@ def local_search(problem, grid, n_agents, steps, tour, dwells, workers) -> dict:
         j = int(np.argmin(values))
         if values[j] < best - 1e-9:
             best, dwells, accepted = values[j], cands[j], accepted + 1
-        state = _until_visit(state, sched._policy(("dwells", dwells[n:])), n + 1, steps)
+        state = _until_visit(state, dwells_decider(continuations, dwells[n:]), n + 1, steps)
         if state.k >= steps:
             break
     return {"replayed_V_integral": replay, "best_V_integral": best, "moves_tried": tried, "moves_accepted": accepted}

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from ergoplan.density import Grid
-from ergoplan.schedule.base import first_hole_eq15, nearest_neighbour_tour
+from ergoplan.schedule.base import first_hole_eq15
+from ergoplan.schedule.tours import nearest_neighbour_tour
 from ergoplan.sim.visits import VisitTracker, theorem1_bound
 from ergoplan.sim import simulate
 

@@ -12,30 +12,33 @@ import sys
 import numpy as np
 import pytest
 
-from ergoplan.schedule import plan_model as pm
-from ergoplan.schedule import planned as P
+from ergoplan.schedule import tours
+from ergoplan.schedule.plan import Calibration, PlanSettings, PlanSolver, model, search_visits, solve_plan
+from ergoplan.schedule.plan import qp as assembly
+from ergoplan.schedule.planned import PlannedSchedule
+from ergoplan.schedule.rollout import candidate_dwells, plan_continuations
 
 
 # ---------------------------------------------------------------------------------------------
 # hand-built inputs
 # ---------------------------------------------------------------------------------------------
-def two_holes(**kw) -> pm.PlanInputs:
+def two_holes(**kw) -> model.PlanInputs:
     """Ω_1 holds 0.1 of ρ*, hole 1 0.6, hole 2 0.3; the team starts outside (Z0 all in Ω_1)."""
     args = dict(targets=np.array([0.1, 0.6, 0.3]), Z0=np.array([1.0, 0.0, 0.0]), k0=0, horizon=60,
                 tour=(1, 2), transit_first=3.0, transit=np.array([[0.0, 4.0], [4.0, 0.0]]))
     args.update(kw)
-    return pm.PlanInputs(**args)
+    return model.PlanInputs(**args)
 
 
-def exact_states(inputs: pm.PlanInputs, holes, transit, depart) -> np.ndarray:
+def exact_states(inputs: model.PlanInputs, holes, transit, depart) -> np.ndarray:
     """Team-step masses Z(k) for k = k0..K by plain step-by-step accumulation (an oracle)."""
-    rates = pm.step_rates(inputs, holes, transit, depart)
+    rates = model.step_rates(inputs, holes, transit, depart)
     return inputs.Z0 + np.concatenate([np.zeros((1, inputs.n_holes + 1)), np.cumsum(rates, axis=0)])
 
 
 def test_slots_follow_the_tour_and_the_transit_matrix():
     inp = two_holes(tour=(2, 1), leaving=0, transit=np.array([[0.0, 4.0], [5.0, 0.0]]))
-    s = pm.make_slots(inp, 3, 5)
+    s = model.make_slots(inp, 3, 5)
     assert s.holes.tolist() == [2, 1, 2, 1, 2]
     assert s.previous.tolist() == [0, 2, 1, 2, 1]
     assert s.transit.tolist() == [3.0, 5.0, 4.0, 0.0, 0.0]     # 2→1 is T[1,0] = 5, 1→2 is 4
@@ -44,46 +47,72 @@ def test_slots_follow_the_tour_and_the_transit_matrix():
 
 def test_deposit_rates_by_hand():
     inp = two_holes(eta=np.array([0.9, 0.8]), zeta=0.1)
-    dw = pm.dwell_rates(inp, np.array([1, 2]))
+    dw = model.dwell_rates(inp, np.array([1, 2]))
     np.testing.assert_allclose(dw, [[0.1, 0.9, 0.0], [0.2, 0.0, 0.8]])
-    tr = pm.transit_rates(inp, np.array([0, 1]))
+    tr = model.transit_rates(inp, np.array([0, 1]))
     np.testing.assert_allclose(tr, [[1.0, 0.0, 0.0], [0.9, 0.1, 0.0]])   # leaving hole 1 spills ζ back
 
 
 def test_errors_at_the_sample_points_by_hand():
     """Visit 1 (hole 1): transit 3, dwell 7; visit 2 (hole 2): transit 4, dwell 46 (to K = 60)."""
     inp = two_holes()
-    pat = pm.make_pattern(2, 2, Q=2)
-    slots = pm.make_slots(inp, 2, 2)
+    pat = assembly.make_pattern(2, 2, Q=2)
+    slots = model.make_slots(inp, 2, 2)
     D = np.array([7.0, 46.0])
-    e = pm.point_errors(inp, pat, slots, D)
+    e = assembly.point_errors(inp, pat, slots, D)
     t = inp.targets
     # points: slot 0 start (k=0), arrival (3), mid-dwell (6.5); slot 1 start (10), arrival (14), mid (37); end (60)
     Z = {0: [1, 0, 0], 3: [4, 0, 0], 6.5: [4, 3.5, 0], 10: [4, 7, 0], 14: [8, 7, 0], 37: [8, 7, 23], 60: [8, 7, 46]}
     for p, k in enumerate([0, 3, 6.5, 10, 14, 37, 60]):
         np.testing.assert_allclose(e[p], np.array(Z[k]) - t * (k + 1), atol=1e-12)
-    np.testing.assert_allclose(pm.point_times(pat, slots, 0, D), [0, 3, 6.5, 10, 14, 37, 60])
+    np.testing.assert_allclose(assembly.point_times(pat, slots, 0, D), [0, 3, 6.5, 10, 14, 37, 60])
+
+
+def affine_errors(inputs: model.PlanInputs, pattern: assembly.Pattern, slots: model.Slots):
+    """The errors at the sample points with the states eliminated: e = e0 + G·D, e0 (P·(m+1),) and
+    G (P·(m+1), size) dense — an independent re-computation of the lifted QP's errors (an oracle)."""
+    R1 = pattern.n_regions
+    R = slots.transit * slots.active
+    tr = model.transit_rates(inputs, slots.previous) * slots.active[:, None]
+    dw = model.dwell_rates(inputs, slots.holes) * slots.active[:, None]
+    t = inputs.targets
+    n = pattern.point_slot
+    kind = pattern.point_kind
+    nn = np.minimum(n, pattern.size - 1)
+    Zs = inputs.Z0 + np.concatenate([np.zeros((1, R1)), np.cumsum(R[:, None] * tr, axis=0)])
+    ts = inputs.k0 + np.concatenate([[0.0], np.cumsum(R)])
+    body = (kind == 1) | (kind == 2)
+    Z = Zs[n] + np.where(body[:, None], R[nn][:, None] * tr[nn], 0.0)
+    tau = ts[n] + np.where(body, R[nn], 0.0)
+    e0 = (Z - t[None, :] * (tau[:, None] + 1.0)).ravel()
+    G = np.zeros((pattern.n_points, R1, pattern.size))
+    for p in range(pattern.n_points):
+        for l in range(min(n[p], pattern.size)):
+            G[p, :, l] = dw[l] - t
+        if kind[p] == 2:
+            G[p, :, n[p]] = pattern.point_theta[p] * (dw[n[p]] - t)
+    return e0, G.reshape(pattern.n_points * R1, pattern.size)
 
 
 def test_eliminated_and_lifted_errors_agree(rng):
     inp = two_holes(tour=(2, 1), eta=np.array([0.8, 0.95]), zeta=0.05, Z0=np.array([3.0, 1.0, 0.5]),
                     k0=4, horizon=200)
-    pat = pm.make_pattern(5, 2, Q=3)
-    slots = pm.make_slots(inp, 4, 5)
+    pat = assembly.make_pattern(5, 2, Q=3)
+    slots = model.make_slots(inp, 4, 5)
     for _ in range(5):
         D = rng.uniform(1, 40, 5) * slots.active
-        e0, G = pm.affine_errors(inp, pat, slots)
-        np.testing.assert_allclose((e0 + G @ D).reshape(-1, 3), pm.point_errors(inp, pat, slots, D), atol=1e-9)
+        e0, G = affine_errors(inp, pat, slots)
+        np.testing.assert_allclose((e0 + G @ D).reshape(-1, 3), assembly.point_errors(inp, pat, slots, D), atol=1e-9)
 
 
 def test_quadrature_weights_integrate_by_the_trapezoid_rule():
     """Σ_p w_p·(τ_p+1)·f(τ_p) is the trapezoid rule of f over [k0, K] on the segment grid."""
     inp = two_holes(horizon=80)
-    pat = pm.make_pattern(3, 2, Q=2)
-    slots = pm.make_slots(inp, 3, 3)
+    pat = assembly.make_pattern(3, 2, Q=2)
+    slots = model.make_slots(inp, 3, 3)
     D = np.array([5.0, 10.0, 80 - 3 - 4 - 4 - 15.0])
-    w = pm.point_weights(pat, slots, 0, D)
-    tau = pm.point_times(pat, slots, 0, D)
+    w = assembly.point_weights(pat, slots, 0, D)
+    tau = assembly.point_times(pat, slots, 0, D)
     for f in (lambda k: np.ones_like(k), lambda k: k, lambda k: 3 * k + 2):
         np.testing.assert_allclose((w * (tau + 1) * f(tau)).sum(), np.trapezoid(f(np.unique(tau)), np.unique(tau)))
 
@@ -93,12 +122,12 @@ def test_assembled_qp_holds_at_the_consistent_point():
     epigraph tight), and the objective Σ w·s is the quadrature of the model's cost."""
     inp = two_holes(eta=np.array([0.9, 0.85]), zeta=0.05, slope=np.array([0.5, 1.0]), floor=np.array([0.2, 0.0]),
                     horizon=120, theorem1=False)
-    pat = pm.make_pattern(4, 2, Q=2)
-    slots = pm.make_slots(inp, 4, 4)
+    pat = assembly.make_pattern(4, 2, Q=2)
+    slots = model.make_slots(inp, 4, 4)
     D = np.array([6.0, 9.0, 20.0, 0.0])
     D[-1] = inp.remaining - slots.transit.sum() - D[:-1].sum()
-    qp = pm.assemble(inp, pat, slots, D, prox=0.0)
-    x = pm.primal_guess(inp, pat, slots, D)
+    qp = assembly.assemble(inp, pat, slots, D, prox=0.0)
+    x = assembly.primal_guess(inp, pat, slots, D)
     Ax = qp.A(pat) @ x
     assert np.all(Ax >= qp.l - 1e-8) and np.all(Ax <= np.minimum(qp.u, 1e20) + 1e-8)
     rb = pat.row_blocks
@@ -110,8 +139,8 @@ def test_assembled_qp_holds_at_the_consistent_point():
     a2, b2 = rb["lower"]
     slack = np.minimum(Ax[a1:b1] - qp.l[a1:b1], Ax[a2:b2] - qp.l[a2:b2])
     np.testing.assert_allclose(slack, 0.0, atol=1e-8)
-    tau1 = pm.point_times(pat, slots, 0, D) + 1
-    cost = inp.cost(pm.point_errors(inp, pat, slots, D), tau1).sum(axis=1)
+    tau1 = assembly.point_times(pat, slots, 0, D) + 1
+    cost = inp.cost(assembly.point_errors(inp, pat, slots, D), tau1).sum(axis=1)
     np.testing.assert_allclose(qp.q[pat.i_s:pat.i_o] @ x[pat.i_s:pat.i_o], (qp.weights * cost).sum())
 
 
@@ -119,11 +148,11 @@ def test_overfill_slack_prices_the_excess_at_departure():
     """Hole 1 (share 0.6) dwelt 40 of the first 43 steps is over (1+δ)·share at departure: the slack
     holds the excess Z − (1+δ)·t·(k+1) and the QP prices it at c·ln((K+1)/(k+1)), as the exact term."""
     inp = two_holes(horizon=100, overfill_share=0.05, overfill_weight=2.0, theorem1=False)
-    pat = pm.make_pattern(2, 2, Q=1)
-    slots = pm.make_slots(inp, 2, 2)
+    pat = assembly.make_pattern(2, 2, Q=1)
+    slots = model.make_slots(inp, 2, 2)
     D = np.array([40.0, 100 - 3 - 4 - 40.0])
-    qp = pm.assemble(inp, pat, slots, D, prox=0.0)
-    x = pm.primal_guess(inp, pat, slots, D)
+    qp = assembly.assemble(inp, pat, slots, D, prox=0.0)
+    x = assembly.primal_guess(inp, pat, slots, D)
     excess0 = 40.0 - 1.05 * 0.6 * 44.0                        # Z_1 at k = 43 is 40 (η = 1)
     excess1 = max(53.0 - 1.05 * 0.3 * 101.0, 0.0)             # hole 2 gets the last 53 steps
     np.testing.assert_allclose(x[pat.i_o:], [excess0, excess1])
@@ -133,21 +162,21 @@ def test_overfill_slack_prices_the_excess_at_departure():
     price = 2.0 * np.log(101.0 / np.array([44.0, 101.0]))
     np.testing.assert_allclose(qp.q[pat.i_o:], price)
     depart = np.array([43, 100])
-    assert pm.overfill_penalty(inp, slots.holes, slots.transit, depart) == pytest.approx(price @ [excess0, excess1])
+    assert model.overfill_penalty(inp, slots.holes, slots.transit, depart) == pytest.approx(price @ [excess0, excess1])
 
 
 def test_weight_gradient_matches_finite_differences(rng):
     inp = two_holes(horizon=150, eta=np.array([0.9, 0.95]))
-    pat = pm.make_pattern(4, 2, Q=2)
-    slots = pm.make_slots(inp, 4, 4)
+    pat = assembly.make_pattern(4, 2, Q=2)
+    slots = model.make_slots(inp, 4, 4)
     D = np.array([8.0, 15.0, 30.0, 150 - 3 - 12 - 53.0])
-    tau1 = pm.point_times(pat, slots, 0, D) + 1
-    E = inp.cost(pm.point_errors(inp, pat, slots, D), tau1).sum(axis=1)   # frozen at D
-    g = pm.weight_gradient(inp, pat, slots, D)
+    tau1 = assembly.point_times(pat, slots, 0, D) + 1
+    E = inp.cost(assembly.point_errors(inp, pat, slots, D), tau1).sum(axis=1)   # frozen at D
+    g = assembly.weight_gradient(inp, pat, slots, D)
     for l in range(4):
         h = np.zeros(4)
         h[l] = 1e-4
-        fd = ((pm.point_weights(pat, slots, 0, D + h) - pm.point_weights(pat, slots, 0, D - h)) @ E) / 2e-4
+        fd = ((assembly.point_weights(pat, slots, 0, D + h) - assembly.point_weights(pat, slots, 0, D - h)) @ E) / 2e-4
         assert fd == pytest.approx(g[l], rel=1e-5, abs=1e-9)
 
 
@@ -155,10 +184,10 @@ def test_theorem1_rows_are_exact_at_the_reference():
     """The linearised row D_n + c1·Z_{n,0} + c2·Σ Z_{n,r≥1} equals D_n·(1 − R_n·a/(1−a)/D_n)-form at D_ref:
     evaluated at the consistent point it gives D_n − R_n·Z_Ω2/Z_Ω1 + D̄_n (eq. 9 rearranged)."""
     inp = two_holes(eta=np.array([0.9, 0.8]), Z0=np.array([2.0, 1.0, 0.5]), k0=3, horizon=90)
-    slots = pm.make_slots(inp, 3, 3)
+    slots = model.make_slots(inp, 3, 3)
     D = np.array([5.0, 7.0, 60.0])
-    c1, c2, rhs = pm.theorem1_linearised(inp, slots, D)
-    Z, _ = pm.slot_states(inp, slots, D)
+    c1, c2, rhs = assembly.theorem1_linearised(inp, slots, D)
+    Z, _ = assembly.slot_states(inp, slots, D)
     lhs = D + c1 * Z[:-1, 0] + c2 * Z[:-1, 1:].sum(axis=1)
     a = Z[:-1, 1:].sum(axis=1) / Z[:-1].sum(axis=1)
     np.testing.assert_allclose(lhs - D, D - slots.transit * a / (1 - a))
@@ -173,7 +202,7 @@ def test_closed_form_sum_equals_the_step_by_step_model(rng, shape):
     for _ in range(6):
         m = 3
         kw = dict(slope=rng.uniform(0.1, 1, m), floor=rng.uniform(0, 0.4, m)) if shape else {}
-        inp = pm.PlanInputs(targets=rng.dirichlet(np.ones(m + 1)), Z0=rng.random(m + 1) * 5, k0=7, horizon=300,
+        inp = model.PlanInputs(targets=rng.dirichlet(np.ones(m + 1)), Z0=rng.random(m + 1) * 5, k0=7, horizon=300,
                             tour=(2, 1, 3), transit_first=3.4, transit=rng.random((m, m)) * 10, leaving=1,
                             eta=rng.uniform(0.7, 1, m), zeta=0.1, **kw)
         holes, tr = np.array([2, 1, 3, 2]), np.array([3.4, 5.5, 2.0, 7.3])
@@ -184,18 +213,16 @@ def test_closed_form_sum_equals_the_step_by_step_model(rng, shape):
         e = Z - t * k1[:, None]
         sig, flo = inp.region_slope, inp.region_floor
         direct = (np.maximum(-e, sig * e + flo * t * k1[:, None]).sum(axis=1) / k1).sum()
-        assert pm.model_V_sum(inp, holes, tr, depart) == pytest.approx(direct, rel=1e-12)
-        assert pm.model_V(inp, holes, tr, depart).sum() == pytest.approx(direct, rel=1e-12)
+        assert model.model_V_sum(inp, holes, tr, depart) == pytest.approx(direct, rel=1e-12)
+        assert model.model_V(inp, holes, tr, depart).sum() == pytest.approx(direct, rel=1e-12)
 
 
-def test_abs_and_positive_ratio_sums_by_brute_force(rng):
+def test_positive_ratio_sums_by_brute_force(rng):
     c, b = rng.normal(size=80) * 10, rng.normal(size=80)
     u1 = rng.integers(1, 30, 80)
     u2 = u1 + rng.integers(-1, 40, 80)
-    ref_abs = [sum(abs(b[i] + c[i] / u) for u in range(u1[i], u2[i] + 1)) for i in range(80)]
     ref_pos = [sum(max(b[i] + c[i] / u, 0.0) for u in range(u1[i], u2[i] + 1)) for i in range(80)]
-    np.testing.assert_allclose(pm._sum_abs_ratio(c, b, u1, u2), ref_abs, atol=1e-10)
-    np.testing.assert_allclose(pm._sum_pos_ratio(c, b, u1, u2), ref_pos, atol=1e-10)
+    np.testing.assert_allclose(model._sum_pos_ratio(c, b, u1, u2), ref_pos, atol=1e-10)
 
 
 def theorem1_oracle(inp, holes, transit, depart):
@@ -213,8 +240,8 @@ def theorem1_oracle(inp, holes, transit, depart):
 
 def test_decode_gives_integer_steps_that_meet_theorem1():
     inp = two_holes(horizon=200, eta=np.array([0.9, 0.9]), Z0=np.array([1.0, 3.0, 0.0]), k0=3)   # a = 0.75
-    slots = pm.make_slots(inp, 5, 5)
-    dec = pm.decode(inp, slots, np.array([0.0, 0.0, 0.0, 0.0, 100.0]))   # every dwell too short
+    slots = model.make_slots(inp, 5, 5)
+    dec = model.decode(inp, slots, np.array([0.0, 0.0, 0.0, 0.0, 100.0]))   # every dwell too short
     assert dec.depart.dtype.kind == "i"
     assert dec.depart[-1] == 200 and np.all(np.diff(dec.depart) > 0)
     starts = np.concatenate([[3], dec.depart[:-1]])
@@ -233,16 +260,16 @@ def test_decode_gives_integer_steps_that_meet_theorem1():
 
 def test_decode_reports_an_infeasible_horizon():
     inp = two_holes(horizon=3)            # the first transit alone takes 3 steps
-    dec = pm.decode(inp, pm.make_slots(inp, 1, 1), np.array([0.0]))
+    dec = model.decode(inp, model.make_slots(inp, 1, 1), np.array([0.0]))
     assert not dec.feasible
 
 
 # ---------------------------------------------------------------------------------------------
 # the solver: brute force on a tiny instance, modes, a single hole
 # ---------------------------------------------------------------------------------------------
-def brute_force(inp: pm.PlanInputs, V: int) -> float:
+def brute_force(inp: model.PlanInputs, V: int) -> float:
     """Best exact model score over every integer schedule of V visits (feasible under eq. 9)."""
-    slots = pm.make_slots(inp, V, V)
+    slots = model.make_slots(inp, V, V)
     R = slots.transit
     best = math.inf
     for cut in itertools.combinations(range(inp.k0 + 1, inp.horizon), V - 1):
@@ -251,9 +278,9 @@ def brute_force(inp: pm.PlanInputs, V: int) -> float:
         dwell = depart - starts - R
         if np.any(dwell < inp.dwell_min):
             continue
-        if inp.theorem1 and not pm.check_theorem1(inp, slots.holes, R, depart)[2].all():
+        if inp.theorem1 and not model.check_theorem1(inp, slots.holes, R, depart)[2].all():
             continue
-        best = min(best, pm.model_V_sum(inp, slots.holes, R, depart) + pm.overfill_penalty(inp, slots.holes, R, depart))
+        best = min(best, model.model_V_sum(inp, slots.holes, R, depart) + model.overfill_penalty(inp, slots.holes, R, depart))
     return best
 
 
@@ -262,7 +289,7 @@ def test_solver_agrees_with_brute_force_on_a_tiny_instance(mode, overfill):
     """Every integer schedule of V visits enumerated and scored exactly; the sequential QP (with a
     fine quadrature, 4 sub-intervals per dwell) lands within 0.5 % of the best, and never below it."""
     inp = two_holes(horizon=48, eta=np.array([0.95, 0.9]), theorem1=mode == "theorem1", overfill_weight=overfill)
-    solver = P.PlanSolver(2, P.PlanSettings(sqp_iterations=20, eps=1e-6, quad=4))
+    solver = PlanSolver(2, PlanSettings(sqp_iterations=20, eps=1e-6, quad=4))
     for V in (2, 3, 4):
         ref = brute_force(inp, V)
         got = solver.solve(inp, V, iterations=20, final=True)
@@ -270,7 +297,7 @@ def test_solver_agrees_with_brute_force_on_a_tiny_instance(mode, overfill):
         assert got.score >= ref - 1e-9                     # nothing beats exhaustive search
         assert got.score <= ref * 1.005 + 1e-9, (V, got.score, ref)
     best_V = min(brute_force(inp, V) for V in (1, 2, 3, 4))
-    found = P.search_visits(solver, inp, iterations=20, final=True)
+    found = search_visits(solver, inp, iterations=20, final=True)
     assert found.score <= best_V * 1.005
 
 
@@ -279,7 +306,7 @@ def test_free_mode_never_scores_worse_than_theorem1():
         scores = {}
         for mode in ("theorem1", "free"):
             inp = two_holes(horizon=K, theorem1=mode == "theorem1")
-            scores[mode] = P.search_visits(P.PlanSolver(2), inp, iterations=6, final=True).score
+            scores[mode] = search_visits(PlanSolver(2), inp, iterations=6, final=True).score
         assert scores["free"] <= scores["theorem1"] + 1e-6
 
 
@@ -287,7 +314,7 @@ def test_single_hole_plan_is_one_visit_for_the_whole_horizon(tiny_problem):
     import dataclasses
     one = dataclasses.replace(tiny_problem, components=tiny_problem.components[:1])
     one = dataclasses.replace(one, components=(dataclasses.replace(one.components[0], weight=1.0),))
-    r = P.solve_plan(one, steps=200, agents=2, mode="theorem1")
+    r = solve_plan(one, steps=200, agents=2, mode="theorem1")
     assert r.feasible and r.order == (1,)
     assert len(r.visits) == 1
     v = r.visits[0]
@@ -295,7 +322,7 @@ def test_single_hole_plan_is_one_visit_for_the_whole_horizon(tiny_problem):
 
 
 def test_tiny_plan_is_consistent_and_meets_theorem1(tiny_problem):
-    r = P.solve_plan(tiny_problem, steps=400, agents=3, mode="theorem1")
+    r = solve_plan(tiny_problem, steps=400, agents=3, mode="theorem1")
     assert r.feasible
     doc = r.to_json()
     json.dumps(doc, allow_nan=False)
@@ -313,7 +340,7 @@ def test_tiny_plan_is_consistent_and_meets_theorem1(tiny_problem):
 
 
 def test_infeasible_horizon_is_a_status(tiny_problem):
-    r = P.solve_plan(tiny_problem, steps=2, agents=3, mode="theorem1")
+    r = solve_plan(tiny_problem, steps=2, agents=3, mode="theorem1")
     assert r.status == "infeasible" and "steps" in r.message and r.visits == []
 
 
@@ -323,40 +350,88 @@ def test_infeasible_horizon_is_a_status(tiny_problem):
 def test_held_karp_is_the_shortest_cycle(rng):
     for m in (3, 5, 6):
         cost = rng.uniform(1, 10, (m, m))
-        tour = pm.held_karp(cost)
-        best = min(pm.tour_length((1,) + p, cost) for p in itertools.permutations(range(2, m + 1)))
-        assert sorted(tour) == list(range(1, m + 1)) and pm.tour_length(tour, cost) == pytest.approx(best)
+        tour = tours.held_karp(cost)
+        best = min(tours.tour_length((1,) + p, cost) for p in itertools.permutations(range(2, m + 1)))
+        assert sorted(tour) == list(range(1, m + 1)) and tours.tour_length(tour, cost) == pytest.approx(best)
 
 
 def test_two_opt_never_lengthens_and_candidates_cover_starts(rng):
     cost = rng.uniform(1, 10, (9, 9))
-    nn = pm.nearest_tour(cost)
-    assert pm.tour_length(pm.two_opt(nn, cost), cost) <= pm.tour_length(nn, cost) + 1e-12
-    cands = pm.candidate_tours(cost)                        # m = 9 > 8: heuristic, both directions
+    nn = tours.nearest_tour(cost)
+    assert tours.tour_length(tours.two_opt(nn, cost), cost) <= tours.tour_length(nn, cost) + 1e-12
+    cands = tours.candidate_tours(cost)                        # m = 9 > 8: heuristic, both directions
     assert len(cands) == 18 and {c[0] for c in cands} == set(range(1, 10))
-    small = pm.candidate_tours(cost[:4, :4])                # m ≤ 4: every cyclic order
+    small = tours.candidate_tours(cost[:4, :4])                # m ≤ 4: every cyclic order
     assert len(small) == 24
 
 
 def test_transit_steps_count_deposits_outside_the_target():
     inv = np.eye(2) / 4.0                                   # circle of radius 2·3 = 6
     # 30 units from the centre at v_max 5: inside (distance ≤ 6) after 5 steps → 4 transit deposits
-    assert pm.transit_deposits(np.array([[30.0, 0.0]]), np.zeros(2), inv, 3.0, 5.0) == 4.0
-    assert pm.transit_deposits(np.array([[1.0, 0.0]]), np.zeros(2), inv, 3.0, 5.0) == 0.0
+    assert model.transit_deposits(np.array([[30.0, 0.0]]), np.zeros(2), inv, 3.0, 5.0) == 4.0
+    assert model.transit_deposits(np.array([[1.0, 0.0]]), np.zeros(2), inv, 3.0, 5.0) == 0.0
+
+
+def transit_walk(points, mean, inv_cov, radius, v_max) -> float:
+    """Team-mean transit steps by walking each agent step by step (the oracle of the closed form)."""
+    h = []
+    for p in np.atleast_2d(points):
+        d = mean - p
+        dist = float(np.hypot(*d))
+        inside = lambda x: float((x - mean) @ inv_cov @ (x - mean)) <= radius * radius
+        if inside(p):
+            h.append(0.0)
+            continue
+        n = 1
+        while not inside(p + min(n * v_max, dist) * (d / dist)):
+            n += 1
+        h.append(float(n - 1))
+    return float(np.mean(h))
+
+
+def test_closed_form_transit_count_equals_the_step_by_step_walk(rng):
+    inv = np.linalg.inv(np.array([[4.0, 1.0], [1.0, 2.0]]))
+    # hand cases: an exact multiple of v_max to the boundary along an axis of a circle (r·2 = 6), and
+    # a start on the boundary
+    circle = np.eye(2) / 4.0
+    assert model.transit_deposits(np.array([[16.0, 0.0]]), np.zeros(2), circle, 3.0, 5.0) == 1.0
+    assert transit_walk(np.array([[16.0, 0.0]]), np.zeros(2), circle, 3.0, 5.0) == 1.0
+    assert model.transit_deposits(np.array([[0.0, 6.0]]), np.zeros(2), circle, 3.0, 5.0) == 0.0
+    for v_max in (0.3, 1.0, 2.5, 7.0, 40.0):
+        for _ in range(40):
+            points = rng.uniform(-60, 60, (3, 2))
+            mean = rng.uniform(-5, 5, 2)
+            assert model.transit_deposits(points, mean, inv, 2.5, v_max) == transit_walk(points, mean, inv, 2.5, v_max)
+    grid_points = np.stack(np.meshgrid(np.arange(-30.0, 31.0, 3.0), np.arange(-30.0, 31.0, 3.0)), -1).reshape(-1, 2)
+    for p in grid_points:   # integer geometry: boundary hits at whole steps
+        assert model.transit_deposits(p[None], np.zeros(2), circle, 3.0, 3.0) == transit_walk(p[None], np.zeros(2), circle, 3.0, 3.0)
+
+
+def test_plan_with_a_tiny_v_max_completes(tmp_path, capsys):
+    """v_max = 0.01 makes every transit thousands of steps: the plan still answers (here: infeasible
+    theorem1 horizon or a plan), without walking the transits step by step."""
+    from pathlib import Path
+
+    from ergoplan.cli import main
+
+    src = tmp_path / "slow.toml"
+    src.write_text((Path(__file__).resolve().parents[1] / "problems" / "paper_4holes.toml").read_text().replace("v_max = 10.0", "v_max = 0.01"))
+    out = tmp_path / "schedule.json"
+    code = main(["plan", str(src), "--mode", "free", "--out", str(out)])
+    assert code in (0, 2) and out.exists() == (code == 0)
+    text = capsys.readouterr()
+    assert ("plan/free" in text.out) if code == 0 else ("infeasible" in text.err)
 
 
 # ---------------------------------------------------------------------------------------------
 # calibration and execution on the real ledger
 # ---------------------------------------------------------------------------------------------
 def test_calibration_pools_fill_efficiency_behind_its_prior():
-    c = P.Calibration(np.array([1.0, 1.0]), 10.0, np.array([[0.0, 5.0], [5.0, 0.0]]))
+    c = Calibration(np.array([1.0, 1.0]), 10.0, np.array([[0.0, 5.0], [5.0, 0.0]]))
     c.observe(1, 0, transit=5.0, dwell=30.0, dZ=np.array([8.0, 27.0, 0.0]))
     assert c.eta[0] == pytest.approx((10 + 27) / 40) and c.eta[1] == 1.0
     c.observe(2, 1, transit=6.0, dwell=10.0, dZ=np.array([1.0, 0.6, 9.0]))
     assert c.zeta == pytest.approx(0.1) and c.transit[0, 1] == 6.0 and c.transit[1, 0] == 5.0
-    x = np.linspace(0.5, 1.2, 30)
-    c.observe_shape(1, x, np.maximum(1 - x, 0.2 + 0.3 * (x - 1)))
-    assert c.slope[0] == pytest.approx(0.3, abs=0.02) and c.floor[0] == pytest.approx(0.2, abs=0.02)
 
 
 @pytest.mark.parametrize("mode", ["theorem1", "free"])
@@ -364,7 +439,7 @@ def test_planned_run_meets_theorem1_with_the_measured_a(tiny_problem, mode):
     from ergoplan.sim import simulate
 
     trace = simulate(tiny_problem, schedule="planned", steps=400, agents=2, progress=False,
-                     schedule_options={"mode": mode})
+                     mode=mode)
     s = trace.summary()
     assert s["schedule"] == "planned" and s["plan_mode"] == mode and s["plan_status"] == "solved"
     complete = [v for v in s["visits"] if v["complete"]]
@@ -381,15 +456,19 @@ def test_planned_run_meets_theorem1_with_the_measured_a(tiny_problem, mode):
 def test_bad_mode_is_a_flag_error(tiny_problem):
     from ergoplan.errors import FlagError
     with pytest.raises(FlagError):
-        P.solve_plan(tiny_problem, steps=100, agents=2, mode="fast")
+        solve_plan(tiny_problem, steps=100, agents=2, mode="fast")
 
 
 # ---------------------------------------------------------------------------------------------
 # ergoplan plan
 # ---------------------------------------------------------------------------------------------
-def test_plan_command_writes_schedule_json(tiny_problem, tmp_path, capsys):
+def test_plan_command_writes_schedule_json(tiny_toml, tmp_path, capsys):
+    from ergoplan.cli import main
+
+    src = tmp_path / "tiny.toml"
+    src.write_text(tiny_toml)
     out = tmp_path / "schedule.json"
-    assert P.plan_command(tiny_problem, 300, 2, "free", out) == 0
+    assert main(["plan", str(src), "--steps", "300", "--agents", "2", "--mode", "free", "--out", str(out)]) == 0
     doc = json.loads(out.read_text())
     assert doc["status"] == "solved" and doc["mode"] == "free" and doc["steps"] == 300
     for key in ("order", "visits", "predicted_V_integral", "solver"):
@@ -417,20 +496,20 @@ def test_candidate_dwells_by_hand():
     """Theorem 1's least whole dwell ⌈bound⌉ + offsets and the plan's ⌈h′⌉; free mode adds fractions of
     the least dwell (below the bound); an infinite bound leaves theorem1 mode only the plan's."""
     offsets, fractions = (0, 10, 50), (0.0, 0.5)
-    assert P.candidate_dwells(120.2, 200.5, "theorem1", offsets, fractions) == [121.0, 131.0, 171.0, 201.0]
-    assert P.candidate_dwells(120.2, 200.5, "free", offsets, fractions) == [0.0, 60.0, 121.0, 131.0, 171.0, 201.0]
-    assert P.candidate_dwells(120.2, math.inf, "theorem1", offsets, fractions) == [121.0, 131.0, 171.0]
-    assert P.candidate_dwells(0.0, 131.0, "theorem1", offsets, fractions) == [0.0, 10.0, 50.0, 131.0]
-    assert P.candidate_dwells(math.inf, 90.2, "theorem1", offsets, fractions) == [91.0]
-    assert P.candidate_dwells(math.inf, math.inf, "free", offsets, fractions) == [0.0, 10.0, 50.0]
+    assert candidate_dwells(120.2, 200.5, "theorem1", offsets, fractions) == [121.0, 131.0, 171.0, 201.0]
+    assert candidate_dwells(120.2, 200.5, "free", offsets, fractions) == [0.0, 60.0, 121.0, 131.0, 171.0, 201.0]
+    assert candidate_dwells(120.2, math.inf, "theorem1", offsets, fractions) == [121.0, 131.0, 171.0]
+    assert candidate_dwells(0.0, 131.0, "theorem1", offsets, fractions) == [0.0, 10.0, 50.0, 131.0]
+    assert candidate_dwells(math.inf, 90.2, "theorem1", offsets, fractions) == [91.0]
+    assert candidate_dwells(math.inf, math.inf, "free", offsets, fractions) == [0.0, 10.0, 50.0]
 
 
 def test_plan_continuations_by_hand():
     """The plan's dwells rounded up, then each scaled copy rounded up: same visits, same order."""
     dwell = np.array([120.2, 40.0, 301.5])
-    assert P.plan_continuations(dwell, (0.8, 1.25)) == [(121.0, 40.0, 302.0), (97.0, 32.0, 242.0),
+    assert plan_continuations(dwell, (0.8, 1.25)) == [(121.0, 40.0, 302.0), (97.0, 32.0, 242.0),
                                                       (151.0, 50.0, 377.0)]
-    assert P.plan_continuations(dwell, ()) == [(121.0, 40.0, 302.0)]
+    assert plan_continuations(dwell, ()) == [(121.0, 40.0, 302.0)]
 
 
 @pytest.mark.parametrize("mode", ["theorem1", "free"])
@@ -443,7 +522,7 @@ def test_rollout_is_exact_never_rises_and_never_loses_to_greedy(tiny_problem, mo
     steps = 500
     verify = mode == "theorem1"   # re-simulate the incumbent, whose value is otherwise taken as known
     s = simulate(tiny_problem, schedule="planned", steps=steps, agents=2, progress=False,
-                 schedule_options={"mode": mode, "rollout_offsets": (0, 20, 60), "rollout_verify": verify}).summary()
+                 mode=mode, schedule_options={"rollout_offsets": (0, 20, 60), "rollout_verify": verify}).summary()
     greedy = simulate(tiny_problem, schedule="greedy", steps=steps, agents=2, progress=False).summary()
     predicted = s["plan_rollout_predicted"]
     assert s["plan_rollout"] and s["plan_rollout_decisions"] == len(predicted) >= 3
@@ -506,7 +585,7 @@ def test_rollout_off_follows_the_plan_and_a_stateful_motion_is_not_cloned(tiny_p
     class Stateful(PaperMotion):
         stateful = True
 
-    sched = P.PlannedSchedule.from_problem(tiny_problem, grid, 2, 300)
+    sched = PlannedSchedule.from_problem(tiny_problem, grid, 2, 300)
     mission = Mission.begin(tiny_problem, grid, DensityLedger(grid, 2, 300), sched,
                             Stateful(grid, tiny_problem.agents.v_max), 2)
     sched.attach(mission)
@@ -533,9 +612,8 @@ def test_a_clone_runs_the_same_numbers_as_the_run(tiny_problem):
         a.advance(g1.decide(a.k, a.ledger, a.tracker))
         b.advance(g2.decide(b.k, b.ledger, b.tracker))
     c = a.clone()
-    c_sched = GreedySchedule.from_problem(tiny_problem, grid)
-    c_sched.tour, c_sched._visit_start = list(g1.tour), g1._visit_start
-    c_sched._theorem_met, c_sched._deficit_met = g1._theorem_met, g1._deficit_met
+    c_sched = GreedySchedule.from_problem(tiny_problem, grid, tour=g1.tour, visit_start=g1.visit_start,
+                                          theorem_met=g1.theorem_met, deficit_met=g1.deficit_met)
     Vs_a, Vs_c = [], []
     for _ in range(150):
         Vs_c.append(c.advance(c_sched.decide(c.k, c.ledger, c.tracker)))

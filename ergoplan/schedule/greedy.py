@@ -12,25 +12,30 @@ import math
 
 import numpy as np
 
-from .base import Departure, first_hole_eq15, nearest_neighbour_tour
+from .base import Departure, first_hole_eq15
+from .tours import nearest_neighbour_tour
 
 
 class GreedySchedule:
+    """Algorithm 1. ``tour`` (1-based holes) is set by ``first_hole`` unless given; ``visit_start``,
+    ``theorem_met`` and ``deficit_met`` are the progress of the current visit (the tracker's start
+    step of the visit, and whether h̄' and h̄'' have been reached in it) — given to resume a copy."""
+
     name = "greedy"
 
-    def __init__(self, grid, weights, beta: float = 0.05, gamma: float = 0.3, max_dwell: int = 2000):
+    def __init__(self, grid, weights, beta: float = 0.05, gamma: float = 0.3, max_dwell: int = 2000, *,
+                 tour=(), visit_start: int = -1, theorem_met: bool = False, deficit_met: bool = False):
         self.grid = grid
         self.weights = np.asarray(weights, dtype=float)
         self.beta, self.gamma, self.max_dwell = float(beta), float(gamma), int(max_dwell)
-        self.tour: list[int] = []
-        self._theorem_met = False
-        self._deficit_met = False
-        self._visit_start = -1
+        self.tour: list[int] = list(tour)
+        self.visit_start = int(visit_start)
+        self.theorem_met, self.deficit_met = bool(theorem_met), bool(deficit_met)
 
     @classmethod
-    def from_problem(cls, problem, grid) -> "GreedySchedule":
+    def from_problem(cls, problem, grid, **progress) -> "GreedySchedule":
         g = problem.greedy
-        return cls(grid, problem.weights, g.beta, g.gamma, g.max_dwell)
+        return cls(grid, problem.weights, g.beta, g.gamma, g.max_dwell, **progress)
 
     def c_N(self, cycle: int) -> float:
         """Departure threshold of eq. 16 (mass)."""
@@ -42,19 +47,19 @@ class GreedySchedule:
         return first
 
     def decide(self, k: int, ledger, tracker) -> Departure | None:
-        if tracker.start != self._visit_start:  # a new visit: h̄', h̄'' not reached yet
-            self._visit_start = tracker.start
-            self._theorem_met = self._deficit_met = False
+        if tracker.start != self.visit_start:  # a new visit: h̄', h̄'' not reached yet
+            self.visit_start = tracker.start
+            self.theorem_met = self.deficit_met = False
         if not tracker.all_arrived or len(self.tour) == 1:  # a single hole is never left
             return None
         hole = tracker.target
-        self._theorem_met = self._theorem_met or tracker.theorem1_holds(k)
-        self._deficit_met = self._deficit_met or (
+        self.theorem_met = self.theorem_met or tracker.theorem1_holds(k)
+        self.deficit_met = self.deficit_met or (
             ledger.hole_deficit(hole) <= self.c_N(tracker.cycle))
         capped = k - tracker.team_arrive + 1 >= self.max_dwell
-        if (self._theorem_met and self._deficit_met) or capped:
+        if (self.theorem_met and self.deficit_met) or capped:
             i = self.tour.index(hole) + 1
             cycle = tracker.cycle + (i == len(self.tour))
             return Departure(self.tour[i % len(self.tour)], cycle,
-                             capped=capped and not (self._theorem_met and self._deficit_met))
+                             capped=capped and not (self.theorem_met and self.deficit_met))
         return None

@@ -1,0 +1,217 @@
+"""The planner: the problem and a measured ledger → the plan's inputs → a solved plan. ``Planner`` keeps
+the calibration and one ``PlanSolver`` for a whole run (the up-front plan, the plan for another order,
+every re-plan); ``solve_plan`` is the up-front plan ``ergoplan plan`` writes, as a ``PlanResult`` — an
+infeasible horizon is its status, not an error. Nothing here prints."""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ...errors import FlagError
+from ..tours import candidate_tours, tour_length
+from .calibration import Calibration, fill_efficiency_prior, region_targets
+from .model import Decoded, PlanInputs, transit_deposits, transit_matrix
+from .settings import PlanSettings
+from .solver import Outcome, PlanSolver, map_dwell, search_visits
+
+MODES = ("theorem1", "free")
+
+
+def _check_mode(mode: str) -> None:
+    if mode not in MODES:
+        raise FlagError("--mode", f"found {mode!r}, expected one of {', '.join(MODES)}")
+
+
+@dataclass
+class PlanResult:
+    """The solved plan (or the reason there is none), as written to schedule.json."""
+
+    problem: str
+    mode: str
+    steps: int
+    agents: int
+    status: str                        # "solved" | "infeasible"
+    message: str
+    order: tuple[int, ...]
+    visits: list[dict]
+    predicted_V_integral: float | None
+    solver: dict
+    calibration: dict = field(default_factory=dict)
+    decoded: Decoded | None = None
+    inputs: PlanInputs | None = None
+
+    @property
+    def feasible(self) -> bool:
+        return self.status == "solved"
+
+    def to_json(self) -> dict:
+        return {
+            "problem": self.problem, "mode": self.mode, "steps": self.steps, "agents": self.agents,
+            "status": self.status, "message": self.message, "order": list(self.order),
+            "predicted_V_integral": self.predicted_V_integral, "visits": self.visits,
+            "solver": self.solver, "calibration": self.calibration,
+            "model": "region-mass (Omega_1 and each hole); V_integral predicted as the sum over k of the "
+                     "region lower bound on V_k",
+        }
+
+
+def _visits_json(dec: Decoded, tour: tuple[int, ...], first_cycle: int = 0) -> list[dict]:
+    out = []
+    cycle = first_cycle
+    starts = np.concatenate([[dec.arrive[0] - dec.transit[0]], dec.depart[:-1]])
+    for n, hole in enumerate(dec.holes):
+        if n > 0 and hole == tour[0]:
+            cycle += 1
+        bound = float(dec.bound[n])
+        out.append({
+            "hole": int(hole), "cycle": cycle, "start": int(round(starts[n])),
+            "arrive": float(round(dec.arrive[n], 3)), "depart": int(dec.depart[n]),
+            "transit_steps": float(round(dec.transit[n], 3)), "dwell_steps": float(round(dec.dwell[n], 3)),
+            "a": float(round(dec.a[n], 6)),
+            "theorem1_bound": None if not math.isfinite(bound) else float(round(bound, 3)),
+            "theorem1_ok": bool(dec.theorem1_ok[n]),
+        })
+    return out
+
+
+class Planner:
+    """Builds plan inputs from a problem and a measured ledger, and solves them with one PlanSolver."""
+
+    def __init__(self, problem, grid, n_agents: int, steps: int, mode: str = "theorem1",
+                 settings: PlanSettings | None = None):
+        _check_mode(mode)
+        self.problem, self.grid, self.n_agents, self.steps, self.mode = problem, grid, int(n_agents), int(steps), mode
+        self.settings = settings or PlanSettings()
+        self.targets = region_targets(grid)
+        v_max = problem.agents.v_max
+        self.v_max = v_max
+        geometry = transit_matrix(grid.means, grid.hole_inv_cov, grid.radius, v_max)
+        self.calibration = Calibration(fill_efficiency_prior(grid, problem.agents.mass_cov),
+                                       self.settings.eta_prior_weight, geometry)
+        self.solver: PlanSolver | None = None
+        self.solve_seconds = 0.0
+
+    def inputs(self, k0: int, Z0: np.ndarray, tour: tuple[int, ...], transit_first: float, leaving: int,
+               first_dwell_min: float = 1.0) -> PlanInputs:
+        c = self.calibration
+        return PlanInputs(targets=self.targets, Z0=Z0, k0=int(k0), horizon=self.steps, tour=tuple(tour),
+                          transit_first=float(transit_first), transit=c.transit, leaving=int(leaving),
+                          eta=c.eta, zeta=c.zeta, theorem1=self.mode == "theorem1",
+                          margin=self.settings.margin, first_dwell_min=first_dwell_min,
+                          overfill_share=self.settings.overfill_share,
+                          overfill_weight=self.settings.overfill_weight)
+
+    def _first_transit(self, positions: np.ndarray, hole: int) -> float:
+        """Team-mean transit steps from ``positions`` (N, 2) to ``hole``."""
+        g = self.grid
+        return transit_deposits(positions, g.means[hole - 1], g.hole_inv_cov[hole - 1], g.radius, self.v_max)
+
+    def _solver_for(self, inputs: PlanInputs) -> PlanSolver:
+        if self.solver is None:
+            self.solver = PlanSolver(inputs.n_holes, self.settings)
+        return self.solver
+
+    def initial(self, ledger, positions: np.ndarray) -> tuple[tuple[int, ...], Outcome, dict]:
+        """Order search and the full plan from the measured state at step ``ledger.k`` (the starts).
+
+        1. the shortest cycle (Held–Karp, exact for m ≤ 8; nearest neighbour + 2-opt beyond) from the
+           starting hole with the shortest first transit: its best number of visits;
+        2. every candidate order (both directions of the shortest cycle from every starting hole; every
+           cyclic order for m ≤ 4 whose cycle is within 5 % of the shortest) scored by its solved plan
+           at that number of visits;
+        3. the winner re-searched over the number of visits with the full sequential QP."""
+        t0 = time.perf_counter()
+        Z0 = ledger.region_team_steps()
+        T = self.calibration.transit
+        first_transit = {i: self._first_transit(positions, i)
+                         for i in range(1, self.grid.n_holes + 1)}
+        shortest = min(tour_length(t, T) for t in candidate_tours(T))
+        tours = [t for t in candidate_tours(T) if tour_length(t, T) <= 1.05 * shortest + 1e-9]
+        base = min(tours, key=lambda t: (tour_length(t, T) + first_transit[t[0]], t))
+        make = lambda tour: self.inputs(ledger.k, Z0, tour, first_transit[tour[0]], 0)
+        solver = self._solver_for(make(base))
+        it_search = self.settings.search_iterations
+        first = search_visits(solver, make(base), iterations=it_search)
+        scored = {base: first}
+        for tour in tours:
+            if tour not in scored:
+                scored[tour] = solver.solve(make(tour), first.n_visits, map_dwell(first.D, base, tour), 1)
+        tour = min(scored, key=lambda t: (scored[t].score, t != base, t))   # ties (e.g. none feasible): base
+        won = scored[tour]
+        if tour != base:   # the visit count may move with the order
+            won = search_visits(solver, make(tour), won.n_visits, iterations=it_search, D0=won.D, step=1,
+                                tried={won.n_visits: won})
+        best = solver.solve(make(tour), won.n_visits, won.D, self.settings.sqp_iterations, final=True)
+        if best.score > won.score:
+            best = won
+        seconds = time.perf_counter() - t0
+        self.solve_seconds += seconds
+        info = {"orders_scored": len(scored), "seconds": seconds, "inputs": make(tour),
+                "first_transit": first_transit}
+        return tour, best, info
+
+    def plan_for(self, ledger, positions: np.ndarray, tour: tuple[int, ...]) -> Outcome:
+        """The full plan from the starts (step ``ledger.k``) for a given order."""
+        t0 = time.perf_counter()
+        inp = self.inputs(ledger.k, ledger.region_team_steps(), tour,
+                          self._first_transit(positions, tour[0]), 0)
+        solver = self._solver_for(inp)
+        won = search_visits(solver, inp, iterations=self.settings.search_iterations)
+        best = solver.solve(inp, won.n_visits, won.D, self.settings.sqp_iterations, final=True)
+        self.solve_seconds += time.perf_counter() - t0
+        return best if best.score <= won.score else won
+
+    def replan(self, k0: int, ledger, tour: tuple[int, ...], leaving: int, previous: Outcome | None) -> Outcome:
+        """The rest of the plan from the measured state at ``k0``, the team leaving ``leaving`` for
+        ``tour[0]``; warm-started from the previous plan shifted by one visit."""
+        t0 = time.perf_counter()
+        Z0 = ledger.region_team_steps()
+        R0 = float(self.calibration.transit[leaving - 1, tour[0] - 1]) if leaving else 0.0
+        inp = self.inputs(k0, Z0, tour, R0, leaving)
+        solver = self._solver_for(inp)
+        guess = D0 = None
+        if previous is not None:
+            guess = max(previous.n_visits - 1, 1)
+            D0 = previous.D[1:] if len(previous.D) > 1 else previous.D
+        out = search_visits(solver, inp, guess, iterations=self.settings.search_iterations, D0=D0, step=1)
+        self.solve_seconds += time.perf_counter() - t0
+        return out
+
+
+def solve_plan(problem, steps: int | None = None, agents: int | None = None, mode: str = "theorem1",
+               settings: PlanSettings | None = None) -> PlanResult:
+    """The up-front plan for ``problem`` over K = ``steps`` with the first N = ``agents`` starts."""
+    from ...density import DensityLedger, Grid
+    from ...resources import check_resources, resolve_agents, resolve_steps
+
+    K = resolve_steps(problem, steps)
+    N = resolve_agents(problem, agents)
+    _check_mode(mode)
+    check_resources(problem, 1, N)
+    grid = Grid.from_problem(problem)
+    ledger = DensityLedger(grid, N)
+    starts = problem.starts(N)
+    ledger.deposit(starts)
+    planner = Planner(problem, grid, N, K, mode, settings)
+    t0 = time.perf_counter()
+    tour, best, info = planner.initial(ledger, starts)
+    seconds = time.perf_counter() - t0
+    s = planner.solver
+    solver = {"name": "osqp", "status": best.status, "solve_seconds": seconds, "osqp_seconds": s.osqp_seconds,
+              "qp_solves": s.qp_solves, "setups": s.setups, "orders_scored": info["orders_scored"],
+              "n_visits": best.n_visits}
+    common = dict(problem=problem.name, mode=mode, steps=K, agents=N, order=tour, solver=solver,
+                  calibration=planner.calibration.to_json(), inputs=info["inputs"])
+    if best.decoded is None or not best.decoded.feasible:
+        nearest = min(info["first_transit"].values())
+        need = "reach the nearest hole and dwell there" if mode == "free" else \
+            "reach the nearest hole and dwell as Theorem 1 requires"
+        msg = (f"infeasible: {K} steps are too few to {need} (its transit is ≈ {nearest:.1f} steps)"
+               + (", raise the horizon" if mode == "free" else ", raise the horizon or use --mode free"))
+        return PlanResult(status="infeasible", message=msg, visits=[], predicted_V_integral=None, **common)
+    dec = best.decoded
+    return PlanResult(status="solved", message=f"{len(dec.holes)} visits", visits=_visits_json(dec, tour),
+                      predicted_V_integral=float(dec.V_model), decoded=dec, **common)
