@@ -40,18 +40,16 @@ from __future__ import annotations
 
 import csv
 import io
-import logging
 import os
 import time
-import uuid
-from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .errors import FlagError, one_line
+from .errors import one_line
 from .io import json_bytes, progress_bar, write_files_atomic
 from .options import LAWS, MODES, MOTIONS, SCHEDULES, RunSpec
+from .parallel import Job, run_jobs
 from .problem import Problem, _Checker, _show, load_problem, read_file, toml_document
 from .trace import write_run
 
@@ -244,8 +242,6 @@ def run_sweep(sweep_path: str | Path, out_dir: str | Path, workers: int | None =
     ``progress``: a bar counting finished runs on stderr (default: when stderr is a terminal).
     Returns the sweep.json document.
     """
-    if workers is not None and scheduler is not None:
-        raise FlagError("--workers", "cannot be combined with --scheduler")
     sweep = load_sweep(sweep_path)
     out_dir = Path(out_dir)
     t0 = time.perf_counter()
@@ -258,14 +254,17 @@ def run_sweep(sweep_path: str | Path, out_dir: str | Path, workers: int | None =
 
     # a redraw per finished run (runs are seconds apart, so no throttling is needed)
     bar = progress_bar(len(sweep.runs), progress, unit="run", mininterval=0, miniters=1)
+    jobs = [Job((sweep.problems[run.problem_file], run.spec), run.name,
+                priority=run.spec.agents * run.spec.steps)   # larger teams first: a shorter tail
+            for run in sweep.runs]
+
+    def done(i: int, result) -> None:
+        finish(i, *((None, _error(result)) if isinstance(result, BaseException) else result))
+        if bar is not None:
+            bar.update(1)
+
     try:
-        if workers is None and scheduler is None:
-            for i, run in enumerate(sweep.runs):
-                finish(i, *execute_run(sweep.problems[run.problem_file], run.spec))
-                if bar is not None:
-                    bar.update(1)
-        else:
-            _run_distributed(sweep, workers, scheduler, finish, bar)
+        run_jobs(execute_run, jobs, done, workers=workers, scheduler=scheduler)
     finally:
         if bar is not None:
             bar.close()
@@ -276,39 +275,6 @@ def run_sweep(sweep_path: str | Path, out_dir: str | Path, workers: int | None =
         "sweep.json": json_bytes(result),
         "sweep.csv": sweep_csv(rows)})
     return result
-
-
-def _run_distributed(sweep: Sweep, workers: int | None, scheduler: str | None, finish, bar) -> None:
-    from distributed import Client, LocalCluster, as_completed
-
-    with ExitStack() as stack:
-        if workers is not None:
-            cluster = stack.enter_context(LocalCluster(
-                n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                dashboard_address=None, silence_logs=logging.ERROR))
-            client = stack.enter_context(Client(cluster))
-        else:
-            try:
-                client = stack.enter_context(Client(scheduler, timeout=10))
-            except (OSError, ValueError, TypeError) as exc:
-                raise FlagError("--scheduler", f"cannot connect to {scheduler!r} ({one_line(exc, kind=True)})") from None
-        tag = uuid.uuid4().hex[:8]
-        futures = {}
-        for i, run in enumerate(sweep.runs):
-            # larger teams first (longest-processing-time first shortens the tail on few workers)
-            fut = client.submit(execute_run, sweep.problems[run.problem_file], run.spec, pure=False,
-                                key=f"ergoplan-{tag}-{i}-{run.name}", priority=run.spec.agents * run.spec.steps)
-            futures[fut] = i
-        for fut in as_completed(futures):
-            i = futures[fut]
-            try:
-                trace, error = fut.result()
-            except Exception as exc:  # noqa: BLE001 - a lost worker, a result that could not travel
-                trace, error = None, _error(exc)
-            finish(i, trace, error)
-            fut.release()
-            if bar is not None:
-                bar.update(1)
 
 
 def sweep_csv(rows: list[dict]) -> bytes:
