@@ -1,0 +1,630 @@
+"""No-go zones: polygons no step may end inside or cross, their cell masks, and shortest free paths.
+
+A zone is a simple polygon in world coordinates, taken as a CLOSED set: a segment that touches its
+boundary is blocked, so every position the motions produce (``clip_step``, ``waypoints``) is strictly
+outside. A grid cell is blocked when its centre lies inside a zone (even-odd rule), so ρ* = 0 there.
+
+Transit follows the shortest free path (DESIGN.md): ``FreeSpace`` is an 8-connected graph over the
+free cells (edge cost = Euclidean length, grid units), built once; a graph edge exists only if the
+segment between the two cell centres is free of every polygon (exact test), so the polyline it returns
+is free too. ``waypoints`` string-pulls that polyline against the exact polygons (an 8-grid path is up
+to 8 % longer than the straight line) and cuts it into steps of at most v_max; their count is
+Theorem 1's h.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import sparse
+from scipy.sparse.csgraph import dijkstra
+
+from ..errors import ProblemError
+
+#: Largest free-space graph built at full resolution (nodes); larger grids are coarsened (see FreeSpace).
+MAX_GRAPH_NODES = 1 << 20
+_CHUNK = 1 << 20                                     # segment × edge pairs per vectorised block
+
+
+# ---------------------------------------------------------------------------------------------
+# validation
+# ---------------------------------------------------------------------------------------------
+def _cross(ax, ay, bx, by):
+    return ax * by - ay * bx
+
+
+def _orient(ax, ay, bx, by, cx, cy):
+    """Sign-carrying orientation of c relative to the line a→b (twice the signed triangle area)."""
+    return (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)
+
+
+def _on_segment(ax, ay, bx, by, px, py):
+    """p within the bounding box of a–b (used where p is collinear with a–b)."""
+    return ((np.minimum(ax, bx) <= px) & (px <= np.maximum(ax, bx))
+            & (np.minimum(ay, by) <= py) & (py <= np.maximum(ay, by)))
+
+
+def segments_intersect(p0, p1, a, b) -> np.ndarray:
+    """Closed segment intersection, broadcast: does p0–p1 meet a–b (crossing, touching or overlapping)?"""
+    p0, p1, a, b = (np.asarray(v, dtype=float) for v in (p0, p1, a, b))
+    d1 = _orient(a[..., 0], a[..., 1], b[..., 0], b[..., 1], p0[..., 0], p0[..., 1])
+    d2 = _orient(a[..., 0], a[..., 1], b[..., 0], b[..., 1], p1[..., 0], p1[..., 1])
+    d3 = _orient(p0[..., 0], p0[..., 1], p1[..., 0], p1[..., 1], a[..., 0], a[..., 1])
+    d4 = _orient(p0[..., 0], p0[..., 1], p1[..., 0], p1[..., 1], b[..., 0], b[..., 1])
+    proper = (((d1 > 0) & (d2 < 0)) | ((d1 < 0) & (d2 > 0))) & (((d3 > 0) & (d4 < 0)) | ((d3 < 0) & (d4 > 0)))
+    touch = ((d1 == 0) & _on_segment(a[..., 0], a[..., 1], b[..., 0], b[..., 1], p0[..., 0], p0[..., 1]))
+    touch |= (d2 == 0) & _on_segment(a[..., 0], a[..., 1], b[..., 0], b[..., 1], p1[..., 0], p1[..., 1])
+    touch |= (d3 == 0) & _on_segment(p0[..., 0], p0[..., 1], p1[..., 0], p1[..., 1], a[..., 0], a[..., 1])
+    touch |= (d4 == 0) & _on_segment(p0[..., 0], p0[..., 1], p1[..., 0], p1[..., 1], b[..., 0], b[..., 1])
+    return proper | touch
+
+
+def validate_polygon(points, source: str = "", field: str = "nogo[1].points") -> np.ndarray:
+    """(n, 2) float array of a simple polygon: ≥ 3 distinct vertices, finite, no repeated consecutive
+    vertex, no two non-adjacent edges meeting (proper segment-intersection test, touching counts), and
+    non-zero area. A closing vertex equal to the first is dropped."""
+    def fail(message: str) -> ProblemError:
+        return ProblemError(source, field, message)
+
+    try:
+        pts = np.asarray(points, dtype=float)
+    except (TypeError, ValueError):
+        raise fail("found a value that is not a list of [x, y] points, expected [[x, y], ...]") from None
+    if pts.ndim != 2 or pts.shape[1] != 2:
+        raise fail(f"found an array of shape {pts.shape}, expected a list of [x, y] points")
+    if not np.all(np.isfinite(pts)):
+        raise fail(f"found a non-finite coordinate at point {int(np.argwhere(~np.isfinite(pts))[0, 0]) + 1}, "
+                   f"expected finite [x, y]")
+    if len(pts) >= 2 and np.array_equal(pts[0], pts[-1]):
+        pts = pts[:-1]
+    if len(pts) < 3:
+        raise fail(f"found {len(pts)} distinct points, expected at least 3 (a polygon)")
+    nxt = np.roll(pts, -1, axis=0)
+    same = np.all(pts == nxt, axis=1)
+    if same.any():
+        i = int(np.flatnonzero(same)[0])
+        raise fail(f"found point {i + 1} repeated as point {(i + 1) % len(pts) + 1}, expected distinct consecutive points")
+    area = 0.5 * float(np.sum(_cross(pts[:, 0], pts[:, 1], nxt[:, 0], nxt[:, 1])))
+    span = float(np.ptp(pts, axis=0).max())
+    n = len(pts)
+    i, j = np.triu_indices(n, k=2)
+    non_adjacent = ~((i == 0) & (j == n - 1))
+    i, j = i[non_adjacent], j[non_adjacent]
+    hit = segments_intersect(pts[i], nxt[i], pts[j], nxt[j])
+    # adjacent edges share a vertex; they overlap only if they fold back on each other (collinear)
+    k = np.arange(n)
+    fold = (_orient(pts[k, 0], pts[k, 1], nxt[k, 0], nxt[k, 1], nxt[(k + 1) % n, 0], nxt[(k + 1) % n, 1]) == 0)
+    back = np.sum((nxt - pts) * (np.roll(nxt, -1, axis=0) - nxt), axis=1) < 0
+    if hit.any():
+        a, b = int(i[np.argmax(hit)]), int(j[np.argmax(hit)])
+        raise fail(f"found edge {a + 1} (points {a + 1}-{(a + 1) % n + 1}) meeting edge {b + 1} (points "
+                   f"{b + 1}-{(b + 1) % n + 1}), expected a simple polygon (not self-intersecting)")
+    if (fold & back).any():
+        a = int(np.flatnonzero(fold & back)[0])
+        raise fail(f"found the polygon folding back on itself at point {(a + 1) % n + 1}, expected a simple polygon")
+    if not abs(area) > 1e-12 * max(span, 1.0) ** 2:
+        raise fail(f"found a polygon of area {area:.3g}, expected a non-zero area")
+    return pts
+
+
+# ---------------------------------------------------------------------------------------------
+# the zones
+# ---------------------------------------------------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class NoGo:
+    """Validated no-go polygons (world units) and the exact geometry the motions need.
+
+    Build with :meth:`from_points`. Arrays are read-only; ``a``, ``b`` are every edge's ends (E, 2),
+    ``owner`` the polygon of each edge, ``bbox`` (Z, 4) each polygon's xmin, ymin, xmax, ymax.
+    """
+
+    polygons: tuple[np.ndarray, ...]
+    a: np.ndarray
+    b: np.ndarray
+    owner: np.ndarray
+    bbox: np.ndarray
+    margin: float                                   # world units: how far outside clip_step stops
+
+    @classmethod
+    def from_points(cls, zones, source: str = "", field: str = "nogo") -> "NoGo":
+        """``zones``: a list of polygons, each a list of (x, y) world points. Errors name
+        ``{field}[i].points`` (1-based, like the problem file's tables)."""
+        polys = tuple(validate_polygon(z, source, f"{field}[{i + 1}].points") for i, z in enumerate(zones))
+        if polys:
+            a = np.concatenate(polys)
+            b = np.concatenate([np.roll(p, -1, axis=0) for p in polys])
+            owner = np.concatenate([np.full(len(p), i) for i, p in enumerate(polys)])
+            bbox = np.array([[*p.min(axis=0), *p.max(axis=0)] for p in polys])
+            scale = float(np.abs(a).max())
+        else:
+            a = b = np.zeros((0, 2))
+            owner = np.zeros(0, dtype=int)
+            bbox = np.zeros((0, 4))
+            scale = 0.0
+        for arr in (*polys, a, b, owner, bbox):
+            arr.setflags(write=False)
+        return cls(polys, a, b, owner, bbox, margin=1e-7 * (1.0 + scale))
+
+    def __len__(self) -> int:
+        return len(self.polygons)
+
+    # -- points ---------------------------------------------------------------------------------
+    def contains(self, points) -> np.ndarray:
+        """Whether each point (..., 2) lies inside some zone (even-odd rule per polygon; a point exactly
+        on an edge may go either way — segment tests treat the boundary as blocked)."""
+        p = np.asarray(points, dtype=float)
+        flat = p.reshape(-1, 2)
+        inside = np.zeros(len(flat), dtype=bool)
+        for poly, box in zip(self.polygons, self.bbox):
+            sel = np.flatnonzero((flat[:, 0] >= box[0]) & (flat[:, 0] <= box[2])
+                                 & (flat[:, 1] >= box[1]) & (flat[:, 1] <= box[3]))
+            if sel.size:
+                inside[sel] |= _even_odd(poly, flat[sel, 0], flat[sel, 1])
+        return inside.reshape(p.shape[:-1])
+
+    # -- segments -------------------------------------------------------------------------------
+    def segments_blocked(self, p0, p1) -> np.ndarray:
+        """(M,) bool: does segment p0[m]→p1[m] end inside, or meet the boundary of, any zone."""
+        p0 = np.atleast_2d(np.asarray(p0, dtype=float))
+        p1 = np.atleast_2d(np.asarray(p1, dtype=float))
+        m = len(p0)
+        out = np.zeros(m, dtype=bool)
+        if not len(self.polygons) or m == 0:
+            return out
+        lo, hi = np.minimum(p0, p1), np.maximum(p0, p1)
+        near = np.zeros(m, dtype=bool)
+        for box in self.bbox:
+            near |= (hi[:, 0] >= box[0]) & (lo[:, 0] <= box[2]) & (hi[:, 1] >= box[1]) & (lo[:, 1] <= box[3])
+        idx = np.flatnonzero(near)
+        if idx.size == 0:
+            return out
+        step = max(1, _CHUNK // len(self.a))
+        for s in range(0, idx.size, step):
+            sel = idx[s:s + step]
+            hit = segments_intersect(p0[sel, None, :], p1[sel, None, :], self.a[None], self.b[None]).any(axis=1)
+            out[sel] = hit
+        rest = idx[~out[idx]]
+        if rest.size:
+            out[rest] = self.contains(p1[rest]) | self.contains(p0[rest])
+        return out
+
+    def segment_blocked(self, p, q) -> bool:
+        """Does the segment p→q end inside or meet any zone (boundary included)."""
+        return bool(self.segments_blocked(np.asarray(p, float)[None], np.asarray(q, float)[None])[0])
+
+    def clip_step(self, p, q) -> np.ndarray:
+        """The farthest point along p→q whose segment from p is free: q itself if p→q is free, else a
+        point ``margin`` (world units) before the first contact with a zone; p if p is already blocked."""
+        p, q = np.asarray(p, dtype=float), np.asarray(q, dtype=float)
+        if not self.segment_blocked(p, q):
+            return q.copy()
+        if self.segment_blocked(p, p) or len(self.a) == 0:
+            return p.copy()
+        r = q - p
+        length = float(np.hypot(*r))
+        t = _first_contact(p, r, self.a, self.b)
+        t = max(0.0, t - self.margin / length)
+        for _ in range(60):                          # numerics: back off until the segment is free
+            point = p + t * r
+            if not self.segment_blocked(p, point):
+                return point
+            t *= 0.5
+        return p.copy()
+
+    # -- masks ----------------------------------------------------------------------------------
+    def cell_mask(self, lower, upper, shape) -> np.ndarray:
+        """(nx, ny) bool, [ix, iy]: the cells of the grid tiling [lower, upper] whose centre is inside a zone."""
+        nx, ny = int(shape[0]), int(shape[1])
+        lo, hi = np.asarray(lower, float), np.asarray(upper, float)
+        xs = lo[0] + (np.arange(nx) + 0.5) * (hi[0] - lo[0]) / nx
+        ys = lo[1] + (np.arange(ny) + 0.5) * (hi[1] - lo[1]) / ny
+        mask = np.zeros((nx, ny), dtype=bool)
+        for poly, box in zip(self.polygons, self.bbox):
+            ix = np.flatnonzero((xs >= box[0]) & (xs <= box[2]))
+            iy = np.flatnonzero((ys >= box[1]) & (ys <= box[3]))
+            if ix.size and iy.size:
+                gx, gy = np.meshgrid(xs[ix], ys[iy], indexing="ij")
+                mask[ix[0]:ix[-1] + 1, iy[0]:iy[-1] + 1] |= _even_odd(poly, gx, gy)
+        return mask
+
+    def raster_mask(self, rows: int, cols: int, lower, upper) -> np.ndarray:
+        """(rows, cols) bool in the raster convention (row 0 = top edge), for a raster over [lower, upper]."""
+        return self.cell_mask(lower, upper, (cols, rows))[:, ::-1].T.copy()
+
+
+def _even_odd(poly: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Even-odd point-in-polygon, vectorised over the points, looping over the (few) edges."""
+    inside = np.zeros(np.shape(x), dtype=bool)
+    xa, ya = poly[:, 0], poly[:, 1]
+    xb, yb = np.roll(xa, -1), np.roll(ya, -1)
+    for x0, y0, x1, y1 in zip(xa, ya, xb, yb):
+        if y0 == y1:
+            continue                                  # horizontal edges never cross a horizontal ray
+        straddle = (y0 > y) != (y1 > y)               # half-open: each crossing counted once
+        xc = x0 + (y - y0) * (x1 - x0) / (y1 - y0)
+        inside ^= straddle & (x < xc)
+    return inside
+
+
+def _first_contact(p: np.ndarray, r: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+    """Smallest t ∈ [0, 1] at which p + t·r meets an edge a–b (1 if none)."""
+    s = b - a
+    denom = _cross(r[0], r[1], s[:, 0], s[:, 1])
+    ap = a - p
+    t_best = 1.0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = _cross(ap[:, 0], ap[:, 1], s[:, 0], s[:, 1]) / denom
+        u = _cross(ap[:, 0], ap[:, 1], r[0], r[1]) / denom
+    ok = (denom != 0) & (t >= 0) & (t <= 1) & (u >= 0) & (u <= 1)
+    if ok.any():
+        t_best = min(t_best, float(t[ok].min()))
+    par = denom == 0
+    if par.any():                                    # collinear overlaps: the nearer end
+        rr = float(r @ r)
+        colinear = par & (_cross(ap[:, 0], ap[:, 1], r[0], r[1]) == 0)
+        for k in np.flatnonzero(colinear):
+            ta = float(ap[k] @ r) / rr
+            tb = float((b[k] - p) @ r) / rr
+            lo, hi = min(ta, tb), max(ta, tb)
+            if hi >= 0 and lo <= 1:
+                t_best = min(t_best, max(lo, 0.0))
+    return t_best
+
+
+def cells_from_raster_mask(mask, lower, upper, shape, cover: float = 0.5) -> np.ndarray:
+    """(nx, ny) bool cell mask from a no-go raster (rows, cols) in the raster convention (row 0 = top):
+    a grid cell is blocked when at least ``cover`` of its area is no-go (exact area overlap, as
+    :func:`raster.resample`); ``cover`` → 0 blocks every cell the raster's no-go touches."""
+    from .raster import rebin_mass, uniform_overlap
+
+    m = np.asarray(mask, dtype=float)
+    rows, cols = m.shape
+    nx, ny = int(shape[0]), int(shape[1])
+    # share of each grid cell covered: rebin the indicator's mass, divide by the grid cell's area in raster cells
+    frac = rebin_mass(m[::-1, :].T, uniform_overlap(cols, nx), uniform_overlap(rows, ny)) * (nx * ny) / (rows * cols)
+    return frac >= cover - 1e-12 if cover > 0 else frac > 0
+
+
+def mask_density(rho, blocked, cell_area: float, source: str = "", field: str = "nogo") -> np.ndarray:
+    """ρ* with every blocked cell set to 0, renormalised so that Σ ρ*·dA = 1 (DESIGN.md: ρ* = 0 inside)."""
+    out = np.where(blocked, 0.0, np.asarray(rho, dtype=float))
+    total = float(out.sum()) * cell_area
+    if not total > 0:
+        raise ProblemError(source, field, f"found the no-go zones covering all of ρ*'s mass "
+                                          f"({int(np.count_nonzero(blocked))} cells blocked), expected some mass outside")
+    out /= total
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# shortest free paths
+# ---------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class FreePath:
+    """A free polyline ``points`` (n, 2) world units from the start point to a target cell centre, and
+    its ``length`` (world units). Empty target reachable at the start: one point, length 0."""
+
+    points: np.ndarray
+    length: float
+
+
+_DIRS = ((1, 0), (0, 1), (1, 1), (1, -1))
+
+
+class FreeSpace:
+    """Shortest free paths on the grid, built once from the blocked-cell mask.
+
+    ``blocked`` (nx, ny) bool over the grid tiling [lower, upper]; ``nogo`` the exact zones (optional:
+    without them, e.g. for a raster no-go mask, the blocked cells' squares are the obstacles and a
+    diagonal move may not cut the corner of a blocked cell). Graphs larger than ``max_nodes`` are built
+    on cells coarsened by ``factor`` = ceil(√(cells / max_nodes)) per axis (a coarse cell is free only if
+    all its cells are), or by an explicit ``coarsen``: paths are then polylines through coarse cell
+    centres, ending at a target cell's centre, and lengths are those polylines' lengths.
+
+    One multi-source Dijkstra per target (from the target's cells, graph undirected) serves every start;
+    its distances and predecessors are cached per target key.
+    """
+
+    def __init__(self, blocked, lower, upper, nogo: NoGo | None = None, *, coarsen: int | None = None,
+                 max_nodes: int = MAX_GRAPH_NODES):
+        blocked = np.asarray(blocked, dtype=bool)
+        self.fine_shape = blocked.shape
+        self.lower = np.asarray(lower, dtype=float)
+        self.upper = np.asarray(upper, dtype=float)
+        self.fine_cell = (self.upper - self.lower) / np.array(blocked.shape)
+        self.fine_blocked = blocked
+        self.nogo = nogo if nogo is not None and len(nogo) else None
+        nx, ny = blocked.shape
+        f = coarsen if coarsen is not None else max(1, math.ceil(math.sqrt(nx * ny / max_nodes)))
+        self.factor = int(f)
+        cx, cy = -(-nx // f), -(-ny // f)
+        if f > 1:
+            pad = np.ones((cx * f, cy * f), dtype=bool)
+            pad[:nx, :ny] = blocked
+            coarse = pad.reshape(cx, f, cy, f).any(axis=(1, 3))
+        else:
+            coarse = blocked
+        self.shape = (cx, cy)
+        self.blocked = coarse
+        self.cell = self.fine_cell * f
+        self.graph = self._build()
+        self._cache: dict = {}
+
+    # -- geometry -------------------------------------------------------------------------------
+    def centre(self, ix, iy) -> np.ndarray:
+        """World centre of coarse cell(s) (ix, iy)."""
+        ix, iy = np.asarray(ix), np.asarray(iy)
+        c = np.stack([self.lower[0] + (ix + 0.5) * self.cell[0], self.lower[1] + (iy + 0.5) * self.cell[1]], -1)
+        return np.minimum(c, self.upper)             # the last coarse cell may overhang the domain
+
+    def cell_of(self, point) -> tuple[int, int]:
+        """Coarse cell holding ``point`` (clamped to the grid)."""
+        q = (np.asarray(point, float) - self.lower) / self.cell
+        return (int(min(max(math.floor(q[0]), 0), self.shape[0] - 1)),
+                int(min(max(math.floor(q[1]), 0), self.shape[1] - 1)))
+
+    def _build(self) -> sparse.csr_matrix:
+        """The symmetric 8-neighbour graph, assembled straight into CSR (each row's neighbours come
+        in increasing flat index, so no sort is needed)."""
+        cx, cy = self.shape
+        n = cx * cy
+        free = ~self.blocked
+        band = self._near_zone_edges() if self.nogo is not None else None
+        # the 8 neighbour slots in increasing flat-index offset: (dx, dy) → dx·cy + dy
+        slots = [(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)]
+        valid = np.zeros((cx, cy, 8), dtype=bool)
+        for a, b in _DIRS:
+            sx, tx = slice(0, cx - a), slice(a, cx)
+            sy, ty = (slice(0, cy - b), slice(b, cy)) if b >= 0 else (slice(-b, cy), slice(0, cy + b))
+            ok = free[sx, sy] & free[tx, ty]
+            if a and b and self.nogo is None:         # no corner cutting past a blocked square
+                ok &= free[tx, sy] & free[sx, ty]
+            if band is not None:
+                # both centres are outside every zone, so only an edge near a zone's boundary can meet it
+                ix, iy = np.nonzero(ok & (band[sx, sy] | band[tx, ty]))
+                if ix.size:
+                    x0 = ix + sx.start
+                    y0 = iy + sy.start
+                    hit = self.nogo.segments_blocked(self.centre(x0, y0), self.centre(x0 + a, y0 + b))
+                    ok[ix[hit], iy[hit]] = False
+            valid[sx, sy, slots.index((a, b))] = ok
+            valid[tx, ty, slots.index((-a, -b))] = ok
+        valid = valid.reshape(n, 8)
+        offsets = np.array([dx * cy + dy for dx, dy in slots], dtype=np.int64)
+        lengths = np.array([math.hypot(dx * self.cell[0], dy * self.cell[1]) for dx, dy in slots])
+        itype = np.int32 if n < 2**31 - cy - 2 else np.int64
+        rows, slot = np.nonzero(valid)
+        indices = (rows + offsets[slot]).astype(itype)
+        indptr = np.zeros(n + 1, dtype=itype)
+        np.cumsum(valid.sum(axis=1), out=indptr[1:])
+        return sparse.csr_matrix((lengths[slot], indices, indptr), shape=(n, n))
+
+    def _near_zone_edges(self) -> np.ndarray:
+        """(cx, cy) bool: cells within 2 cells of a zone edge (edges sampled every quarter cell), the
+        only cells whose graph edges (≤ √2 cells long) can meet a zone's boundary."""
+        band = np.zeros(self.shape, dtype=bool)
+        for a, b in zip(self.nogo.a, self.nogo.b):
+            n = int(np.ceil(np.max(np.abs(b - a) / self.cell) * 4)) + 1
+            t = np.linspace(0.0, 1.0, n + 1)[:, None]
+            q = np.floor((a + t * (b - a) - self.lower) / self.cell).astype(np.int64)
+            for dx in range(-2, 3):
+                for dy in range(-2, 3):
+                    ix, iy = q[:, 0] + dx, q[:, 1] + dy
+                    ok = (ix >= 0) & (ix < self.shape[0]) & (iy >= 0) & (iy < self.shape[1])
+                    band[ix[ok], iy[ok]] = True
+        return band
+
+    # -- queries --------------------------------------------------------------------------------
+    def _targets(self, target_mask) -> np.ndarray:
+        """Coarse free cells holding at least one free target cell."""
+        t = np.asarray(target_mask, dtype=bool) & ~self.fine_blocked
+        f = self.factor
+        if f > 1:
+            nx, ny = self.fine_shape
+            pad = np.zeros((self.shape[0] * f, self.shape[1] * f), dtype=bool)
+            pad[:nx, :ny] = t
+            t = pad.reshape(self.shape[0], f, self.shape[1], f).any(axis=(1, 3))
+        return np.flatnonzero((t & ~self.blocked).ravel())
+
+    def distances(self, target_mask, key=None):
+        """(dist, pred) over the coarse cells: graph distance (world units) to the nearest target cell
+        and the next cell toward it (-9999 at targets and unreachable cells). Cached per ``key``
+        (default: the mask's bytes)."""
+        key = np.packbits(np.asarray(target_mask, bool)).tobytes() if key is None else key
+        hit = self._cache.get(key)
+        if hit is None:
+            cells = self._targets(target_mask)
+            if cells.size == 0:
+                n = self.shape[0] * self.shape[1]
+                hit = (np.full(n, np.inf), np.full(n, -9999, dtype=np.int32))
+            else:
+                dist, pred, _ = dijkstra(self.graph, directed=True, indices=cells, min_only=True,
+                                         return_predecessors=True)
+                hit = (dist, pred.astype(np.int32))
+            self._cache[key] = hit
+        return hit
+
+    def path(self, point, target_mask, key=None) -> FreePath | None:
+        """Shortest free path from ``point`` (world) to the target cells, or None if none reaches them.
+
+        The path starts at ``point``, enters the graph at the nearest free cell centre it can see
+        (its own cell if free), follows the cell centres and ends at a free target cell centre."""
+        point = np.asarray(point, dtype=float)
+        q = np.floor((point - self.lower) / self.fine_cell).astype(int)
+        if (0 <= q[0] < self.fine_shape[0] and 0 <= q[1] < self.fine_shape[1]
+                and np.asarray(target_mask, bool)[q[0], q[1]] and not self.fine_blocked[q[0], q[1]]):
+            return FreePath(points=point[None].copy(), length=0.0)     # already in a target cell
+        dist, pred = self.distances(target_mask, key)
+        cy = self.shape[1]
+        start = self._entry(point, dist)
+        if start is None:
+            return None
+        chain = [start]
+        while pred[chain[-1]] >= 0:
+            chain.append(int(pred[chain[-1]]))
+        chain = np.array(chain)
+        pts = self.centre(chain // cy, chain % cy)
+        if self.factor > 1:
+            pts = np.vstack([pts, self._fine_target(pts[-1], chain[-1], target_mask)])
+        pts = np.vstack([point[None], pts])
+        if np.allclose(pts[0], pts[1]):
+            pts = pts[1:]
+        length = float(np.hypot(*np.diff(pts, axis=0).T).sum()) if len(pts) > 1 else 0.0
+        return FreePath(points=pts, length=length)
+
+    def _entry(self, point, dist) -> int | None:
+        """The reachable coarse cell to enter from ``point``: its own cell if free, visible and
+        reachable, else the visible reachable cell within 2 cells minimising |point − centre| + dist."""
+        ix, iy = self.cell_of(point)
+        cx, cy = self.shape
+        best, best_cost = None, np.inf
+        for r in (0, 1, 2):
+            xs = np.arange(max(ix - r, 0), min(ix + r, cx - 1) + 1)
+            ys = np.arange(max(iy - r, 0), min(iy + r, cy - 1) + 1)
+            gx, gy = np.meshgrid(xs, ys, indexing="ij")
+            c = (gx * cy + gy).ravel()
+            ok = np.isfinite(dist[c])
+            if not ok.any():
+                continue
+            c = c[ok]
+            if self.nogo is None and r > 0:
+                # squares as obstacles: from a free cell only its own centre; from a blocked one
+                # (a point just outside a zone's cells) only the 4-neighbours, no corner cutting
+                if not self.blocked[ix, iy]:
+                    break
+                c = c[np.abs(c // cy - ix) + np.abs(c % cy - iy) == 1]
+                if c.size == 0:
+                    break
+            centres = self.centre(c // cy, c % cy)
+            cost = np.hypot(*(centres - point).T) + dist[c]
+            if self.nogo is not None:
+                free = ~self.nogo.segments_blocked(np.repeat(point[None], len(c), 0), centres)
+                c, cost = c[free], cost[free]
+            if c.size:
+                k = int(np.argmin(cost))
+                if cost[k] < best_cost:
+                    best, best_cost = int(c[k]), float(cost[k])
+            if best is not None and r >= 1:
+                break
+        return best
+
+    def _fine_target(self, at, coarse, target_mask) -> np.ndarray:
+        """Nearest free target fine cell centre inside coarse cell ``coarse`` (straight leg within it)."""
+        f, cy = self.factor, self.shape[1]
+        ix, iy = coarse // cy * f, coarse % cy * f
+        t = np.asarray(target_mask, bool)[ix:ix + f, iy:iy + f] & ~self.fine_blocked[ix:ix + f, iy:iy + f]
+        jx, jy = np.nonzero(t)
+        c = np.stack([self.lower[0] + (ix + jx + 0.5) * self.fine_cell[0],
+                      self.lower[1] + (iy + jy + 0.5) * self.fine_cell[1]], -1)
+        return c[np.argmin(np.hypot(*(c - at).T))][None]
+
+    def reachable(self, point, target_mask, key=None) -> bool:
+        return self.path(point, target_mask, key) is not None
+
+    def segments_blocked(self, p0, p1) -> np.ndarray:
+        """(M,) bool line of sight: the exact zones if given, else the blocked cells' squares sampled
+        every quarter cell along each segment (approximate: a sliver of a corner can be missed)."""
+        if self.nogo is not None:
+            return self.nogo.segments_blocked(p0, p1)
+        p0 = np.atleast_2d(np.asarray(p0, float))
+        p1 = np.atleast_2d(np.asarray(p1, float))
+        out = np.zeros(len(p0), dtype=bool)
+        if not self.fine_blocked.any():
+            return out
+        n = int(np.ceil(np.max(np.abs(p1 - p0) / self.fine_cell, initial=0) * 4)) + 1
+        for k in range(n + 1):
+            q = np.floor((p0 + (p1 - p0) * (k / n) - self.lower) / self.fine_cell).astype(int)
+            ix = np.clip(q[:, 0], 0, self.fine_shape[0] - 1)
+            iy = np.clip(q[:, 1], 0, self.fine_shape[1] - 1)
+            out |= self.fine_blocked[ix, iy]
+        return out
+
+
+# ---------------------------------------------------------------------------------------------
+# paths → steps
+# ---------------------------------------------------------------------------------------------
+def string_pull(points, obstacles=None) -> np.ndarray:
+    """Shortcut a free polyline: from each anchor, jump to the farthest later vertex it sees.
+    ``obstacles``: anything with ``segments_blocked(P0, P1)`` (a NoGo, or a FreeSpace for raster
+    no-go masks); None means open space, and the result is the straight segment first → last."""
+    pts = np.asarray(points, dtype=float)
+    nogo = obstacles
+    if len(pts) <= 2:
+        return pts.copy()
+    if nogo is None or (isinstance(nogo, NoGo) and not len(nogo)):
+        return pts[[0, -1]].copy()
+    out = [0]
+    i = 0
+    while i < len(pts) - 1:
+        later = np.arange(i + 1, len(pts))
+        free = ~nogo.segments_blocked(np.repeat(pts[i][None], later.size, 0), pts[later])
+        free[0] = True                               # consecutive vertices of a free polyline
+        i = int(later[np.flatnonzero(free)[-1]])
+        out.append(i)
+    return pts[out]
+
+
+def waypoints(path, v_max: float, obstacles=None, pull: bool = True) -> np.ndarray:
+    """Positions after each step (h, 2) walking ``path`` (a FreePath or (n, 2) free polyline) at most
+    ``v_max`` per step; h is the transit's step count. Steps advance ``v_max`` along the (string-pulled)
+    polyline; a step straddling a corner takes the chord if it is free, else stops at the corner, so no
+    step crosses a zone. The last position is the path's end. ``obstacles`` as in :func:`string_pull`."""
+    nogo = obstacles
+    pts = np.asarray(path.points if isinstance(path, FreePath) else path, dtype=float)
+    if not (v_max > 0 and math.isfinite(v_max)):
+        raise ValueError(f"v_max must be > 0, got {v_max!r}")
+    if pull:
+        pts = string_pull(pts, obstacles)
+    if len(pts) < 2:
+        return np.zeros((0, 2))
+    seg = np.hypot(*np.diff(pts, axis=0).T)
+    keep = np.concatenate([[True], seg > 0])
+    pts = pts[keep]
+    seg = seg[seg > 0]
+    if seg.size == 0:
+        return np.zeros((0, 2))
+    arc = np.concatenate([[0.0], np.cumsum(seg)])
+    total = float(arc[-1])
+
+    def at(s: float) -> np.ndarray:
+        k = min(int(np.searchsorted(arc, s, side="right")) - 1, len(seg) - 1)
+        return pts[k] + (s - arc[k]) / seg[k] * (pts[k + 1] - pts[k])
+
+    out = []
+    pos, s = pts[0], 0.0
+    while s < total - 1e-12 * max(total, 1.0):
+        s_next = min(s + v_max, total)
+        nxt = at(s_next)
+        k_now = int(np.searchsorted(arc, s, side="right")) - 1
+        corner = k_now + 1                          # the first vertex after pos
+        if arc[corner] < s_next - 1e-12 and nogo is not None and bool(nogo.segments_blocked(pos[None], nxt[None])[0]):
+            s_next, nxt = float(arc[corner]), pts[corner]
+        out.append(nxt)
+        pos, s = nxt, s_next
+    return np.array(out).reshape(-1, 2)
+
+
+# ---------------------------------------------------------------------------------------------
+# problem-level checks
+# ---------------------------------------------------------------------------------------------
+def check_nogo(space: FreeSpace, hole_masks, starts, nogo: NoGo | None = None, source: str = "",
+               field: str = "nogo") -> None:
+    """ProblemError if a start lies in a zone (``agents.start[j]``), a zone covers every cell of a hole,
+    or a hole cannot be reached from any start (``field``)."""
+    starts = np.asarray(starts, dtype=float).reshape(-1, 2)
+    if nogo is not None and len(nogo):
+        inside = nogo.contains(starts)
+        if inside.any():
+            j = int(np.flatnonzero(inside)[0])
+            raise ProblemError(source, f"agents.start[{j + 1}]",
+                               f"found the start ({starts[j, 0]:g}, {starts[j, 1]:g}) inside a no-go zone, "
+                               f"expected a start outside every zone")
+    for i, mask in enumerate(hole_masks, start=1):
+        mask = np.asarray(mask, dtype=bool)
+        if not (mask & ~space.fine_blocked).any():
+            raise ProblemError(source, field, f"found the no-go zones covering every cell of hole {i} "
+                                              f"({int(mask.sum())} cells), expected part of it free")
+        if not any(space.reachable(s, mask, key=("hole", i)) for s in starts):
+            raise ProblemError(source, field, f"found hole {i} cut off from every start by the no-go zones, "
+                                              f"expected a free path from at least one start")
