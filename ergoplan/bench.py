@@ -3,13 +3,15 @@ every step, combined law, greedy schedule) with the incremental ledger beside a 
 numpy ledger that re-evaluates V_k on the whole grid every step — both in this process, on the same
 loop, and the two V_k series compared.
 
-    python -m ergoplan.bench [--steps K] [--baseline-steps K0] [--repeat R]
+    python -m ergoplan.bench [--problem PROBLEM.toml] [--steps K] [--baseline-steps K0] [--repeat R]
+
+``--problem`` defaults to problems/paper_4holes.toml relative to the working folder (the repository
+root, where ``make bench`` runs it).
 """
 from __future__ import annotations
 
 import argparse
 import time
-from pathlib import Path
 
 import numpy as np
 
@@ -17,7 +19,7 @@ from .density.grid import Grid
 from .problem import load_problem
 from .sim import simulate
 
-PAPER = Path(__file__).resolve().parent.parent / "problems" / "paper_4holes.toml"
+PAPER = "problems/paper_4holes.toml"
 
 
 class NumpyLedger:
@@ -103,7 +105,7 @@ def main(argv=None) -> None:
     ap.add_argument("--steps", type=int, default=10000)
     ap.add_argument("--baseline-steps", type=int, default=2000, help="steps for the (slow) numpy baseline")
     ap.add_argument("--repeat", type=int, default=3)
-    ap.add_argument("--problem", default=str(PAPER))
+    ap.add_argument("--problem", default=PAPER, help=f"problem file (default {PAPER}, relative to the working folder)")
     args = ap.parse_args(argv)
     problem = load_problem(args.problem)
     simulate(problem, agents=3, steps=50, progress=False)  # load the compiled kernels

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 import tomllib
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -252,9 +252,6 @@ class Problem:
         """(N, 2) starts of the first N agents (all listed when None)."""
         starts = np.array(self.agents.start, dtype=float)
         return starts if n_agents is None else starts[:n_agents]
-
-    def with_source(self, source: str) -> "Problem":
-        return replace(self, source=source)
 
 
 # ---------------------------------------------------------------------------------------------
