@@ -184,10 +184,21 @@ class Greedy:
 
 @dataclass(frozen=True)
 class RunSettings:
-    """Default horizon K (steps) and the seed for anything random."""
+    """Default horizon K (steps) and the seed (an integer ≥ 0) for anything random: it seeds the start
+    sets of ``ergoplan compare --ensemble`` (``--seed`` overrides it)."""
 
     steps: int = 10000
     seed: int = 0
+
+
+@dataclass(frozen=True)
+class EnsembleSettings:
+    """How ``ergoplan compare --ensemble`` draws its start sets: ``starts`` "uniform" (each start
+    uniform over the domain outside every hole) or "jitter" (the listed starts, each moved uniformly
+    within a disc of ``radius``, grid units; jitter only)."""
+
+    starts: str = "uniform"
+    radius: float | None = None
 
 
 @dataclass(frozen=True)
@@ -224,6 +235,7 @@ class Problem:
     smc: SMCSettings = field(default_factory=SMCSettings)
     mpc: MPCSettings = field(default_factory=MPCSettings)
     source: str = "<memory>"
+    ensemble: EnsembleSettings = field(default_factory=EnsembleSettings)
 
     @property
     def n_holes(self) -> int:
@@ -257,7 +269,7 @@ class Problem:
 # ---------------------------------------------------------------------------------------------
 # loading
 # ---------------------------------------------------------------------------------------------
-_TOP = {"name", "domain", "components", "agents", "holes", "greedy", "run", "smc", "mpc"}
+_TOP = {"name", "domain", "components", "agents", "holes", "greedy", "run", "smc", "mpc", "ensemble"}
 
 
 def read_file(path: str | Path, what: str = "TOML problem file") -> bytes:
@@ -415,7 +427,25 @@ def problem_from_dict(doc: dict, source: str = "<dict>") -> Problem:
         control_weight=_nonnegative(ck, m.get("control_weight", MPCSettings.control_weight), "mpc.control_weight"),
         window=_nonnegative(ck, m.get("window", MPCSettings.window), "mpc.window"),
     )
-    return Problem(name.strip(), domain, tuple(components), agents, holes, greedy, run, smc, mpc, source)
+    return Problem(name.strip(), domain, tuple(components), agents, holes, greedy, run, smc, mpc, source,
+                   _ensemble_settings(ck, doc))
+
+
+def _ensemble_settings(ck: _Checker, doc: dict) -> EnsembleSettings:
+    """The optional [ensemble] table: starts = "uniform" | "jitter", radius > 0 (jitter only, required)."""
+    e = ck.table(doc, "ensemble", "ensemble", required=False)
+    ck.known(e, {"starts", "radius"}, "ensemble")
+    starts = e.get("starts", EnsembleSettings.starts)
+    if starts not in ("uniform", "jitter"):
+        raise ck.fail("ensemble.starts", f"found {_show(starts)}, expected one of uniform, jitter")
+    if "radius" not in e:
+        if starts == "jitter":
+            raise ck.fail("ensemble.radius", "missing, expected a radius > 0 (grid units) for starts = \"jitter\"")
+        return EnsembleSettings(starts)
+    if starts != "jitter":
+        raise ck.fail("ensemble.radius", f"found {_show(e['radius'])}, but a radius applies only to "
+                                         "starts = \"jitter\"")
+    return EnsembleSettings(starts, ck.positive(e["radius"], "ensemble.radius"))
 
 
 def _nonnegative(ck: _Checker, value: Any, name: str) -> float:
