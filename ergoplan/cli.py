@@ -162,12 +162,13 @@ def cmd_check(args) -> int:
 def cmd_run(args) -> int:
     from .io import check_writable
     from .problem import load_problem
+    from .sim import run
     from .trace import write_run
 
     problem = load_problem(args.problem)
     spec = _spec(args)
     check_writable(args.out, folder=True)
-    trace = spec.run(problem, progress=_progress(args), max_cells=args.max_cells or MAX_CELLS)
+    trace = run(problem, spec, progress=_progress(args), max_cells=args.max_cells or MAX_CELLS)
     s = write_run(trace, args.out)
     print(f"{spec.label}, law {s['law'] or '-'}: N={s['agents']} K={s['steps']} "
           f"V_final={s['V_final']:.4f} V_integral={s['V_integral']:.1f} first_hole={s['first_hole']} "

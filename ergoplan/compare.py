@@ -27,13 +27,14 @@ def compare(problem, steps: int | None = None, agents: int | None = None, *, mot
 
     ``on_trace(method, trace)`` is called after each run (e.g. to write its files)."""
     from .resources import resolve_agents, resolve_steps
+    from .sim import run
     from .trace import summarize
 
     K = resolve_steps(problem, steps)
     N = resolve_agents(problem, agents)
     methods = []
     for spec in comparison_specs(motion, law, peers):
-        trace = spec.with_team(N, K).run(problem, progress=progress)
+        trace = run(problem, spec.with_team(N, K), progress=progress)
         if on_trace is not None:
             on_trace(spec.schedule_method, trace)
         methods.append({"method": spec.schedule_method, **summarize(trace)})

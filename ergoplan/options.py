@@ -83,12 +83,6 @@ class RunSpec:
                 "mode": self.mode or "theorem1", "look_ahead": self.look_ahead, "steps": self.steps,
                 "agents": self.agents}
 
-    def run(self, problem, *, progress: bool | None = False, **options):
-        """Simulate this run on ``problem`` and return its Trace."""
-        from .sim import simulate
-
-        return simulate(problem, progress=progress, **self.simulate_kwargs(), **options)
-
 
 def check_choice(flag: str, value, choices) -> None:
     if value not in choices:

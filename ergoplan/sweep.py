@@ -51,6 +51,7 @@ from .io import json_bytes, progress_bar, write_files_atomic
 from .options import LAWS, MODES, MOTIONS, SCHEDULES, RunSpec
 from .parallel import Job, run_jobs
 from .problem import Problem, _Checker, _show, load_problem, read_file, toml_document
+from .sim import run
 from .trace import write_run
 
 GRID_CHOICES = {"schedule": SCHEDULES[:2], "motion": MOTIONS, "law": LAWS, "mode": MODES}
@@ -208,7 +209,7 @@ def execute_run(problem: Problem, spec: RunSpec):
     """Simulate one run as ``ergoplan run`` would. Returns (Trace, None), or (None, error dict) on failure:
     the failure never propagates, so one bad run cannot stop a sweep."""
     try:
-        return spec.run(problem), None
+        return run(problem, spec), None
     except Exception as exc:  # noqa: BLE001 - reported in the run's row
         return None, _error(exc)
 

@@ -17,6 +17,7 @@ from ..io import atomic_path, check_writable, progress_bar
 from ..options import RunSpec
 from ..problem import Problem
 from ..resources import MAX_CELLS
+from ..sim import run
 from ..trace import Trace
 from . import figures as F
 from .runs import downsample
@@ -139,7 +140,7 @@ def animate(problem: Problem, spec: RunSpec, out: str | Path, progress: bool | N
     if out.suffix.lower() != ".gif":
         raise FlagError("--out", f"found {str(out)!r}, expected a path ending in .gif")
     check_writable(out, folder=False)
-    trace = spec.run(problem, progress=progress, max_cells=max_cells)
+    trace = run(problem, spec, progress=progress, max_cells=max_cells)
     grid = Grid.from_problem(problem)
     width, height = int(FIGSIZE[0] * DPI), int(FIGSIZE[1] * DPI)
     stride = frame_stride(trace.steps, width, height)

@@ -155,12 +155,13 @@ class RunResult:
 def run_one(problem: Problem, spec: RunSpec, runs_dir: str | Path) -> None:
     """Run ``spec`` and write ``runs_dir/spec.key/``: summary.json and trace.npz, or error.json
     when the method raises (shown in the report as "not available: <reason>")."""
+    from ..sim import run
     from ..trace import write_run
 
     t0 = time.perf_counter()
     folder = Path(runs_dir) / spec.key
     try:
-        trace = spec.run(problem)
+        trace = run(problem, spec)
     except Exception as exc:
         reason = f"{type(exc).__name__}: {one_line(exc)}"
         write_json_atomic(folder / "error.json", {"key": spec.key, "error": reason,

@@ -1,5 +1,5 @@
 """The mission loop: the visit bookkeeping (visits), the state one step changes (mission) and the loop
 that drives schedule → motion → ledger (loop)."""
-from .loop import simulate
+from .loop import run, simulate
 
-__all__ = ["simulate"]
+__all__ = ["run", "simulate"]

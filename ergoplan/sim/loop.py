@@ -13,7 +13,7 @@ import numpy as np
 from ..density import DensityLedger, Grid
 from ..errors import FlagError, SolverError
 from ..io import interrupts_deferred, progress_bar
-from ..options import LAWS, MOTIONS, SCHEDULES
+from ..options import LAWS, MOTIONS, SCHEDULES, RunSpec
 from ..problem import Problem
 from ..resources import MAX_CELLS, check_resources, resolve_agents, resolve_steps
 from ..trace import Trace
@@ -121,3 +121,8 @@ def simulate(problem: Problem, *, schedule: str = "greedy", motion: str = "paper
                  grid={"lower": list(lower), "upper": list(upper), "resolution": problem.domain.resolution,
                        "shape": list(grid.shape)},
                  wall_seconds=time.perf_counter() - t0, extra=extra)
+
+
+def run(problem: Problem, spec: RunSpec, *, progress: bool | None = False, **options) -> Trace:
+    """Simulate the run ``spec`` on ``problem`` (``options``: further keyword arguments of ``simulate``)."""
+    return simulate(problem, progress=progress, **spec.simulate_kwargs(), **options)
