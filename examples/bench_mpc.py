@@ -1,5 +1,5 @@
 """Benchmark the team MPC (``--motion mpc``) on the paper scenario against the paper's combined law and a
-cheap deficit-seeking motion (no solver), with the greedy schedule and — once it exists — the planned one.
+cheap deficit-seeking motion (no solver), with the greedy and the planned schedules.
 
     .venv/bin/python examples/bench_mpc.py [--steps 10000] [--agents 3] [--schedules greedy,planned]
                                            [--methods paper,deficit,mpc] [--problem problems/paper_4holes.toml]
@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import ast
-import importlib.util
 import json
 import math
 import sys
@@ -25,7 +24,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from ergoplan.sim import loop as simulator  # noqa: E402
-from ergoplan.motion.mpc import LocalModels, cost_window  # noqa: E402
+from ergoplan.motion.mpc.cost import LocalModels, cost_window  # noqa: E402
 from ergoplan.problem import load_problem  # noqa: E402
 
 
@@ -120,9 +119,6 @@ def main(argv=None) -> int:
         except (ValueError, SyntaxError):
             mpc_options[key] = value
     schedules = [s for s in args.schedules.split(",") if s]
-    if "planned" in schedules and importlib.util.find_spec("ergoplan.schedule.planned") is None:
-        print("planned: ergoplan.schedule.planned does not exist yet, skipped", flush=True)
-        schedules.remove("planned")
     results = []
     for schedule in schedules:
         for method in [m for m in args.methods.split(",") if m]:

@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 
 from ergoplan.density import DensityLedger, Grid
-from ergoplan.motion import mpc
-from ergoplan.motion.mpc import LocalModels, MPCMotion, classify, cost_window
+from ergoplan.motion.mpc import MPCMotion
+from ergoplan.motion.mpc import nlp as team_nlp
+from ergoplan.motion.mpc.cost import LocalModels, classify, cost_window, deposit_peak
 from ergoplan.problem import parse_problem
 from ergoplan.sim import simulate
 
@@ -52,7 +53,7 @@ def _brute_maps(grid, ledger, mass_cov, p, count=None):
     X, Y = np.meshgrid(xs, ys, indexing="ij")
     count = ledger.M + ledger.n_agents if count is None else count
     e = np.asarray(ledger.deposits) - count * grid.rho_star
-    deep = -e >= 0.25 * mpc.deposit_peak(grid)
+    deep = -e >= 0.25 * deposit_peak(grid)
     w = np.where(deep, 0.5 / np.where(deep, -e, 1.0), 0.0)
 
     def gauss(cov):
@@ -334,13 +335,13 @@ def test_solver_failure_falls_back_to_the_paper_law_and_is_counted(tiny_problem)
 
 def test_the_solver_is_built_once_per_run(tiny_problem, monkeypatch):
     calls = []
-    real = mpc.ca.nlpsol
+    real = team_nlp.ca.nlpsol
 
     def counting(name, plugin, *args, **kwargs):
         calls.append(plugin)
         return real(name, plugin, *args, **kwargs)
 
-    monkeypatch.setattr(mpc.ca, "nlpsol", counting)
+    monkeypatch.setattr(team_nlp.ca, "nlpsol", counting)
     problem = _with_mpc(tiny_problem, horizon=3)
     trace = simulate(problem, schedule="greedy", motion="mpc", steps=120, agents=2, progress=False,
                      motion_options={"solver": "sqp"})

@@ -1,0 +1,47 @@
+"""MPCConfig: the team MPC's settings that fix the NLP's structure, validated on construction."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class MPCConfig:
+    """Everything the NLP's structure depends on.
+
+    horizon: H (steps); separation: minimum distance between agents (grid units, 0 = off);
+    control_weight: λ (units of one deposit's cost); trust_radius: Δ (grid units); seed_radius: the seed's
+    candidate cells lie within this distance of the target hole's mean (grid units; 0 = the circle
+    enclosing the hole plus the deposit window, ``[mpc] window`` of the problem); solver: "sqp"
+    (sqpmethod + osqp, ipopt when it fails) or "ipopt"; max_iter: solver iterations per solve; seed_every:
+    try the deficit seed at least every this many steps (0 = only when the plan needs it); shortcut: skip
+    the solver in far transit; lookahead: value deposits over their memory until the hole's next visit
+    (see ``MPCMotion._counts``), not only at the horizon's counts.
+    """
+
+    horizon: int
+    separation: float
+    control_weight: float
+    trust_radius: float
+    seed_radius: float = 0.0
+    solver: str = "sqp"
+    max_iter: int = 3
+    seed_every: int = 10
+    shortcut: bool = True
+    lookahead: bool = True
+
+    def __post_init__(self):
+        if self.horizon < 1:
+            raise ValueError(f"horizon must be >= 1, got {self.horizon}")
+        if self.separation < 0 or self.control_weight < 0:
+            raise ValueError("separation and control_weight must be >= 0")
+        if not self.trust_radius > 0:
+            raise ValueError(f"trust_radius must be > 0, got {self.trust_radius}")
+        if self.seed_radius < 0:
+            raise ValueError(f"seed_radius must be >= 0, got {self.seed_radius}")
+        if self.solver not in ("ipopt", "sqp"):
+            raise ValueError(f"solver must be 'ipopt' or 'sqp', got {self.solver!r}")
+        if self.max_iter < 1:
+            raise ValueError(f"max_iter must be >= 1, got {self.max_iter}")
+        if self.seed_every < 0:
+            raise ValueError(f"seed_every must be >= 0, got {self.seed_every}")
+

@@ -1,0 +1,219 @@
+"""The ledger's cost maps for the team MPC (``docs/mpc.md``): c̃, the exact change of V one deposit at x
+causes, and W, the weight of the horizon's overlapping deposits on deep deficits — their values, gradients
+and Hessians at points as exact Gaussian sums over the ledger's cells (numba), and the first-order
+convolution map around a hole used by the benchmark's deficit-seeking motion."""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+from scipy.signal import fftconvolve
+
+
+def deposit_peak(grid) -> float:
+    """f_max: the ledger's deposit f at its own centre cell (grid units⁻²), Σ f·dA = 1."""
+    wx, wy = grid.window
+    res = grid.resolution
+    ox, oy = np.meshgrid(np.arange(-wx, wx + 1) * res, np.arange(-wy, wy + 1) * res, indexing="ij")
+    inv = grid.mass_inv_cov
+    q = inv[0, 0] * ox * ox + (inv[0, 1] + inv[1, 0]) * ox * oy + inv[1, 1] * oy * oy
+    return float(1.0 / (np.exp(-0.5 * q).sum() * grid.cell_area))
+
+
+def classify(S: np.ndarray, rho_star: np.ndarray, M: float, f_max: float) -> tuple[np.ndarray, np.ndarray]:
+    """Step 2 of ``docs/mpc.md`` per cell: s = −1 on deep deficits (M|φ| ≥ f_max/4, φ < 0), else +1;
+    w = 1/(2M|φ|) on deep deficits (grid units²), else 0."""
+    e = S - M * rho_star
+    deep = -e >= 0.25 * f_max
+    s = np.where(deep, -1.0, 1.0)
+    w = np.zeros_like(e)
+    w[deep] = 0.5 / (-e[deep])
+    return s, w
+
+
+@njit(cache=True, nogil=True)
+def _local_models(S, rs, Ms, weights, f_max, pts, lx, ly, res, nx, ny, wx, wy, inv_c, norm_c, inv_w, norm_w,
+                  out):
+    """Kernel of LocalModels: per point, sums over the cells within the deposit window of the exact
+    one-deposit change (averaged over the counts ``Ms[n, :]`` with ``weights``) and of w·N(x_c − x; Σ^R/2)
+    (times dA, w at the first count), with gradients and Hessians in x."""
+    area = res * res
+    inv_area = 1.0 / area
+    for n in range(pts.shape[0]):
+        px, py = pts[n, 0], pts[n, 1]
+        cx = int(math.floor((px - lx) / res))
+        cy = int(math.floor((py - ly) / res))
+        for o in range(12):
+            out[n, o] = 0.0
+        for ix in range(cx - wx, cx + wx + 1):
+            if ix < 0 or ix >= nx:
+                continue
+            dx = lx + (ix + 0.5) * res - px
+            for iy in range(cy - wy, cy + wy + 1):
+                if iy < 0 or iy >= ny:
+                    continue
+                dy = ly + (iy + 0.5) * res - py
+                c = ix * ny + iy
+                # block 0: the exact change of one deposit, Σ_c (|e + n| − |e|)·dA, n = N(x_c − x; Σ^R)
+                a, b, d = inv_c[0, 0], inv_c[0, 1], inv_c[1, 1]
+                ax = a * dx + b * dy
+                ay = b * dx + d * dy
+                n_c = norm_c * math.exp(-0.5 * (ax * dx + ay * dy))
+                k = 0.0                                                 # Σ_i w_i sign(e_i + n)·n, times dA
+                for i in range(Ms.shape[1]):
+                    e = S[c] - Ms[n, i] * rs[c]
+                    out[n, 0] += weights[i] * (abs(e + n_c * inv_area) - abs(e)) * area
+                    k += weights[i] * (n_c if e + n_c * inv_area >= 0.0 else -n_c)
+                e = S[c] - Ms[n, 0] * rs[c]
+                deep = -e >= 0.25 * f_max
+                out[n, 1] += k * ax                                     # ∇_x N = N Σ⁻¹(x_c − x)
+                out[n, 2] += k * ay
+                out[n, 3] += k * (ax * ax - a)                          # N(Σ⁻¹d dᵀΣ⁻¹ − Σ⁻¹)
+                out[n, 4] += k * (ax * ay - b)
+                out[n, 5] += k * (ay * ay - d)
+                if not deep:
+                    continue
+                # block 1: W = Σ_c w_c N(x_c − x; Σ^R/2)·dA, w = 1/(2|e|) on deep deficits
+                a, b, d = inv_w[0, 0], inv_w[0, 1], inv_w[1, 1]
+                ax = a * dx + b * dy
+                ay = b * dx + d * dy
+                k = 0.5 / (-e) * norm_w * math.exp(-0.5 * (ax * dx + ay * dy))
+                out[n, 6] += k
+                out[n, 7] += k * ax
+                out[n, 8] += k * ay
+                out[n, 9] += k * (ax * ax - a)
+                out[n, 10] += k * (ax * ay - b)
+                out[n, 11] += k * (ay * ay - d)
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _cell_values(S, rs, Ms, weights, f_max, cells, ny, nx, wx, wy, kernel_c, kernel_w, area, out):
+    """c̃ and W (no derivatives) at the centres of ``cells`` (flat indices) with the window kernels;
+    c̃ averaged over the counts ``Ms`` with ``weights``, W at the first count."""
+    inv_area = 1.0 / area
+    for n in range(cells.shape[0]):
+        cx, cy = cells[n] // ny, cells[n] % ny
+        c_sum, w_sum = 0.0, 0.0
+        for i in range(-wx, wx + 1):
+            ix = cx + i
+            if ix < 0 or ix >= nx:
+                continue
+            for j in range(-wy, wy + 1):
+                iy = cy + j
+                if iy < 0 or iy >= ny:
+                    continue
+                c = ix * ny + iy
+                dep = kernel_c[i + wx, j + wy] * inv_area
+                for m in range(Ms.shape[0]):
+                    e = S[c] - Ms[m] * rs[c]
+                    c_sum += weights[m] * (abs(e + dep) - abs(e)) * area
+                e = S[c] - Ms[0] * rs[c]
+                if -e >= 0.25 * f_max:
+                    w_sum += 0.5 / (-e) * kernel_w[i + wx, j + wy]
+        out[n, 0] = c_sum
+        out[n, 1] = w_sum
+    return out
+
+
+class LocalModels:
+    """Value, gradient and Hessian of c̃ and W at points, as exact Gaussian sums over the ledger's cells
+    within the deposit window (cells outside the grid contribute nothing)."""
+
+    def __init__(self, grid, mass_cov: np.ndarray):
+        self.grid = grid
+        self.f_max = deposit_peak(grid)
+        self.inv_c = np.linalg.inv(mass_cov)
+        self.inv_w = np.linalg.inv(0.5 * mass_cov)
+        self.norm_c = grid.cell_area / (2 * math.pi * math.sqrt(np.linalg.det(mass_cov)))
+        self.norm_w = grid.cell_area / (2 * math.pi * math.sqrt(np.linalg.det(0.5 * mass_cov)))
+        wx, wy = grid.window
+        ox, oy = np.meshgrid(np.arange(-wx, wx + 1) * grid.resolution, np.arange(-wy, wy + 1) * grid.resolution,
+                             indexing="ij")
+        d = np.stack([ox, oy], axis=-1)
+        #: the two kernels on the deposit window's offsets, times dA (for convolutions on cell centres)
+        self.kernel_c = self.norm_c * np.exp(-0.5 * np.einsum("...i,ij,...j->...", d, self.inv_c, d))
+        self.kernel_w = self.norm_w * np.exp(-0.5 * np.einsum("...i,ij,...j->...", d, self.inv_w, d))
+
+    def __call__(self, ledger, points: np.ndarray, counts=None, weights=None) -> np.ndarray:
+        """(n, 12) rows [c̃, c̃_x, c̃_y, c̃_xx, c̃_xy, c̃_yy, W, W_x, …, W_yy] at ``points`` (n, 2).
+
+        ``counts`` (n,) or (n, K): the deposit count(s) at which each point's deposit is valued (default
+        M + N, the next step's; e = S − count·ρ*); c̃ is the ``weights`` (K,) average over them, W is taken
+        at the first."""
+        g = self.grid
+        pts = np.ascontiguousarray(np.asarray(points, dtype=float).reshape(-1, 2))
+        counts, weights = self._counts(ledger, counts, weights, len(pts))
+        out = np.empty((len(pts), 12))
+        view = ledger.kernel_view()
+        return _local_models(view.S, view.rho_star, counts, weights, self.f_max, pts,
+                             g.lower[0], g.lower[1], g.resolution, g.shape[0], g.shape[1],
+                             g.window[0], g.window[1], self.inv_c, self.norm_c, self.inv_w, self.norm_w, out)
+
+    def at_cells(self, ledger, cells: np.ndarray, counts=None, weights=None) -> np.ndarray:
+        """(n, 2) [c̃, W] at the centres of ``cells`` (flat indices) — the same sums as ``__call__`` with the
+        kernels tabulated once (no exp per cell); ``counts`` (K,) shared by all cells."""
+        g = self.grid
+        counts, weights = self._counts(ledger, counts, weights, 1)
+        cells = np.ascontiguousarray(cells, dtype=np.int64)
+        out = np.empty((len(cells), 2))
+        view = ledger.kernel_view()
+        return _cell_values(view.S, view.rho_star, counts[0], weights, self.f_max, cells, g.shape[1],
+                            g.shape[0], g.window[0], g.window[1], self.kernel_c, self.kernel_w, g.cell_area, out)
+
+    @staticmethod
+    def _counts(ledger, counts, weights, n):
+        if counts is None:
+            counts = ledger.M + ledger.n_agents
+        counts = np.asarray(counts, dtype=float)
+        counts = counts.reshape(-1, 1) if counts.ndim == 1 and n > 1 else np.atleast_2d(counts)
+        counts = np.ascontiguousarray(np.broadcast_to(counts, (n, counts.shape[1])))
+        k = counts.shape[1]
+        weights = np.full(k, 1.0 / k) if weights is None else np.asarray(weights, float)
+        if weights.shape != (counts.shape[1],):
+            raise ValueError(f"weights must have shape ({counts.shape[1]},), got {weights.shape}")
+        return counts, np.ascontiguousarray(weights)
+
+
+@dataclass(frozen=True)
+class CostWindow:
+    """The first-order map c and W at the cell centres of the (2hx+1) × (2hy+1) cells around a hole.
+
+    origin: centre of window cell [0, 0] (grid units); inside: window cells on the grid.
+    """
+
+    origin: np.ndarray
+    c: np.ndarray
+    W: np.ndarray
+    inside: np.ndarray
+
+
+def cost_window(ledger, hole: int, half_cells: tuple[int, int], models: LocalModels,
+                count: float | None = None) -> CostWindow:
+    """The first-order map (sign φ ∗ N(0, Σ^R), shallow deficits counted +1: step 2 of ``docs/mpc.md``)
+    and W on the cell centres around ``hole`` (1-based), by convolution, for deposits landing at
+    ``count`` (default M + N). For the benchmark's deficit-seeking motion."""
+    count = ledger.M + ledger.n_agents if count is None else float(count)
+    g = ledger.grid
+    nx, ny = g.shape
+    wx, wy = g.window
+    hx, hy = half_cells
+    mean_cell = np.floor((g.means[hole - 1] - g.lower) / g.resolution).astype(int)
+    ix0, iy0 = int(mean_cell[0]) - hx, int(mean_cell[1]) - hy
+    ex0, ey0, ex1, ey1 = ix0 - wx, iy0 - wy, ix0 + 2 * hx + 1 + wx, iy0 + 2 * hy + 1 + wy
+    s = np.zeros((ex1 - ex0, ey1 - ey0))
+    w = np.zeros_like(s)
+    inside = np.zeros(s.shape, dtype=bool)
+    cx0, cx1, cy0, cy1 = max(ex0, 0), min(ex1, nx), max(ey0, 0), min(ey1, ny)
+    if cx1 > cx0 and cy1 > cy0:
+        sl = (slice(cx0 - ex0, cx1 - ex0), slice(cy0 - ey0, cy1 - ey0))
+        s[sl], w[sl] = classify(ledger.deposits[cx0:cx1, cy0:cy1], g.rho_star[cx0:cx1, cy0:cy1],
+                                count, models.f_max)
+        inside[sl] = True
+    core = (slice(wx, wx + 2 * hx + 1), slice(wy, wy + 2 * hy + 1))
+    return CostWindow(origin=g.lower + (np.array([ix0, iy0]) + 0.5) * g.resolution,
+                      c=np.clip(fftconvolve(s, models.kernel_c, mode="valid"), -1.0, 1.0),
+                      W=np.maximum(fftconvolve(w, models.kernel_w, mode="valid"), 0.0), inside=inside[core])
+

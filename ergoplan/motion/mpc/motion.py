@@ -1,0 +1,296 @@
+"""MPCMotion: the team MPC's per-step driver — the far-transit shortcut, the initial guesses (shifted plan,
+best single step, deficit seed), one solve, the paper's law as the fallback, the step guard, stats."""
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from ..paper import PaperMotion
+from .config import MPCConfig
+from .cost import LocalModels
+from .nlp import TeamNLP
+
+#: constraint violation accepted from the solver, relative to v_max (then clipped onto the limits).
+_VIOLATION_TOL = 1e-3
+
+
+class MPCMotion:
+    """``step(ledger, positions, in_hole, target)`` by the team MPC; the paper's ``law`` when it fails.
+
+    Options: solver ("ipopt" | "sqp"), max_iter, trust_radius (grid units, default 2σ of Σ^R),
+    seed_every, shortcut (see MPCConfig).
+    """
+
+    name = "mpc"
+    stateful = True   # warm starts and look-ahead memory: a Mission with this motion cannot be cloned
+
+    def __init__(self, problem, grid, n_agents: int, law: str = "combined", *, solver: str = "sqp",
+                 max_iter: int | None = None, trust_radius: float | None = None, seed_every: int = 10,
+                 shortcut: bool = True, lookahead: bool = True):
+        s = problem.mpc
+        self.grid = grid
+        self.N = int(n_agents)
+        self.v_max = float(problem.agents.v_max)
+        self.mass_cov = np.array(problem.agents.mass_cov, dtype=float)
+        sigma = math.sqrt(np.linalg.eigvalsh(self.mass_cov).max())
+        if max_iter is None:
+            max_iter = 3 if solver == "sqp" else 30
+        self.cfg = MPCConfig(horizon=s.horizon, separation=s.separation, control_weight=s.control_weight,
+                             trust_radius=2.0 * sigma if trust_radius is None else float(trust_radius),
+                             seed_radius=s.window, solver=solver, max_iter=int(max_iter),
+                             seed_every=int(seed_every), shortcut=bool(shortcut), lookahead=bool(lookahead))
+        self.fallback = PaperMotion(grid, self.v_max, law)
+        self.models = LocalModels(grid, self.mass_cov)
+        covs = np.linalg.inv(grid.hole_inv_cov)
+        self._enclosing = np.array([grid.radius * math.sqrt(np.linalg.eigvalsh(c).max()) for c in covs])
+        self._nlp: TeamNLP | None = None
+        self._warm = None          # (w, lam_x, lam_g) of the last accepted solve
+        self._warm_target = 0
+        self._target = 0
+        self._left: dict[int, int] = {}       # step at which the team last left each hole
+        self._absence: dict[int, int] = {}    # steps between the last departure from and the return to a hole
+        self._since_seed = 0
+        self._lattices: dict[int, np.ndarray] = {}
+        #: cell offsets of the best-step lattice: stride ≈ v_max/5, out to v_max + one cell
+        stride = max(1, int(round(self.v_max / (5.0 * grid.resolution))))
+        reach = int(math.ceil(self.v_max / grid.resolution)) + 1
+        off = np.arange(-(reach // stride) * stride, reach + 1, stride)
+        self._disc = np.stack(np.meshgrid(off, off, indexing="ij"), axis=-1).reshape(-1, 2)
+        self.guesses = [0, 0, 0]     # chosen initial guesses: shifted, best step, seed
+        self.builds = self.solves = self.resolves = self.fallbacks = self.transit_steps = 0
+        self.clipped = 0
+        self.fallback_steps: list[int] = []   # ledger step k of each fallback (its move is positions[k+1])
+        self.solve_ms: list[float] = []
+        self.statuses: dict[str, int] = {}
+
+    # -- the one entry point ------------------------------------------------------------------------
+    def step(self, ledger, positions: np.ndarray, in_hole: np.ndarray, target: int) -> np.ndarray:
+        """Next (N, 2) positions; no agent moves more than v_max."""
+        x0 = np.asarray(positions, dtype=float)
+        mean = self.grid.means[target - 1]
+        if target != self._target:                       # the hole's absence, for the look-ahead
+            if self._target:
+                self._left[self._target] = ledger.k
+            if target in self._left:
+                self._absence[target] = ledger.k - self._left[target]
+            self._target = target
+        if self.cfg.shortcut and self._far_transit(x0, mean):
+            self.transit_steps += 1
+            self._warm = None
+            return self._guard(x0, self._straight(x0, mean))
+        nlp = self._solver()
+        radius = self._enclosing[target - 1]
+        p, w0, lx0, lg0 = self._initial_guess(nlp, ledger, x0, mean, radius, in_hole, target)
+        t0 = time.perf_counter()
+        w, lam_x, lam_g, ok, status = nlp.solve(p, w0, lx0, lg0)
+        if ok and np.all(np.isfinite(w)) and nlp.violation(w, x0) > _VIOLATION_TOL:
+            # not converged far enough for the applied step (a cold start, typically): carry on once
+            self.resolves += 1
+            w, lam_x, lam_g, ok, status = nlp.solve(p, w, lam_x, lam_g)
+        self.solve_ms.append(1e3 * (time.perf_counter() - t0))
+        self.solves += 1
+        self.statuses[status] = self.statuses.get(status, 0) + 1
+        if ok and np.all(np.isfinite(w)) and nlp.violation(w, x0) <= _VIOLATION_TOL:
+            self._warm, self._warm_target = (w, lam_x, lam_g), target
+            u, _ = nlp.decode(w)
+            return self._guard(x0, x0 + u[0])
+        self.fallbacks += 1
+        self.fallback_steps.append(ledger.k)
+        self._warm = None
+        return self._guard(x0, self.fallback.step(ledger, x0, in_hole, target))
+
+    def stats(self) -> dict:
+        ms = np.array(self.solve_ms) if self.solve_ms else np.array([np.nan])
+        return {"mpc_solve_ms_median": float(np.median(ms)), "mpc_solve_ms_p95": float(np.percentile(ms, 95)),
+                "mpc_fallbacks": self.fallbacks, "mpc_builds": self.builds, "mpc_solves": self.solves,
+                "mpc_resolves": self.resolves,
+                "mpc_transit_steps": self.transit_steps, "mpc_guess_shifted": self.guesses[0],
+                "mpc_guess_best_step": self.guesses[1], "mpc_guess_seed": self.guesses[2],
+                "mpc_clipped": self.clipped, "mpc_horizon": self.cfg.horizon, "mpc_solver": self.cfg.solver,
+                "mpc_statuses": dict(self.statuses)}
+
+    # -- pieces ---------------------------------------------------------------------------------------
+    def _solver(self) -> TeamNLP:
+        if self._nlp is None:
+            g = self.grid
+            self._nlp = TeamNLP(self.cfg, self.N, self.v_max, g.resolution, g.lower, g.upper, self.mass_cov)
+            self.builds += 1
+        return self._nlp
+
+    def _far_transit(self, x0: np.ndarray, mean: np.ndarray) -> bool:
+        """Every agent further than (H + 1)·v_max + the enclosing radius + the deposit reach from the hole."""
+        g = self.grid
+        reach = ((self.cfg.horizon + 1) * self.v_max + self._enclosing.max()
+                 + (max(g.window) + 1) * g.resolution + self.cfg.trust_radius)
+        if not np.all(np.linalg.norm(x0 - mean, axis=1) > reach):
+            return False
+        if self.cfg.separation > 0 and self.N > 1:
+            nxt = self._straight(x0, mean)
+            d = np.linalg.norm(nxt[:, None] - nxt[None], axis=2) + np.eye(self.N) * 1e300
+            return bool(d.min() >= self.cfg.separation)
+        return True
+
+    def _straight(self, x0: np.ndarray, mean: np.ndarray) -> np.ndarray:
+        d = mean - x0
+        dist = np.linalg.norm(d, axis=1, keepdims=True)
+        return x0 + np.minimum(self.v_max, dist) * d / np.maximum(dist, 1e-300)
+
+    def _guard(self, x0: np.ndarray, new: np.ndarray) -> np.ndarray:
+        """Clip to the domain, then make sure no step is longer than v_max in floating point."""
+        g = self.grid
+        new = np.minimum(np.maximum(new, g.lower), g.upper)
+        step = new - x0
+        norm = np.linalg.norm(step, axis=1)
+        over = norm > self.v_max
+        if over.any():
+            self.clipped += int(over.sum())
+            step[over] *= (self.v_max / norm[over])[:, None]
+            new = x0 + step
+            while np.any(np.linalg.norm(new - x0, axis=1) > self.v_max):   # rounding: shave a hair
+                step *= 1.0 - 1e-12
+                new = x0 + step
+        return new
+
+    def _initial_guess(self, nlp: TeamNLP, ledger, x0, mean, radius, in_hole, target):
+        """Parameters and initial guess, the models taken at the guess: the lowest objective among the
+        shifted previous solution, the best single step (then hold) and — when there is no previous
+        solution, when it deposits into surplus (c̃ > 0: an agent may sit on a plateau its local model
+        cannot see past), or every ``seed_every`` steps — the deficit seed."""
+        counts, weights = self._counts(ledger, target)
+        candidates = []
+
+        def add(w, lx, lg):
+            _, x = nlp.decode(w)
+            models = self.models(ledger, x, counts, weights)
+            candidates.append((nlp.parameters(x0, models, x, mean, radius), w, lx, lg))
+            return models
+
+        zeros = (np.zeros(nlp.n_w), np.zeros(nlp.n_g))
+        seed = True
+        if self._warm is not None and self._warm_target == target:
+            models = add(*nlp.shift(*self._warm))
+            self._since_seed += 1
+            every = self.cfg.seed_every
+            seed = models[:, 0].max() > 0.0 or bool(every and self._since_seed >= every)
+        add(nlp.encode(*self._best_step(ledger, x0, in_hole, target, counts[0], weights)), *zeros)
+        if seed:
+            self._since_seed = 0
+            add(nlp.encode(*self._seed(ledger, x0, in_hole, target, counts[0], weights)), *zeros)
+        scores = [float(nlp.objective(c[1], c[0])) for c in candidates]
+        best = int(np.argmin(scores))
+        self.guesses[best if self._warm is not None and self._warm_target == target else best + 1] += 1
+        return candidates[best]
+
+    def _best_step(self, ledger, x0: np.ndarray, in_hole: np.ndarray, target: int, counts, weights):
+        """The best single step, then hold: each agent in the hole takes, among its position and the cell
+        centres within v_max (a lattice of stride ≈ v_max/5), the point of lowest c̃ plus its overlap with
+        the earlier agents' choices; an agent in transit steps straight at the hole. (u, x), (H, N, 2)."""
+        H, g = self.cfg.horizon, self.grid
+        mean = g.means[target - 1]
+        first = self._straight(x0, mean)
+        inside = np.flatnonzero(in_hole)
+        if len(inside):
+            n2_inv = np.linalg.inv(2.0 * self.mass_cov)
+            n2_0 = 1.0 / (2.0 * math.pi * math.sqrt(np.linalg.det(2.0 * self.mass_cov)))
+            here = self.models(ledger, x0[inside], np.broadcast_to(counts, (len(inside), len(counts))), weights)
+            chosen = []
+            for r, j in enumerate(inside):
+                cells, pts = self._disc_cells(x0[j])
+                vals = self.models.at_cells(ledger, cells, counts, weights)
+                pts = np.concatenate([x0[j][None], pts])
+                c = np.concatenate([[here[r, 0]], vals[:, 0]])
+                W = np.concatenate([[here[r, 6]], vals[:, 1]])
+                score = c.copy()
+                for p, Wp in chosen:
+                    dd = pts - p
+                    score += n2_0 * np.exp(-0.5 * np.einsum("pi,ij,pj->p", dd, n2_inv, dd)) * (W + Wp)
+                i = int(np.argmin(score))
+                first[j] = pts[i]
+                chosen.append((pts[i], W[i]))
+        x = np.empty((H, self.N, 2))
+        x[0] = first
+        for t in range(1, H):
+            x[t] = np.where(in_hole[:, None], first, self._straight(x[t - 1], mean))
+        return x - np.concatenate([x0[None], x[:-1]]), x
+
+    def _disc_cells(self, centre: np.ndarray):
+        """Flat indices and centres of the lattice cells whose centre is within v_max of ``centre``."""
+        g = self.grid
+        cell = np.floor((centre - g.lower) / g.resolution).astype(np.int64)
+        ix = cell[0] + self._disc[:, 0]
+        iy = cell[1] + self._disc[:, 1]
+        pts = g.lower + (np.stack([ix, iy], axis=1) + 0.5) * g.resolution
+        ok = ((ix >= 0) & (ix < g.shape[0]) & (iy >= 0) & (iy < g.shape[1])
+              & (np.linalg.norm(pts - centre, axis=1) <= self.v_max))
+        return ix[ok] * g.shape[1] + iy[ok], pts[ok]
+
+    def _counts(self, ledger, target: int) -> tuple[np.ndarray, np.ndarray]:
+        """Counts (H·N, 3) and weights (3,) at which the horizon's deposits are valued (stage-major).
+
+        Stage t's deposits land at M_t = M + N·t. Without look-ahead that is the only count. With it, a
+        deposit is valued over its memory until the hole's next visit, T steps on: the trapezoid average of
+        the one-deposit change at M_t, M_t + NT/2, M_t + NT with the 1/M′ of V = Σ|e|dA/M′, normalised to
+        unit weight. T is the hole's last absence (steps from the team's departure to its return), the
+        mean over the other holes before its first return, and 0 — no look-ahead — before any."""
+        M_t = ledger.M + self.N * np.arange(1, self.cfg.horizon + 1, dtype=float)
+        if not self.cfg.lookahead:
+            return np.repeat(M_t, self.N)[:, None], np.ones(1)
+        seen = list(self._absence.values())
+        dM = self.N * self._absence.get(target, float(np.mean(seen)) if seen else 0.0)
+        grid = np.array([0.0, 0.5, 1.0]) * dM
+        counts = np.repeat(M_t[:, None] + grid[None], self.N, axis=0)
+        w = np.array([0.5, 1.0, 0.5]) * M_t[0] / (M_t[0] + grid)
+        return counts, w / w.sum()
+
+    def _seed_points(self, target: int) -> tuple[np.ndarray, np.ndarray]:
+        """Candidate cells of the seed, (P,) flat indices and (P, 2) centres: a lattice of stride ≈ σ of Σ^R
+        within ``seed_radius`` of the target hole's mean."""
+        if target not in self._lattices:
+            g = self.grid
+            stride = max(1, int(round(math.sqrt(np.linalg.eigvalsh(self.mass_cov).min()) / g.resolution)))
+            reach = self.cfg.seed_radius or self._enclosing[target - 1] + max(g.window) * g.resolution
+            xs, ys = g.centres()
+            mean = g.means[target - 1]
+            IX, IY = np.meshgrid(np.arange(0, g.shape[0], stride), np.arange(0, g.shape[1], stride), indexing="ij")
+            keep = np.hypot(xs[IX] - mean[0], ys[IY] - mean[1]) <= reach
+            if not keep.any():
+                cell = np.floor((mean - g.lower) / g.resolution).astype(np.int64)
+                IX, IY, keep = cell[:1, None], cell[1:, None], np.ones((1, 1), bool)
+            ix, iy = IX[keep], IY[keep]
+            self._lattices[target] = (ix * g.shape[1] + iy, np.stack([xs[ix], ys[iy]], axis=1))
+        return self._lattices[target]
+
+    def _seed(self, ledger, x0: np.ndarray, in_hole: np.ndarray, target: int, counts, weights):
+        """Each agent heads at ≤ v_max for the candidate cell of lowest horizon cost — travel counted +1 a
+        step outside the hole and 0 inside, then the one-deposit change c̃ per step, earlier agents' stays
+        adding their overlap terms — and stays there: (u, x) of shape (H, N, 2). With no cell of c̃ < 1
+        an agent holds (in the hole) or heads for the hole's mean (in transit)."""
+        H = self.cfg.horizon
+        cells, pts = self._seed_points(target)
+        maps = self.models.at_cells(ledger, cells, counts, weights)
+        per_step, W = maps[:, 0].copy(), maps[:, 1]
+        n2_inv = np.linalg.inv(2.0 * self.mass_cov)
+        n2_0 = 1.0 / (2.0 * math.pi * math.sqrt(np.linalg.det(2.0 * self.mass_cov)))
+        x = np.zeros((H, self.N, 2))
+        for j in range(self.N):
+            n = np.ceil(np.linalg.norm(pts - x0[j], axis=1) / self.v_max - 1e-9)
+            travel = 0.0 if in_hole[j] else 1.0
+            score = np.where(n >= H, H * travel + 2.0 * (n - H), n * travel + (H - n) * per_step)
+            score[per_step >= 1.0 - 1e-9] = np.inf      # c̃ = 1: no ρ* within reach of the deposit
+            i = int(np.argmin(score))
+            if np.isinf(score[i]):
+                tgt, stay = (x0[j] if in_hole[j] else self.grid.means[target - 1]), 0
+            else:
+                tgt, stay = pts[i], max(H - int(n[i]), 0)
+            d = tgt - x0[j]
+            L = float(np.linalg.norm(d))
+            reach = np.minimum(self.v_max * np.arange(1, H + 1), L)
+            x[:, j] = x0[j] + (np.outer(reach / L, d) if L > 0 else 0.0)
+            if stay:                                      # the overlap terms of this agent's stay at tgt
+                dd = pts - tgt
+                q = np.einsum("pi,ij,pj->p", dd, n2_inv, dd)
+                per_step += stay * n2_0 * np.exp(-0.5 * q) * (W + W[i])
+        u = x - np.concatenate([x0[None], x[:-1]])
+        return u, x
