@@ -91,5 +91,6 @@ class PaperMotion:
             g = self.grid
             hole = self._holes[target] = (g.means[target - 1], g.hole_cell_indices(target))
         lx, ly, ux, uy, res, nx, ny = self._geometry
-        return paper_step(ledger._S, ledger._rs, ledger.M, positions, in_hole, hole[0], hole[1], self._law,
+        S, rho_star, M = ledger.kernel_view()
+        return paper_step(S, rho_star, M, positions, in_hole, hole[0], hole[1], self._law,
                           self.v_max, lx, ly, ux, uy, res, nx, ny, np.empty_like(positions))

@@ -20,10 +20,10 @@ with K = ``problem.smc.modes`` modes per axis. The pieces of the paper, in discr
     S_k   = C_k − N t φ_k = N t (c_k − φ_k)    C_k = Σ_{i<t} Σ_j f_k(x_j^i), kept incrementally;
     B_j   = Σ_k Λ_k S_k ∇f_k(x_j)
     x_j  ← x_j − v_max · B_j/‖B_j‖             the feedback law (u_j = −u_max B_j/‖B_j‖), held when B_j = 0
-                                               (the step is v_max less a few ulps, so |Δx| ≤ v_max as measured).
+                                               (v_max less a few ulps, so |Δx| ≤ v_max in floating point).
 
-(The issue's S_k = t(c_k − φ_k) differs from this S_k by the factor N, which the normalisation of
-B_j removes.)
+(Writing S_k = t(c_k − φ_k) instead changes S_k by the factor N, which the normalisation of B_j
+removes.)
 
 The trajectory enters as point samples f_k(x_j) (the paper's delta trajectories), not through the
 ledger's Gaussian deposit; the ledger still scores the run (V_k), so the comparison is direct.
