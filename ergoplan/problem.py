@@ -8,6 +8,8 @@ units per step, covariances in grid units².
 from __future__ import annotations
 
 import math
+import os
+import stat
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,6 +23,12 @@ from .errors import ProblemError
 MAX_HOLES = 62
 #: Sanity bound on the grid per axis (the memory guard in the simulator is far tighter).
 MAX_CELLS_PER_AXIS = 1e9
+#: The resolution must divide each extent of the domain: (upper − lower)/resolution within this
+#: relative distance of an integer (so the grid of cells covers the domain exactly).
+RESOLUTION_TOLERANCE = 1e-9
+#: agents.v_max at most this many domain diagonals: a step is clipped to the domain, so no speed above
+#: one diagonal moves differently, and far above it a step's arithmetic (v_max²) overflows.
+MAX_V_MAX_DIAGONALS = 1000.0
 
 
 # ---------------------------------------------------------------------------------------------
@@ -89,7 +97,8 @@ class _Checker:
     def known(self, doc: dict, allowed: set[str], name: str) -> None:
         for key in doc:
             if key not in allowed:
-                where = f"{name}.{key}" if name else key
+                shown = _clip(str(key))
+                where = f"{name}.{shown}" if name else shown
                 raise self.fail(where, f"unknown key, expected one of {', '.join(sorted(allowed))}")
 
 
@@ -102,6 +111,11 @@ def _show(value: Any) -> str:
     elif isinstance(value, str):
         text = f"the string {text[:40]}"
     return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _clip(text: str, width: int = 60) -> str:
+    """``text`` cut to ``width`` characters with an ellipsis: names and values shown in messages."""
+    return text if len(text) <= width else text[:width - 1] + "…"
 
 
 def _fmt(x: float) -> str:
@@ -272,17 +286,45 @@ class Problem:
 _TOP = {"name", "domain", "components", "agents", "holes", "greedy", "run", "smc", "mpc", "ensemble"}
 
 
+#: Largest problem or sweep file read (bytes): far above any real one, and a device or a huge file
+#: given by mistake is refused instead of read into memory.
+MAX_FILE_BYTES = 1 << 20
+
+
 def read_file(path: str | Path, what: str = "TOML problem file") -> bytes:
-    """The bytes of a user's file, or ProblemError naming it."""
-    source = str(path)
+    """The bytes of a user's file, or ProblemError naming it. Only a regular file of at most
+    ``MAX_FILE_BYTES`` is read: a FIFO, a device or a socket is refused without blocking on it."""
+    source = _clip(str(path), 200)
     try:
-        return Path(path).read_bytes()
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
     except FileNotFoundError:
         raise ProblemError(source, "", "no such file") from None
     except IsADirectoryError:
         raise ProblemError(source, "", f"is a directory, expected a {what}") from None
     except OSError as exc:
         raise ProblemError(source, "", f"cannot be read ({exc.strerror})") from None
+    try:
+        st = os.fstat(fd)
+        if stat.S_ISDIR(st.st_mode):
+            raise ProblemError(source, "", f"is a directory, expected a {what}")
+        if not stat.S_ISREG(st.st_mode):
+            kind = ("a FIFO" if stat.S_ISFIFO(st.st_mode) else "a device" if stat.S_ISCHR(st.st_mode)
+                    or stat.S_ISBLK(st.st_mode) else "a socket" if stat.S_ISSOCK(st.st_mode) else "not a regular file")
+            raise ProblemError(source, "", f"is {kind}, expected a {what} (a regular file)")
+        if st.st_size > MAX_FILE_BYTES:
+            raise ProblemError(source, "", f"is {st.st_size:,} bytes, expected a {what} of at most "
+                                           f"{MAX_FILE_BYTES:,} bytes (1 MiB)")
+        os.set_blocking(fd, True)
+        with os.fdopen(fd, "rb", closefd=False) as fh:
+            data = fh.read(MAX_FILE_BYTES + 1)
+        if len(data) > MAX_FILE_BYTES:   # grew while read
+            raise ProblemError(source, "", f"is over {MAX_FILE_BYTES:,} bytes, expected a {what} of at most "
+                                           f"{MAX_FILE_BYTES:,} bytes (1 MiB)")
+        return data
+    except OSError as exc:
+        raise ProblemError(source, "", f"cannot be read ({exc.strerror})") from None
+    finally:
+        os.close(fd)
 
 
 def toml_document(raw: bytes | str, source: str, expected: str) -> dict:
@@ -345,6 +387,11 @@ def problem_from_dict(doc: dict, source: str = "<dict>") -> Problem:
         if not cells <= MAX_CELLS_PER_AXIS:
             raise ck.fail("domain.resolution", f"found {_fmt(resolution)}: {_fmt(cells)} cells along axis {axis}, "
                                                f"expected at most {MAX_CELLS_PER_AXIS:.0e}")
+        if abs(cells - round(cells)) > RESOLUTION_TOLERANCE * max(1.0, cells):
+            raise ck.fail("domain.resolution",
+                          f"found {_fmt(resolution)}, which does not divide the domain's "
+                          f"{'xy'[axis]} extent {_fmt(upper[axis] - lower[axis])} ({cells:.6g} cells), "
+                          f"expected a resolution that divides both extents (the grid must cover the domain)")
 
     comps_raw = doc.get("components")
     if comps_raw is None:
@@ -388,6 +435,10 @@ def problem_from_dict(doc: dict, source: str = "<dict>") -> Problem:
                                                     f"{list(lower)}..{list(upper)}")
         starts.append(p)
     v_max = ck.positive(a["v_max"], "agents.v_max")
+    diagonal = math.hypot(upper[0] - lower[0], upper[1] - lower[1])
+    if not (v_max <= MAX_V_MAX_DIAGONALS * diagonal and math.isfinite(v_max * v_max)):
+        raise ck.fail("agents.v_max", f"found {_fmt(v_max)}, expected at most {MAX_V_MAX_DIAGONALS:g} x the "
+                                      f"domain diagonal {_fmt(diagonal)} (a step is clipped to the domain)")
     mass_cov = ck.spd(a.get("mass_cov", [[3.0, 0.0], [0.0, 3.0]]), "agents.mass_cov")
     team = None
     if "team" in a:
