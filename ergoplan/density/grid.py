@@ -83,6 +83,12 @@ class Grid:
         ptr, cells = [0], []
         for i, comp in enumerate(problem.components):
             inside = np.flatnonzero((mahalanobis2(centres, comp.mean, comp.cov) <= r2).ravel())
+            if inside.size == 0:   # no cell can hold it: the team could never deposit in it
+                raise ProblemError(problem.source, f"components[{i + 1}]",
+                                   f"its hole (Mahalanobis radius {problem.holes.radius:g} around "
+                                   f"{list(comp.mean)}) contains no cell centre of the grid (resolution "
+                                   f"{dom.resolution:g}), expected at least one: refine domain.resolution "
+                                   f"or widen holes.radius / the cov")
             mask[inside] |= np.uint64(1) << np.uint64(i)
             cells.append(inside)
             ptr.append(ptr[-1] + inside.size)
