@@ -43,8 +43,8 @@ class PlanInputs:
     ``slope``, ``floor`` (m,): the in-hole error model. A hole's error is
     max(t_i(k+1) − Z_i, floor_i·t_i(k+1) + slope_i·(Z_i − t_i(k+1))) (team-step units): the deficit
     below the target, and above it a branch of slope σ_i ≤ 1 through the error floor β_i·t_i at the
-    target mass — the shape error the in-hole law leaves (calibrated on the ledger). slope 1, floor 0
-    is the plain region bound |Z_i − t_i(k+1)|.
+    target mass — a model of the shape error the in-hole law leaves. slope 1, floor 0 (the default, and
+    what the planner uses) is the plain region bound |Z_i − t_i(k+1)|.
     ``overfill_share`` δ, ``overfill_weight`` c: a visit that leaves its hole above (1+δ)·its share
     pays c·ln((K+1)/(k+1)) per unit of excess (team-step units) at departure step k — the excess
     the in-hole law spreads unlike ρ*, which stays as shape error for the rest of the horizon
