@@ -181,9 +181,36 @@ class Agents:
 
 @dataclass(frozen=True)
 class Holes:
-    """Hole X_i = {x : (x−μ_i)ᵀΣ_i⁻¹(x−μ_i) ≤ radius²}; ``radius`` in Mahalanobis units."""
+    """Hole X_i = {x : (x−μ_i)ᵀΣ_i⁻¹(x−μ_i) ≤ radius²}; ``radius`` in Mahalanobis units.
+
+    For a raster map (``[reference]``): hole X_i is a connected component of {ρ* ≥ τ}; τ makes the
+    holes hold ``mass`` (share of ρ*, default 0.8) or is ``threshold`` × ρ*'s peak (share in (0, 1]);
+    components holding under ``min_mass`` (share of ρ*) are dropped."""
 
     radius: float = 3.0
+    mass: float | None = None
+    min_mass: float = 0.01
+    threshold: float | None = None
+
+
+@dataclass(frozen=True)
+class Reference:
+    """ρ* from a priority raster: ``file`` as written in the problem file, ``path`` resolved against
+    the problem file's folder, ``smooth`` Gaussian σ (grid units, 0 = none)."""
+
+    file: str
+    path: str
+    smooth: float = 0.0
+
+
+@dataclass(frozen=True)
+class NoGoZone:
+    """One ``[[nogo]]`` table: a polygon ``points`` (grid units) or a no-go raster ``file`` (any value
+    > 0 is no-go; ``path`` resolved like ``reference.file``)."""
+
+    points: tuple[Vec2, ...] = ()
+    file: str | None = None
+    path: str | None = None
 
 
 @dataclass(frozen=True)
@@ -250,23 +277,33 @@ class Problem:
     mpc: MPCSettings = field(default_factory=MPCSettings)
     source: str = "<memory>"
     ensemble: EnsembleSettings = field(default_factory=EnsembleSettings)
+    reference: Reference | None = None
+    nogo: tuple[NoGoZone, ...] = ()
+    map: Any = None   # maps.build.MapData of a [reference] problem, built by the loader
 
     @property
     def n_holes(self) -> int:
-        return len(self.components)
+        return len(self.map.holes) if self.map is not None else len(self.components)
 
     @property
     def weights(self) -> np.ndarray:
+        """(m,) hole weights: α_i, or a map hole's mass."""
+        if self.map is not None:
+            return self.map.weights
         return np.array([c.weight for c in self.components])
 
     @property
     def means(self) -> np.ndarray:
-        """(m, 2) hole centres, grid units."""
+        """(m, 2) hole centres, grid units (a map hole's mass centre)."""
+        if self.map is not None:
+            return self.map.means
         return np.array([c.mean for c in self.components], dtype=float)
 
     @property
     def covs(self) -> np.ndarray:
-        """(m, 2, 2) hole covariances, grid units²."""
+        """(m, 2, 2) hole covariances, grid units² (a map hole's enclosing ellipse, maps.build)."""
+        if self.map is not None:
+            return np.array(self.map.covs)
         return np.array([c.cov for c in self.components], dtype=float)
 
     @property
@@ -283,7 +320,8 @@ class Problem:
 # ---------------------------------------------------------------------------------------------
 # loading
 # ---------------------------------------------------------------------------------------------
-_TOP = {"name", "domain", "components", "agents", "holes", "greedy", "run", "smc", "mpc", "ensemble"}
+_TOP = {"name", "domain", "components", "reference", "agents", "holes", "greedy", "run", "smc", "mpc", "ensemble",
+        "nogo"}
 
 
 #: Largest problem or sweep file read (bytes): far above any real one, and a device or a huge file
@@ -394,9 +432,14 @@ def problem_from_dict(doc: dict, source: str = "<dict>") -> Problem:
                           f"expected a resolution that divides both extents (the grid must cover the domain)")
 
     comps_raw = doc.get("components")
-    if comps_raw is None:
-        raise ck.fail("components", "missing, expected one or more [[components]] tables")
-    if not isinstance(comps_raw, list) or not comps_raw or not all(isinstance(c, dict) for c in comps_raw):
+    reference = _reference(ck, doc)
+    if reference is not None and comps_raw is not None:
+        raise ck.fail("reference", "found both [reference] and [[components]], expected exactly one of them")
+    if comps_raw is None and reference is None:
+        raise ck.fail("components", "missing, expected one or more [[components]] tables or a [reference] map")
+    if reference is not None:
+        comps_raw = []
+    if not isinstance(comps_raw, list) or not (comps_raw or reference) or not all(isinstance(c, dict) for c in comps_raw):
         raise ck.fail("components", f"found {_show(comps_raw)}, expected one or more [[components]] tables")
     if len(comps_raw) > MAX_HOLES:
         raise ck.fail("components", f"found {len(comps_raw)} components, expected at most {MAX_HOLES}")
@@ -416,7 +459,7 @@ def problem_from_dict(doc: dict, source: str = "<dict>") -> Problem:
                                            f"{list(lower)}..{list(upper)}")
         components.append(Component(w, mean, ck.spd(c["cov"], f"{where}.cov")))
     total = sum(c.weight for c in components)
-    if abs(total - 1.0) > 1e-9:
+    if reference is None and abs(total - 1.0) > 1e-9:
         raise ck.fail("components.weight", f"weights sum to {total:.12g}, expected 1 (within 1e-9)")
 
     a = ck.table(doc, "agents", "agents")
@@ -447,9 +490,16 @@ def problem_from_dict(doc: dict, source: str = "<dict>") -> Problem:
             raise ck.fail("agents.team", f"found {team}, but agents.start lists only {len(starts)} starts")
     agents = Agents(tuple(starts), v_max, mass_cov, team)
 
-    h = ck.table(doc, "holes", "holes", required=False)
-    ck.known(h, {"radius"}, "holes")
-    holes = Holes(ck.positive(h.get("radius", Holes.radius), "holes.radius"))
+    holes = _holes(ck, doc, reference is not None)
+    zones = _nogo(ck, doc)
+    for zone in zones:          # a start inside a polygon; raster masks are checked on the grid
+        if zone.points:
+            from .maps.nogo import NoGo
+            inside = NoGo.from_points([zone.points], source).contains(np.array(starts))
+            if inside.any():
+                j = int(np.flatnonzero(inside)[0])
+                raise ck.fail(f"agents.start[{j + 1}]", f"found the start {list(starts[j])} inside no-go zone "
+                                                        f"{zones.index(zone) + 1}, expected a start outside every zone")
 
     g = ck.table(doc, "greedy", "greedy", required=False)
     ck.known(g, {"beta", "gamma", "max_dwell"}, "greedy")
@@ -479,7 +529,95 @@ def problem_from_dict(doc: dict, source: str = "<dict>") -> Problem:
         window=_nonnegative(ck, m.get("window", MPCSettings.window), "mpc.window"),
     )
     return Problem(name.strip(), domain, tuple(components), agents, holes, greedy, run, smc, mpc, source,
-                   _ensemble_settings(ck, doc))
+                   _ensemble_settings(ck, doc), reference, zones,
+                   _build_map(domain, reference, holes, zones, starts, source) if reference is not None else None)
+
+
+def _reference(ck: _Checker, doc: dict) -> Reference | None:
+    """The optional [reference] table: file (relative to the problem file), smooth >= 0."""
+    if "reference" not in doc:
+        return None
+    r = ck.table(doc, "reference", "reference")
+    ck.known(r, {"file", "smooth"}, "reference")
+    return Reference(*_map_file(ck, r, "reference.file", required=True),
+                     smooth=_nonnegative(ck, r.get("smooth", 0.0), "reference.smooth"))
+
+
+def _map_file(ck: _Checker, table: dict, name: str, required: bool) -> tuple[str, str] | tuple[None, None]:
+    """(as written, resolved against the problem file's folder) of a raster file key."""
+    if name.rsplit(".", 1)[1] not in table:
+        if required:
+            raise ck.fail(name, "missing, expected a raster file (.npy | .csv | .png | .tif)")
+        return None, None
+    value = table[name.rsplit(".", 1)[1]]
+    if not isinstance(value, str) or not value.strip():
+        raise ck.fail(name, f"found {_show(value)}, expected a raster file name (a string)")
+    base = Path(ck.source).parent if not ck.source.startswith("<") else Path(".")
+    return value, str(base / value)
+
+
+def _holes(ck: _Checker, doc: dict, is_map: bool) -> Holes:
+    """[holes]: radius (ellipses); mass | threshold and min_mass (a [reference] map only)."""
+    h = ck.table(doc, "holes", "holes", required=False)
+    ck.known(h, {"radius", "mass", "min_mass", "threshold"}, "holes")
+    radius = ck.positive(h.get("radius", Holes.radius), "holes.radius")
+    if not is_map:
+        for key in ("mass", "min_mass", "threshold"):
+            if key in h:
+                raise ck.fail(f"holes.{key}", "found it with [[components]], expected it only with a [reference] map")
+        return Holes(radius)
+    if "mass" in h and "threshold" in h:
+        raise ck.fail("holes.threshold", "found both holes.mass and holes.threshold, expected one of them")
+    mass = threshold = None
+    if "threshold" in h:
+        threshold = ck.positive(h["threshold"], "holes.threshold")
+        if threshold > 1:
+            raise ck.fail("holes.threshold", f"found {_fmt(threshold)}, expected a share of rho*'s peak in (0, 1]")
+    else:
+        mass = ck.positive(h.get("mass", 0.8), "holes.mass")
+        if mass > 1:
+            raise ck.fail("holes.mass", f"found {_fmt(mass)}, expected a share of rho* in (0, 1]")
+    min_mass = _nonnegative(ck, h.get("min_mass", Holes.min_mass), "holes.min_mass")
+    if min_mass >= 1:
+        raise ck.fail("holes.min_mass", f"found {_fmt(min_mass)}, expected a share of rho* in [0, 1)")
+    return Holes(radius, mass, min_mass, threshold)
+
+
+def _nogo(ck: _Checker, doc: dict) -> tuple[NoGoZone, ...]:
+    """[[nogo]] tables: each a polygon ``points`` or a raster mask ``file``; polygons validated here."""
+    raw = doc.get("nogo")
+    if raw is None:
+        return ()
+    if not isinstance(raw, list) or not all(isinstance(z, dict) for z in raw):
+        raise ck.fail("nogo", f"found {_show(raw)}, expected [[nogo]] tables")
+    from .maps.nogo import validate_polygon
+    zones = []
+    for i, z in enumerate(raw, start=1):
+        where = f"nogo[{i}]"
+        ck.known(z, {"points", "file"}, where)
+        if ("points" in z) == ("file" in z):
+            raise ck.fail(where, "expected exactly one of points (a polygon) or file (a no-go raster mask)")
+        if "file" in z:
+            zones.append(NoGoZone(file=_map_file(ck, z, f"{where}.file", True)[0],
+                                  path=_map_file(ck, z, f"{where}.file", True)[1]))
+            continue
+        pts = z["points"]
+        if not isinstance(pts, list) or len(pts) > 10_000:
+            raise ck.fail(f"{where}.points", f"found {_show(pts)}, expected a list of [x, y] points (at most 10000)")
+        pts = [ck.vec2(p, f"{where}.points[{k + 1}]") for k, p in enumerate(pts)]
+        poly = validate_polygon(pts, ck.source, f"{where}.points")
+        zones.append(NoGoZone(points=tuple((float(x), float(y)) for x, y in poly)))
+    return tuple(zones)
+
+
+def _build_map(domain: Domain, reference: Reference, holes: Holes, zones, starts, source: str):
+    from .maps.build import build_map, build_zones
+    z = build_zones([(i, zz.points) for i, zz in enumerate(zones, 1) if zz.points],
+                    [(i, zz.path) for i, zz in enumerate(zones, 1) if zz.file], domain.lower, domain.upper,
+                    domain.shape, source)
+    return build_map(reference.path, reference.smooth, domain.lower, domain.upper, domain.shape,
+                     mass=holes.mass, threshold=holes.threshold, min_mass=holes.min_mass, radius=holes.radius,
+                     zones=z, starts=starts, source=source)
 
 
 def _ensemble_settings(ck: _Checker, doc: dict) -> EnsembleSettings:

@@ -1,0 +1,206 @@
+"""No-go zones on a problem's grid: the blocked cells, the exact obstacles, the free space, the hard
+step check every step passes through (``Zones.constrain``) and the free-path transit lengths.
+
+Obstacles are the ``[[nogo]]`` polygons (exact, closed sets) and the cells a no-go raster mask blocks
+(their squares; line of sight sampled every quarter cell, ``FreeSpace.segments_blocked``). A step is
+blocked when it ends inside or meets either; ``clip`` shortens it to just before the first contact.
+
+Units: world (grid) units; steps are the unit of time.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .nogo import FreeSpace, NoGo, check_nogo, waypoints
+
+
+@dataclass(frozen=True, eq=False)
+class Zones:
+    """The no-go zones of one grid.
+
+    ``nogo``: the exact polygons (None without any); ``raster_blocked``: (nx, ny) cells blocked by a
+    no-go raster mask (None without one); ``blocked``: every blocked cell (ρ* = 0 there); ``space``:
+    shortest free paths over the free cells (built once, Dijkstra cached per target hole).
+    """
+
+    nogo: NoGo | None
+    raster_blocked: np.ndarray | None
+    blocked: np.ndarray
+    space: FreeSpace
+
+    @classmethod
+    def build(cls, nogo: NoGo | None, raster_blocked, lower, upper, shape) -> "Zones":
+        nogo = nogo if nogo is not None and len(nogo) else None
+        blocked = np.zeros(tuple(int(s) for s in shape), dtype=bool)
+        if nogo is not None:
+            blocked |= nogo.cell_mask(lower, upper, shape)
+        if raster_blocked is not None:
+            raster_blocked = np.asarray(raster_blocked, dtype=bool)
+            blocked |= raster_blocked
+            raster_blocked.setflags(write=False)
+        blocked.setflags(write=False)
+        space = FreeSpace(blocked, lower, upper, nogo)
+        return cls(nogo, raster_blocked, blocked, space)
+
+    # -- the exact test ---------------------------------------------------------------------------
+    def segments_blocked(self, p0, p1) -> np.ndarray:
+        """(M,) bool: segment p0[m]→p1[m] ends inside or meets a zone (polygon or raster-blocked cell)."""
+        p0 = np.atleast_2d(np.asarray(p0, dtype=float))
+        p1 = np.atleast_2d(np.asarray(p1, dtype=float))
+        out = np.zeros(len(p0), dtype=bool)
+        if self.nogo is not None:
+            out |= self.nogo.segments_blocked(p0, p1)
+        if self.raster_blocked is not None and self.raster_blocked.any():
+            rest = np.flatnonzero(~out)
+            if rest.size:
+                out[rest] = _squares_blocked(self.space, self.raster_blocked, p0[rest], p1[rest])
+        return out
+
+    def contains(self, points) -> np.ndarray:
+        """Whether each point (..., 2) lies in a zone."""
+        p = np.asarray(points, dtype=float)
+        flat = p.reshape(-1, 2)
+        inside = np.zeros(len(flat), dtype=bool)
+        if self.nogo is not None:
+            inside |= self.nogo.contains(flat)
+        if self.raster_blocked is not None:
+            inside |= _squares_blocked(self.space, self.raster_blocked, flat, flat)
+        return inside.reshape(p.shape[:-1])
+
+    def clip(self, p, q) -> np.ndarray:
+        """The farthest point along p→q reachable without meeting a zone: q if the step is free."""
+        p, q = np.asarray(p, dtype=float), np.asarray(q, dtype=float)
+        if not self.segments_blocked(p[None], q[None])[0]:
+            return q.copy()
+        if self.nogo is not None:
+            q = self.nogo.clip_step(p, q)            # exact contact with the polygons
+            if not self.segments_blocked(p[None], q[None])[0]:
+                return q
+        lo, hi = 0.0, 1.0                             # raster squares: bisect on the step's fraction
+        for _ in range(40):
+            mid = 0.5 * (lo + hi)
+            if self.segments_blocked(p[None], (p + mid * (q - p))[None])[0]:
+                hi = mid
+            else:
+                lo = mid
+        return p + lo * (q - p)
+
+    def constrain(self, pos: np.ndarray, proposed: np.ndarray) -> np.ndarray:
+        """``proposed`` (N, 2) with every blocked step p→q shortened to just before the zone."""
+        hit = self.segments_blocked(pos, proposed)
+        if not hit.any():
+            return proposed
+        out = np.array(proposed, dtype=float, copy=True)
+        for j in np.flatnonzero(hit):
+            out[j] = self.clip(pos[j], proposed[j])
+        return out
+
+    # -- transit ----------------------------------------------------------------------------------
+    def free_path(self, point, hole_mask, hole: int):
+        """Shortest free path from ``point`` to hole ``hole`` (1-based; its (nx, ny) mask), or None."""
+        return self.space.path(point, hole_mask, key=("hole", hole))
+
+    def transit_waypoints(self, point, hole_mask, hole: int, v_max: float) -> np.ndarray | None:
+        """Positions after each transit step (h, 2) along the free path at ``v_max``; None if unreachable."""
+        path = self.free_path(point, hole_mask, hole)
+        if path is None:
+            return None
+        return waypoints(path, v_max, self)
+
+    def check(self, hole_masks, starts, source: str, field: str = "nogo") -> None:
+        """ProblemError if a start is in a zone, a zone covers a hole or cuts it off from every start."""
+        starts = np.asarray(starts, dtype=float).reshape(-1, 2)
+        if self.raster_blocked is not None:
+            inside = self.contains(starts)
+            if inside.any():
+                from ..errors import ProblemError
+                j = int(np.flatnonzero(inside)[0])
+                raise ProblemError(source, f"agents.start[{j + 1}]",
+                                   f"found the start ({starts[j, 0]:g}, {starts[j, 1]:g}) inside a no-go zone, "
+                                   f"expected a start outside every zone")
+        check_nogo(self.space, hole_masks, starts, self.nogo, source, field)
+
+
+def _squares_blocked(space: FreeSpace, raster_blocked, p0, p1) -> np.ndarray:
+    """Segments meeting a raster-blocked cell's square, sampled every quarter cell (ends included)."""
+    out = np.zeros(len(p0), dtype=bool)
+    n = int(np.ceil(np.max(np.abs(p1 - p0) / space.fine_cell, initial=0) * 4)) + 1
+    for k in range(n + 1):
+        q = np.floor((p0 + (p1 - p0) * (k / n) - space.lower) / space.fine_cell).astype(int)
+        ix = np.clip(q[:, 0], 0, space.fine_shape[0] - 1)
+        iy = np.clip(q[:, 1], 0, space.fine_shape[1] - 1)
+        out |= raster_blocked[ix, iy]
+    return out
+
+
+class TransitGuide:
+    """Per-agent transit along the free path (the mission's state; copied with it).
+
+    While agent j is in transit to hole t, its step is the next waypoint of the free path from where
+    its transit began, at v_max; so its transit takes len(waypoints) steps, Theorem 1's h. Waypoints
+    are computed once per (agent, visit) from the cached Dijkstra of hole t.
+    """
+
+    __slots__ = ("zones", "grid", "v_max", "legs")
+
+    def __init__(self, zones: Zones, grid, v_max: float, legs=None):
+        self.zones, self.grid, self.v_max = zones, grid, float(v_max)
+        self.legs: dict = {} if legs is None else legs   # agent → (visit key, waypoints, next index)
+
+    def copy(self) -> "TransitGuide":
+        return TransitGuide(self.zones, self.grid, self.v_max, dict(self.legs))
+
+    def step(self, pos: np.ndarray, proposed: np.ndarray, in_hole: np.ndarray, target: int, visit) -> np.ndarray:
+        """``proposed`` with each agent in transit moved to its next free-path waypoint instead."""
+        out = proposed
+        for j in range(len(pos)):
+            if in_hole[j] or target < 1:
+                self.legs.pop(j, None)
+                continue
+            key = (target, visit)
+            leg = self.legs.get(j)
+            if leg is None or leg[0] != key:
+                wps = self.zones.transit_waypoints(pos[j], self.grid.hole_mask_2d(target), target, self.v_max)
+                leg = (key, wps, 0)
+            _, wps, i = leg
+            if wps is None or i >= len(wps):
+                self.legs[j] = leg
+                continue                              # unreachable or path used up: the motion's step, clipped
+            if out is proposed:
+                out = np.array(proposed, dtype=float, copy=True)
+            out[j] = wps[i]
+            self.legs[j] = (key, wps, i + 1)
+        return out
+
+
+def transit_lengths(zones: Zones, hole_masks, starts):
+    """Free-path lengths (world units) the planner needs as transit times.
+
+    Returns ``(from_start, between)``: ``from_start[j, i]`` the shortest free path from start j to
+    hole i+1 (inf if cut off), ``between[i, k]`` the shortest free path from the nearest cell of hole
+    i+1 to hole k+1 (0 on the diagonal). Without zones the paths are straight: from_start is the
+    distance to the nearest hole cell centre, between the gap between the two holes' cell centres.
+    Steps at v_max: ``ceil(length / v_max)`` — the mission's transit takes that many (± one for the
+    last partial step and the string-pulling of the 8-grid path).
+    """
+    masks = [np.asarray(m, dtype=bool) for m in hole_masks]
+    starts = np.asarray(starts, dtype=float).reshape(-1, 2)
+    m = len(masks)
+    from_start = np.full((len(starts), m), np.inf)
+    between = np.zeros((m, m))
+    space = zones.space
+    for i, mask in enumerate(masks, start=1):
+        dist, _ = space.distances(mask, key=("hole", i))
+        for j, s in enumerate(starts):
+            path = zones.free_path(s, mask, i)
+            if path is not None:
+                from_start[j, i - 1] = path.length
+        for k, other in enumerate(masks, start=1):
+            if k == i:
+                continue
+            cells = space._targets(other)
+            between[k - 1, i - 1] = float(dist[cells].min()) if cells.size else math.inf
+    return from_start, between
