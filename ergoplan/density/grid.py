@@ -2,9 +2,13 @@
 
 - The domain [lower, upper] is a uniform cell-centred grid of cell side ``resolution``; arrays are
   indexed ``[ix, iy]`` and flattened row-major (``c = ix·ny + iy``).
-- ρ* is the mixture (eq. 1) at the cell centres, normalised so that Σ ρ*·dA = 1.
-- Hole X_i is the Mahalanobis ellipse (x−μ_i)ᵀΣ_i⁻¹(x−μ_i) ≤ r², clipped to the grid; Ω_2 = ∪X_i,
-  Ω_1 the rest. Membership is a bit mask per cell (bit i−1 for hole i).
+- ρ* is the mixture (eq. 1) at the cell centres, or a raster map rebinned onto the cells (maps.build),
+  normalised so that Σ ρ*·dA = 1; no-go zones' cells (``[[nogo]]``) hold ρ* = 0, renormalised.
+- A hole is a set of cells (its mask): for a mixture, the cells whose centre lies in the Mahalanobis
+  ellipse (x−μ_i)ᵀΣ_i⁻¹(x−μ_i) ≤ r², clipped to the grid; for a map, a component of {ρ* ≥ τ}; zone
+  cells never belong to a hole. Ω_2 = ∪X_i, Ω_1 the rest. Membership is a bit mask per cell (bit i−1
+  for hole i). ``in_hole`` of a point: the continuous ellipse for a mixture (``hole_kind`` "ellipse"),
+  the mask of the cell holding it for a map ("mask").
 - A deposit f (eq. 2) is N(μ, Σ^R) at the centres of the cells within ``window`` cells of the cell that
   holds μ, normalised to unit mass on the grid (Σ f·dA = 1). ``window`` = ceil(4σ/resolution + 0.5) per
   axis, so every cell centre within ±4 standard deviations is kept.
@@ -55,6 +59,8 @@ class Grid:
     mass_inv_cov: np.ndarray   # (2, 2) (Σ^R)⁻¹
     window: tuple[int, int]    # deposit half-window, cells per axis
     upper: np.ndarray          # (2,) grid units
+    hole_kind: str = "ellipse"  # "ellipse" (mixture) | "mask" (map): what ``in_hole`` tests
+    zones: object = None       # maps.zones.Zones (blocked cells, exact obstacles, free space) or None
 
     @classmethod
     def from_problem(cls, problem: Problem) -> "Grid":
@@ -65,6 +71,15 @@ class Grid:
         xs = lower[0] + (np.arange(nx) + 0.5) * res
         ys = lower[1] + (np.arange(ny) + 0.5) * res
         centres = np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1)
+
+        zones = None
+        if problem.map is not None:
+            return cls._from_map(problem, lower, res, (nx, ny))
+        if problem.nogo:
+            from ..maps.build import build_zones
+            zones = build_zones([(i, z.points) for i, z in enumerate(problem.nogo, 1) if z.points],
+                                [(i, z.path) for i, z in enumerate(problem.nogo, 1) if z.file],
+                                dom.lower, dom.upper, (nx, ny), problem.source)
 
         rho_star = np.zeros((nx, ny))
         for i, comp in enumerate(problem.components):
@@ -77,10 +92,12 @@ class Grid:
                                    f"{dom.resolution:g}, or outside the domain?)")
             rho_star += comp.weight * density
         rho_star /= rho_star.sum() * dom.cell_area
+        if zones is not None:
+            from ..maps.nogo import mask_density
+            rho_star = mask_density(rho_star, zones.blocked, dom.cell_area, problem.source)
 
         r2 = problem.holes.radius ** 2
-        mask = np.zeros(nx * ny, dtype=np.uint64)
-        ptr, cells = [0], []
+        cells = []
         for i, comp in enumerate(problem.components):
             inside = np.flatnonzero((mahalanobis2(centres, comp.mean, comp.cov) <= r2).ravel())
             if inside.size == 0:   # no cell can hold it: the team could never deposit in it
@@ -89,8 +106,30 @@ class Grid:
                                    f"{list(comp.mean)}) contains no cell centre of the grid (resolution "
                                    f"{dom.resolution:g}), expected at least one: refine domain.resolution "
                                    f"or widen holes.radius / the cov")
-            mask[inside] |= np.uint64(1) << np.uint64(i)
+            if zones is not None:   # zone cells belong to no hole (zones.check: not all of one)
+                inside = inside[~zones.blocked.ravel()[inside]]
             cells.append(inside)
+        if zones is not None:
+            zones.check([_mask_of(c, (nx, ny)) for c in cells], problem.starts(), problem.source)
+        return cls._assemble(problem, lower, res, (nx, ny), rho_star, cells, problem.means, problem.covs,
+                             "ellipse", zones)
+
+    @classmethod
+    def _from_map(cls, problem: Problem, lower, res, shape) -> "Grid":
+        """A raster map's grid: ρ* and the hole masks as the loader built them (maps.build)."""
+        m = problem.map
+        cells = [np.flatnonzero(h.mask.ravel()) for h in m.holes.holes]
+        return cls._assemble(problem, lower, res, shape, np.asarray(m.rho_star, dtype=float), cells,
+                             m.means, m.covs, "mask", m.zones)
+
+    @classmethod
+    def _assemble(cls, problem: Problem, lower, res, shape, rho_star, cells, means, covs, kind, zones) -> "Grid":
+        dom = problem.domain
+        nx, ny = shape
+        mask = np.zeros(nx * ny, dtype=np.uint64)
+        ptr = [0]
+        for i, inside in enumerate(cells):
+            mask[inside] |= np.uint64(1) << np.uint64(i)
             ptr.append(ptr[-1] + inside.size)
         hole_cells = np.concatenate(cells).astype(np.int64)
         flat_rho = rho_star.ravel()
@@ -104,9 +143,9 @@ class Grid:
         grid = cls(
             lower=lower, resolution=float(res), shape=(nx, ny), rho_star=rho_star, hole_mask=mask,
             hole_ptr=np.array(ptr, dtype=np.int64), hole_cells=hole_cells, hole_target=hole_target,
-            omega2_target=omega2_target, means=problem.means, hole_inv_cov=np.linalg.inv(problem.covs),
+            omega2_target=omega2_target, means=np.array(means, dtype=float), hole_inv_cov=np.linalg.inv(covs),
             radius=float(problem.holes.radius), mass_inv_cov=np.linalg.inv(mass_cov), window=window,
-            upper=lower + np.array([nx, ny]) * res,
+            upper=lower + np.array([nx, ny]) * res, hole_kind=kind, zones=zones,
         )
         for arr in (grid.lower, grid.rho_star, grid.hole_mask, grid.hole_ptr, grid.hole_cells,
                     grid.hole_target, grid.means, grid.hole_inv_cov, grid.mass_inv_cov, grid.upper):
@@ -136,9 +175,22 @@ class Grid:
         """Flat cell indices of hole ``hole`` (1-based)."""
         return self.hole_cells[self.hole_ptr[hole - 1]:self.hole_ptr[hole]]
 
+    def hole_mask_2d(self, hole: int) -> np.ndarray:
+        """(nx, ny) bool: the cells of hole ``hole`` (1-based)."""
+        bit = (self.hole_mask >> np.uint64(hole - 1)) & np.uint64(1)
+        return bit.astype(bool).reshape(self.shape)
+
     def in_hole(self, points: np.ndarray, hole: int) -> np.ndarray:
-        """Whether each point (..., 2) lies in the (continuous) ellipse of hole ``hole`` (1-based)."""
+        """Whether each point (..., 2) lies in hole ``hole`` (1-based): in its (continuous) ellipse for
+        a mixture, in one of its cells for a map (points on the domain's edge count for the edge cell)."""
         p = np.asarray(points, dtype=float)
+        if self.hole_kind == "mask":
+            q = np.floor((p - self.lower) / self.resolution).astype(np.int64)
+            inside = np.all((p >= self.lower) & (p <= self.upper), axis=-1)
+            ix = np.clip(q[..., 0], 0, self.shape[0] - 1)
+            iy = np.clip(q[..., 1], 0, self.shape[1] - 1)
+            bits = (self.hole_mask[ix * self.shape[1] + iy] >> np.uint64(hole - 1)) & np.uint64(1)
+            return inside & bits.astype(bool)
         d = p - self.means[hole - 1]
         q = (d @ self.hole_inv_cov[hole - 1]) * d
         return q.sum(axis=-1) <= self.radius * self.radius
@@ -151,10 +203,39 @@ class Grid:
         return labels
 
     def clipped_holes(self) -> list[int]:
-        """Holes (1-based) whose ellipse crosses the domain boundary (and is clipped to the grid)."""
+        """Holes (1-based) whose ellipse crosses the domain boundary (and is clipped to the grid); a
+        map's holes are cells of the grid, never clipped."""
+        if self.hole_kind == "mask":
+            return []
         out = []
         for i in range(self.n_holes):
             half = self.radius * np.sqrt(np.diag(np.linalg.inv(self.hole_inv_cov[i])))  # bounding box
             if np.any(self.means[i] - half < self.lower) or np.any(self.means[i] + half > self.upper):
                 out.append(i + 1)
         return out
+
+    # -- no-go zones ------------------------------------------------------------------------------
+    def transit_lengths(self, starts) -> tuple[np.ndarray, np.ndarray]:
+        """The planner's transit lengths (grid units): ``(from_start (N, m), between (m, m))``, the
+        shortest free path from each start to each hole and from the nearest cell of hole i to hole k
+        (``maps.zones.transit_lengths``). Without zones: straight lines between cell centres.
+        Transit steps at v_max are ceil(length / v_max)."""
+        masks = [self.hole_mask_2d(i) for i in range(1, self.n_holes + 1)]
+        if self.zones is not None:
+            from ..maps.zones import transit_lengths
+            return transit_lengths(self.zones, masks, starts)
+        from scipy.spatial import cKDTree
+        xs, ys = self.centres()
+        pts = [np.stack([xs[ix], ys[iy]], axis=1) for ix, iy in (np.nonzero(m) for m in masks)]
+        trees = [cKDTree(p) for p in pts]
+        starts = np.asarray(starts, dtype=float).reshape(-1, 2)
+        from_start = np.array([[t.query(s)[0] for t in trees] for s in starts])
+        between = np.array([[0.0 if i == k else float(trees[k].query(pts[i])[0].min()) for k in range(len(pts))]
+                            for i in range(len(pts))])
+        return from_start, between
+
+
+def _mask_of(flat_cells: np.ndarray, shape) -> np.ndarray:
+    m = np.zeros(shape[0] * shape[1], dtype=bool)
+    m[flat_cells] = True
+    return m.reshape(shape)

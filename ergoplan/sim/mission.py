@@ -12,14 +12,20 @@ class Mission:
     ``advance(leave)`` is the whole step k → k+1 (apply the schedule's departure, move, deposit,
     classify); ``simulate`` drives it and records the trace, and a schedule that looks ahead runs
     ``clone()``s of it — so a look-ahead is the very same computation as the run it predicts.
+
+    No-go zones (``grid.zones``) are enforced here, the one place every step passes: an agent in
+    transit follows its shortest free path at v_max (``guide``; the motion still decides in-hole
+    steps), and every step, whichever motion proposed it, is checked against the zones and a blocked
+    one shortened to just before the boundary (``zones.constrain``). No step ends in or crosses a zone.
     """
 
-    __slots__ = ("ledger", "mover", "tracker", "pos", "k", "V", "V_sum", "scheduled", "interrupt")
+    __slots__ = ("ledger", "mover", "tracker", "pos", "k", "V", "V_sum", "scheduled", "interrupt", "zones", "guide")
 
-    def __init__(self, ledger, mover, tracker, pos, k, V, V_sum, scheduled, interrupt=None):
+    def __init__(self, ledger, mover, tracker, pos, k, V, V_sum, scheduled, interrupt=None, zones=None, guide=None):
         self.ledger, self.mover, self.tracker, self.pos = ledger, mover, tracker, pos
         self.k, self.V, self.V_sum, self.scheduled = k, V, V_sum, scheduled
         self.interrupt = interrupt   # the run's Ctrl-C flag, for loops that simulate clones
+        self.zones, self.guide = zones, guide   # maps.zones.Zones / TransitGuide, None without zones
 
     def check_interrupt(self) -> None:
         if self.interrupt is not None and self.interrupt.requested:
@@ -30,7 +36,13 @@ class Mission:
         """Step 0: deposit the starts; the schedule (if any) picks the first hole."""
         pos = problem.starts(n_agents).copy()
         V0 = ledger.deposit(pos)
-        mission = cls(ledger, mover, VisitTracker(grid, n_agents), pos, 0, V0, V0, sched is not None)
+        zones = getattr(grid, "zones", None)
+        guide = None
+        if zones is not None and sched is not None:
+            from ..maps.zones import TransitGuide
+            guide = TransitGuide(zones, grid, problem.agents.v_max)
+        mission = cls(ledger, mover, VisitTracker(grid, n_agents), pos, 0, V0, V0, sched is not None,
+                      zones=zones, guide=guide)
         if sched is not None:
             mission.first_visit(sched.first_hole(ledger, pos))
         return mission
@@ -45,7 +57,12 @@ class Mission:
         if leave is not None:
             tracker.close(self.k, capped=leave.capped)
             tracker.begin(self.k, leave.hole, leave.cycle, self.ledger.omega2_mass(), self.pos)
-        self.pos = self.mover.step(self.ledger, self.pos, tracker.in_hole, tracker.target)
+        pos = self.mover.step(self.ledger, self.pos, tracker.in_hole, tracker.target)
+        if self.zones is not None:
+            if self.guide is not None:   # transit: the free path (its step count is Theorem 1's h)
+                pos = self.guide.step(self.pos, pos, tracker.in_hole, tracker.target, tracker.start)
+            pos = self.zones.constrain(self.pos, pos)   # the hard check, for every motion
+        self.pos = pos
         self.V = self.ledger.deposit(self.pos)
         self.k += 1
         self.V_sum += self.V
@@ -59,4 +76,5 @@ class Mission:
         if getattr(self.mover, "stateful", False):
             raise TypeError(f"motion {self.mover.name!r} keeps state between steps and cannot be cloned")
         return Mission(self.ledger.copy(), self.mover, self.tracker.copy(), self.pos.copy(), self.k,
-                       self.V, self.V_sum, self.scheduled, self.interrupt)
+                       self.V, self.V_sum, self.scheduled, self.interrupt, self.zones,
+                       None if self.guide is None else self.guide.copy())
