@@ -150,9 +150,26 @@ def cmd_check(args) -> int:
     for i, c in enumerate(problem.components, start=1):
         print(f"  hole {i}   weight {c.weight:g}  mean {list(c.mean)}  cov {[list(r) for r in c.cov]}  "
               f"cells {len(grid.hole_cell_indices(i))}  rho* mass {grid.hole_target[i - 1]:.4f}")
+    if problem.map is not None:
+        m, h = problem.map, problem.map.holes
+        rows, cols = m.raster_shape
+        print(f"  map      {problem.reference.file}: {rows} rows x {cols} columns over x {m.extent[0]:g}..{m.extent[2]:g}, "
+              f"y {m.extent[1]:g}..{m.extent[3]:g}, raster mass {m.raster_mass:.6g}, smooth {problem.reference.smooth:g}")
+        rule = (f"threshold {problem.holes.threshold:g} x peak" if problem.holes.threshold is not None
+                else f"mass {problem.holes.mass:g}")
+        print(f"  holes    {len(h)} found ({rule}, tau {h.threshold:.4g}, min_mass {problem.holes.min_mass:g}, "
+              f"{h.dropped} smaller dropped), holding {h.held:.4f} of rho*")
+        for i, hole in enumerate(h.holes, start=1):
+            print(f"  hole {i}   mass {hole.mass:.4f}  centre [{hole.centre[0]:.1f}, {hole.centre[1]:.1f}]  cells {hole.cells}")
+    if grid.zones is not None:
+        for i, z in enumerate(problem.nogo, start=1):
+            what = f"polygon of {len(z.points)} points" if z.points else f"raster mask {z.file}"
+            print(f"  nogo {i}   {what}")
+        print(f"  nogo     {int(grid.zones.blocked.sum()):,} cells blocked (rho* = 0 there); every hole reachable")
     print(f"  agents   {len(problem.agents.start)} starts (team {problem.team_size}), v_max {problem.agents.v_max:g}, "
           f"mass_cov {[list(r) for r in problem.agents.mass_cov]}")
-    print(f"  holes    radius {problem.holes.radius:g} (Mahalanobis); Omega_2 holds "
+    holes = f"radius {problem.holes.radius:g} (Mahalanobis)" if problem.map is None else "from the map"
+    print(f"  holes    {holes}; Omega_2 holds "
           f"{grid.omega2_target:.4f} of rho*; run.steps {problem.run.steps}")
     for i in grid.clipped_holes():
         print(f"  note: hole {i} crosses the domain boundary and is clipped to the grid")
