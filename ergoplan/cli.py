@@ -99,12 +99,32 @@ def build_parser() -> argparse.ArgumentParser:
     _add_choice(p, "--mode", MODES, "theorem1", "enforce Theorem 1 (default) or not")
     p.add_argument("--out", required=True, help="schedule.json path")
 
-    p = sub.add_parser("compare", help="planned vs greedy (and peers) on the same ledger; writes comparison.json")
+    p = sub.add_parser("compare", help="planned vs greedy (and peers) on the same ledger; writes comparison.json "
+                                       "(with --ensemble M: ensemble.json and ensemble.csv)")
     p.add_argument("problem")
     _team_flags(p)
-    _add_choice(p, "--motion", MOTIONS[:2], "paper", "motion of every schedule method (default paper)")
+    _add_choice(p, "--motion", MOTIONS[:2], None, "motion of every schedule method (default paper)")
     _add_choice(p, "--law", LAWS, "combined", "in-hole law of the paper (default combined)")
     p.add_argument("--peers", action="store_true", help="also run the SMC peer")
+    p.add_argument("--ensemble", type=_positive_int, metavar="M",
+                   help="run every method on M start sets instead of the problem's starts: each set is the "
+                        "team's N starts drawn uniformly over the domain outside every hole (the problem's "
+                        "[ensemble] starts = \"jitter\" with radius R: its listed starts, each moved within R), "
+                        "reproducibly from run.seed; writes ensemble.json and ensemble.csv and prints the "
+                        "paired statistics against greedy")
+    p.add_argument("--seed", type=_nonnegative_int, metavar="S", help="with --ensemble: seed of the start sets "
+                                                                       "(default: the problem's run.seed)")
+    p.add_argument("--methods", metavar="LIST",
+                   help="with --ensemble: comma-separated methods across motions instead of --motion/--peers, "
+                        "from greedy, planned-theorem1, planned-free, greedy-mpc, planned-theorem1-mpc, "
+                        "planned-free-mpc, smc (one greedy method is the baseline)")
+    _add_choice(p, "--look-ahead", ("on", "off"), None,
+                "with --ensemble: the planned schedule with the paper's laws chooses each departure by "
+                "simulating candidates (default on; off follows the plan's dwell times, far faster)")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--workers", type=_positive_int, metavar="N",
+                   help="with --ensemble: run on a local Dask cluster of N worker processes (default: serially)")
+    g.add_argument("--scheduler", metavar="ADDRESS", help="with --ensemble: address of an existing Dask scheduler")
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--out", default="out", help="output folder (default ./out)")
 
@@ -113,6 +133,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=_positive_int, metavar="K", help="horizon K (default: the problem's run.steps)")
     p.add_argument("--workers", type=_positive_int, default=None, metavar="N",
                    help="parallel processes for the report's runs (default: the cores)")
+    p.add_argument("--ensemble", type=_positive_int, metavar="M",
+                   help="add the ensemble page: the comparison's methods on M start sets drawn as by "
+                        "'compare --ensemble' (box plots of the paired ratios to greedy, the table), and "
+                        "each comparison claim's verdict with its interval")
+    p.add_argument("--seed", type=_nonnegative_int, metavar="S",
+                   help="with --ensemble: seed of the start sets (default: the problem's run.seed)")
     p.add_argument("--out", required=True, help="PDF path")
 
     p = sub.add_parser("animate", help="an animated GIF of ρ_k − ρ* and the agents")
@@ -142,11 +168,13 @@ def cmd_check(args) -> int:
 
     problem = load_problem(args.problem)
     nx, ny = problem.domain.shape
-    check_resources(problem, 1, 1)
+    for motion in ("paper", "smc", "mpc"):   # the guard `run` applies, with the file's run.steps and team
+        check_resources(problem, problem.run.steps, problem.team_size, motion=motion)
     grid = Grid.from_problem(problem)
     print(f"{args.problem}: problem {problem.name!r} is valid")
     print(f"  domain   {list(problem.domain.lower)} .. {list(problem.domain.upper)}, resolution "
-          f"{problem.domain.resolution:g} -> grid {nx} x {ny} = {nx * ny:,} cells")
+          f"{problem.domain.resolution:g} -> grid {nx} x {ny} = {nx * ny:,} cells "
+          f"(the resolution divides the domain, so the grid covers it exactly)")
     for i, c in enumerate(problem.components, start=1):
         print(f"  hole {i}   weight {c.weight:g}  mean {list(c.mean)}  cov {[list(r) for r in c.cov]}  "
               f"cells {len(grid.hole_cell_indices(i))}  rho* mass {grid.hole_target[i - 1]:.4f}")
@@ -184,7 +212,7 @@ def cmd_run(args) -> int:
 
     problem = load_problem(args.problem)
     spec = _spec(args)
-    check_writable(args.out, folder=True)
+    check_writable(args.out, folder=True, names=("summary.json", "trace.npz", "waypoints.csv"))
     trace = run(problem, spec, progress=_progress(args), max_cells=args.max_cells or MAX_CELLS)
     s = write_run(trace, args.out)
     print(f"{spec.label}, law {s['law'] or '-'}: N={s['agents']} K={s['steps']} "
@@ -214,6 +242,16 @@ def cmd_plan(args) -> int:
     return 0
 
 
+def _nonnegative_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"found {text!r}, expected an integer ≥ 0") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"found {value}, expected an integer ≥ 0")
+    return value
+
+
 def cmd_compare(args) -> int:
     from .compare import compare, format_table
     from .io import check_writable, write_json_atomic
@@ -222,8 +260,13 @@ def cmd_compare(args) -> int:
 
     problem = load_problem(args.problem)
     out = Path(args.out)
+    if args.ensemble is not None:
+        return _compare_ensemble(args, problem, out)
+    for flag in ("seed", "methods", "look_ahead", "workers", "scheduler"):
+        if getattr(args, flag) is not None:
+            raise FlagError("--" + flag.replace("_", "-"), "applies only with --ensemble M")
     check_writable(out, folder=True)
-    comparison = compare(problem, args.steps, args.agents, motion=args.motion, law=args.law, peers=args.peers,
+    comparison = compare(problem, args.steps, args.agents, motion=args.motion or "paper", law=args.law, peers=args.peers,
                          progress=_progress(args), on_trace=lambda method, trace: write_run(trace, out / method))
     write_json_atomic(out / "comparison.json", comparison)
     print(format_table(comparison))
@@ -234,9 +277,38 @@ def cmd_compare(args) -> int:
     return 0
 
 
-def cmd_report(args) -> int:
-    from .report import build_report
+def _compare_ensemble(args, problem, out: Path) -> int:
+    """``compare --ensemble M``: every method on M start sets; ensemble.json, ensemble.csv, the table."""
+    from .compare import draw_ensemble, ensemble_files, ensemble_specs, run_ensemble
+    from .ensemble import format_ensemble_table
+    from .io import check_writable, write_files_atomic
 
+    if args.methods is not None:
+        for flag, given in (("--motion", args.motion is not None), ("--peers", args.peers)):
+            if given:
+                raise FlagError(flag, "cannot be combined with --methods (name the methods there)")
+        methods = [m.strip() for m in args.methods.split(",")]
+    else:
+        methods = None
+    specs = ensemble_specs(methods, motion=args.motion or "paper", law=args.law, peers=args.peers,
+                           look_ahead=args.look_ahead != "off")
+    check_writable(out, folder=True)
+    seed = problem.run.seed if args.seed is None else args.seed
+    start_sets = draw_ensemble(problem, args.ensemble, seed, args.agents)
+    doc, rows = run_ensemble(problem, specs, start_sets, steps=args.steps, seed=seed, workers=args.workers,
+                             scheduler=args.scheduler, progress=_progress(args))
+    write_files_atomic(out, ensemble_files(doc, rows))
+    print(f"{problem.name}: ensemble of {doc['count']} start sets ({doc['starts']}, seed {seed}), "
+          f"N={doc['agents']} K={doc['steps']}, {len(rows)} runs in {doc['wall_seconds']:.1f} s")
+    print(format_ensemble_table(doc["summary"]))
+    print(f"-> {out / 'ensemble.json'}, {out / 'ensemble.csv'}")
+    return 0
+
+
+def cmd_report(args) -> int:
+    from .report import build_report, check_report_out
+
+    check_report_out(args.out)
     build_report(args.problem, args.out, steps=args.steps, workers=args.workers, command=_command_line())
     print(f"report -> {args.out}")
     return 0
@@ -255,8 +327,9 @@ def cmd_animate(args) -> int:
 
 
 def cmd_sweep(args) -> int:
-    from .sweep import run_sweep
+    from .sweep import check_sweep_out, run_sweep
 
+    check_sweep_out(args.out)
     result = run_sweep(args.sweep, args.out, workers=args.workers, scheduler=args.scheduler,
                        progress=_progress(args))
     failed = sum(1 for r in result["runs"] if r.get("error"))
@@ -273,26 +346,42 @@ def _command_line() -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run one command. Every file it writes goes through ``io``'s output log, so a failure or an
+    interrupt (SIGINT or SIGTERM: exit 130) takes back what this invocation wrote."""
+    from .io import interrupt_policy, interrupted, output_transaction
+
     try:
-        args, unknown = build_parser().parse_known_args(argv)
-        if unknown:
-            raise FlagError(unknown[0], f"unknown for 'ergoplan {args.command}' (see ergoplan {args.command} --help)")
-        return COMMANDS[args.command](args)
+        with interrupt_policy(), output_transaction():
+            args, unknown = build_parser().parse_known_args(argv)
+            if unknown:
+                raise FlagError(_clip(unknown[0]), f"unknown for 'ergoplan {args.command}' "
+                                                   f"(see ergoplan {args.command} --help)")
+            return COMMANDS[args.command](args)
+    except KeyboardInterrupt:
+        return _interrupted()
     except ErgoplanError as exc:
+        if interrupted():
+            return _interrupted()
         print(f"ergoplan: {one_line(exc)}", file=sys.stderr)
         return exc.exit_code
-    except KeyboardInterrupt:
-        print("ergoplan: interrupted; no partial output was kept", file=sys.stderr)
-        return 130
     except BrokenPipeError:
         return 1
     except Exception as exc:
-        if isinstance(exc.__cause__ or exc.__context__, KeyboardInterrupt):  # Ctrl-C inside a C call
-            print("ergoplan: interrupted; no partial output was kept", file=sys.stderr)
-            return 130
+        # Ctrl-C inside a C call, or a library's own error type on the way out of an interrupt
+        if interrupted() or isinstance(exc.__cause__ or exc.__context__, KeyboardInterrupt):
+            return _interrupted()
         # an internal failure: still one line, with the kind of error
         print(f"ergoplan: internal error: {type(exc).__name__}: {one_line(exc)}", file=sys.stderr)
         return 1
+
+
+def _interrupted() -> int:
+    print("ergoplan: interrupted; no partial output was kept", file=sys.stderr)
+    return 130
+
+
+def _clip(text: str, width: int = 60) -> str:
+    return text if len(text) <= width else text[:width - 1] + "…"
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -1,11 +1,19 @@
-"""Everything a command does to the file system and the terminal besides computing: atomic writes
-(temporary name, then rename), the one JSON encoding, signals held back or deferred, ``--out``
-checks, and the progress bar on stderr."""
+"""Everything a command does to the file system and the terminal besides computing: the ``--out``
+checks, atomic writes (temporary name, then rename) recorded in the invocation's output log so that a
+failed or interrupted command can take them back, the one JSON encoding, the signal policy (SIGINT and
+SIGTERM alike), and the progress bar on stderr.
+
+Replacement rule: a final rename goes only over nothing, a regular file, or a folder that carries
+ergoplan's marker file ``.ergoplan`` (or, for folders written before the marker existed, holds
+nothing but run folders with a summary.json or error.json). Never over a device, FIFO, socket or a
+symbolic link."""
 from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
+import stat
 import sys
 import tempfile
 import threading
@@ -23,20 +31,283 @@ def _umask() -> int:
 #: Modes an ordinary open()/mkdir() would give (0666/0777 less the umask); mkstemp/mkdtemp use 0600/0700.
 FILE_MODE = 0o666 & ~_umask()
 DIR_MODE = 0o777 & ~_umask()
+#: The file in every folder ergoplan stages and renames whole (a report's runs, a sweep's runs):
+#: such a folder may later be replaced by a new one.
+MARKER = ".ergoplan"
+#: Longest path shown in a message (characters).
+SHOWN = 120
+
+
+def _shown(path) -> str:
+    text = str(path)
+    return text if len(text) <= SHOWN else text[:SHOWN - 1] + "…"
+
+
+def _kind(mode: int) -> str:
+    for test, name in ((stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
+                       (stat.S_ISFIFO, "a FIFO"), (stat.S_ISSOCK, "a socket"), (stat.S_ISLNK, "a symbolic link"),
+                       (stat.S_ISDIR, "a folder"), (stat.S_ISREG, "a regular file")):
+        if test(mode):
+            return name
+    return "not a regular file"
+
+
+def _lstat(path: Path):
+    try:
+        return os.lstat(path)
+    except FileNotFoundError:
+        return None
+    except OSError as exc:
+        raise FlagError("--out", f"{_shown(path)}: cannot be examined ({exc.strerror})") from None
+
+
+# ---------------------------------------------------------------------------------------------
+# --out checks (before any work) and the replacement rule (at every final rename)
+# ---------------------------------------------------------------------------------------------
+def check_writable(path: str | Path, *, folder: bool, flag: str = "--out", names=()) -> None:
+    """Refuse (FlagError naming ``flag``) an output ``path`` that cannot be written, before any work is
+    done and without creating anything.
+
+    ``folder`` False: ``path`` is a file output: nothing there, or a regular file (an earlier output,
+    which the command will replace); never a folder, device, FIFO, socket or symbolic link.
+    ``folder`` True: nothing there, or a folder (a symbolic link to a folder is followed) that is
+    writable; ``names`` are the entries the command will replace inside it, each nothing or a regular file.
+    In both cases the nearest existing ancestor must be a writable folder (missing ones are created later).
+    """
+    path = Path(path)
+    if not str(path):
+        raise FlagError(flag, "found an empty path, expected a file or folder path")
+    st = _lstat(path)
+    want = "a folder path" if folder else "a file path"
+    if st is not None:
+        if folder and stat.S_ISLNK(st.st_mode):
+            try:
+                st = os.stat(path)
+            except OSError:
+                raise FlagError(flag, f"{_shown(path)} is a broken symbolic link, expected {want}") from None
+        if folder and not stat.S_ISDIR(st.st_mode):
+            raise FlagError(flag, f"{_shown(path)} exists and is {_kind(st.st_mode)}, expected a folder or nothing")
+        if not folder and not stat.S_ISREG(st.st_mode):
+            raise FlagError(flag, f"{_shown(path)} exists and is {_kind(st.st_mode)}, "
+                                  f"expected a regular file (an earlier output) or nothing")
+        if folder:
+            if not os.access(path, os.W_OK | os.X_OK):
+                raise FlagError(flag, f"{_shown(path)}: the folder is not writable")
+            for name in names:
+                inner = _lstat(path / name)
+                if inner is not None and not stat.S_ISREG(inner.st_mode):
+                    raise FlagError(flag, f"{_shown(path / name)} exists and is {_kind(inner.st_mode)}, "
+                                          f"expected a regular file or nothing")
+            return
+    probe = path.parent if st is None or not folder else path
+    while _lstat(probe) is None and probe != probe.parent:
+        probe = probe.parent
+    if not probe.is_dir():
+        raise FlagError(flag, f"{_shown(path)}: {_shown(probe)} is not a folder")
+    if not os.access(probe, os.W_OK | os.X_OK):
+        raise FlagError(flag, f"{_shown(path)}: {_shown(probe)} is not writable")
+
+
+def check_folder_replaceable(path: str | Path, flag: str = "--out") -> None:
+    """Refuse a ``path`` that a staged folder may not replace: anything but nothing or a folder
+    ergoplan wrote (its marker file, or only run folders inside)."""
+    path = Path(path)
+    st = _lstat(path)
+    if st is None:
+        check_writable(path, folder=True, flag=flag)
+        return
+    if not stat.S_ISDIR(st.st_mode):
+        raise FlagError(flag, f"{_shown(path)} exists and is {_kind(st.st_mode)}, "
+                              f"expected a folder ergoplan wrote, or nothing")
+    if not _written_by_ergoplan(path):
+        raise FlagError(flag, f"{_shown(path)} exists and was not written by ergoplan (no {MARKER} file), "
+                              f"expected a folder ergoplan wrote, or nothing; move it away")
+    if not os.access(path.parent, os.W_OK | os.X_OK):
+        raise FlagError(flag, f"{_shown(path)}: {_shown(path.parent)} is not writable")
+
+
+def _written_by_ergoplan(path: Path) -> bool:
+    if (path / MARKER).is_file():
+        return True
+    try:
+        entries = list(os.scandir(path))
+    except OSError:
+        return False
+    return all(e.is_dir(follow_symlinks=False) and any((Path(e.path) / n).is_file()
+                                                     for n in ("summary.json", "error.json"))
+               for e in entries)
+
+
+def _check_replace(final: Path) -> None:
+    st = _lstat(final)
+    if st is not None and not stat.S_ISREG(st.st_mode):
+        raise FlagError("--out", f"{_shown(final)} is {_kind(st.st_mode)}, not replaced (expected a regular "
+                                 f"file or nothing)")
+
+
+# ---------------------------------------------------------------------------------------------
+# the output log: what this invocation wrote, to take back if it fails or is interrupted
+# ---------------------------------------------------------------------------------------------
+class OutputLog:
+    """The files and folders one command created or replaced, in order. ``rollback`` removes what was
+    created and puts back what was replaced (kept as a hard link until ``commit``)."""
+
+    def __init__(self):
+        self.pid = os.getpid()
+        self.entries: list[tuple[str, Path, Path | None]] = []   # (kind, final, backup)
+
+    def created_dirs(self, path: Path) -> None:
+        """Create ``path`` and its missing ancestors, noting the ones made here."""
+        missing = []
+        p = path
+        while _lstat(p) is None and p != p.parent:
+            missing.append(p)
+            p = p.parent
+        path.mkdir(parents=True, exist_ok=True)
+        self.entries += [("dir", d, None) for d in reversed(missing)]
+
+    def before_replace(self, final: Path) -> None:
+        st = _lstat(final)
+        if st is None:
+            self.entries.append(("file", final, None))
+            return
+        backup = final.with_name(f".{final.name}.{os.getpid()}.old")
+        try:
+            if stat.S_ISDIR(st.st_mode):
+                os.replace(final, backup)
+                self.entries.append(("olddir", final, backup))
+            else:
+                os.link(final, backup)
+                self.entries.append(("oldfile", final, backup))
+        except OSError:   # no hard links here: the old file cannot be restored
+            self.entries.append(("file", final, None))
+
+    def rollback(self) -> None:
+        with signals_deferred():
+            for kind, final, backup in reversed(self.entries):
+                try:
+                    if kind == "file":
+                        _remove(final)
+                    elif kind == "oldfile":
+                        os.replace(backup, final)
+                    elif kind == "olddir":
+                        _remove(final)
+                        os.replace(backup, final)
+                    elif kind == "dir":
+                        os.rmdir(final)
+                except OSError:
+                    pass
+            self.entries = []
+
+    def commit(self) -> None:
+        for kind, _, backup in self.entries:
+            if backup is not None:
+                _remove(backup)
+        self.entries = []
+
+
+_LOGS: list[OutputLog] = []   # the command's log (main() opens one per invocation)
+
+
+def _log() -> OutputLog | None:
+    log = _LOGS[-1] if _LOGS else None
+    return log if log is not None and log.pid == os.getpid() else None   # not in a forked worker
+
+
+def _remove(path: Path) -> None:
+    try:
+        if path.is_dir() and not path.is_symlink():
+            shutil.rmtree(path)
+        else:
+            os.unlink(path)
+    except FileNotFoundError:
+        pass
+
+
+@contextmanager
+def output_transaction():
+    """Every file and folder written through this module inside the block is noted; if the block
+    raises (an error, an interrupt), they are removed and what they replaced is put back."""
+    log = OutputLog()
+    _LOGS.append(log)
+    try:
+        yield log
+    except BaseException:
+        log.rollback()
+        raise
+    else:
+        log.commit()
+    finally:
+        _LOGS.remove(log)
+
+
+def make_dirs(path: str | Path) -> Path:
+    """``mkdir -p`` that the output log can take back."""
+    path = Path(path)
+    log = _log()
+    if log is None:
+        path.mkdir(parents=True, exist_ok=True)
+    else:
+        log.created_dirs(path)
+    return path
+
+
+def _replace(tmp, final: Path) -> None:
+    _check_replace(final)
+    log = _log()
+    if log is not None:
+        log.before_replace(final)
+    os.replace(tmp, final)
+
+
+def replace_folder(staged: str | Path, final: str | Path) -> None:
+    """Put the staged folder ``staged`` (which gets the marker file) at ``final``: over nothing or an
+    older folder ergoplan wrote (check_folder_replaceable), with signals held back."""
+    staged, final = Path(staged), Path(final)
+    check_folder_replaceable(final)
+    (staged / MARKER).write_bytes(b"written by ergoplan; this folder may be replaced by the next run\n")
+    os.chmod(staged, DIR_MODE)   # mkdtemp makes it owner-only
+    with signals_deferred():
+        log = _log()
+        old = None
+        if log is not None:
+            log.before_replace(final)
+        elif _lstat(final) is not None:
+            old = final.with_name(f".{final.name}.{os.getpid()}.old")
+            os.replace(final, old)
+        os.replace(staged, final)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+
+
+@contextmanager
+def staged_folder(final: str | Path):
+    """Yield an empty temporary folder beside ``final``; at the end of the block it replaces
+    ``final`` (replace_folder); on any exception it is removed."""
+    final = Path(final)
+    make_dirs(final.parent)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".part", dir=final.parent))
+    try:
+        yield tmp
+        replace_folder(tmp, final)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
 
 
 @contextmanager
 def atomic_path(path: str | Path, suffix: str = ".part"):
     """Yield a temporary path beside ``path`` (ending in ``suffix``, for writers that pick a format
-    from it); rename it onto ``path`` only if the block succeeds, else remove it."""
+    from it); rename it onto ``path`` only if the block succeeds (and ``path`` is nothing or a
+    regular file), else remove it."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    make_dirs(path.parent)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=path.parent)
     os.fchmod(fd, FILE_MODE)
     os.close(fd)
     try:
         yield Path(tmp)
-        os.replace(tmp, path)
+        with signals_deferred():
+            _replace(tmp, path)
     except BaseException:
         try:
             os.unlink(tmp)
@@ -59,28 +330,14 @@ def write_json_atomic(path: str | Path, obj) -> None:
     write_bytes_atomic(path, json_bytes(obj))
 
 
-@contextmanager
-def signals_deferred():
-    """Hold SIGINT/SIGTERM back while a group of renames completes (main thread only)."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    held = {signal.SIGINT, signal.SIGTERM}
-    old = signal.pthread_sigmask(signal.SIG_BLOCK, held)
-    try:
-        yield
-    finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, old)
-
-
 def write_files_atomic(out_dir: str | Path, payload: dict[str, bytes]) -> None:
     """Write several files into ``out_dir`` as one step: every file goes to a temporary name first,
     then all are renamed with signals held back, so an interruption leaves none or all of them."""
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    out_dir = make_dirs(out_dir)
     staged = []
     try:
         for name, data in payload.items():
+            _check_replace(out_dir / name)
             fd, tmp = tempfile.mkstemp(prefix=f".{name}.", suffix=".part", dir=out_dir)
             staged.append((tmp, out_dir / name))
             os.fchmod(fd, FILE_MODE)
@@ -88,7 +345,7 @@ def write_files_atomic(out_dir: str | Path, payload: dict[str, bytes]) -> None:
                 fh.write(data)
         with signals_deferred():
             for tmp, final in staged:
-                os.replace(tmp, final)
+                _replace(tmp, final)
             staged = []
     finally:
         for tmp, _ in staged:
@@ -98,20 +355,81 @@ def write_files_atomic(out_dir: str | Path, payload: dict[str, bytes]) -> None:
                 pass
 
 
-def check_writable(path: str | Path, *, folder: bool, flag: str = "--out") -> None:
-    """Refuse (FlagError) an output ``path`` (a folder, or a file) that cannot be written, before any
-    work is done and without creating anything."""
-    path = Path(path)
-    if path.exists() and path.is_dir() != folder:
-        raise FlagError(flag, f"{path} exists and is {'not ' if folder else ''}a folder, "
-                              f"expected {'a folder' if folder else 'a file path'}")
-    probe = path if path.exists() else path.parent
-    while not probe.exists() and probe != probe.parent:
-        probe = probe.parent
-    if not probe.is_dir():
-        raise FlagError(flag, f"{path}: {probe} is not a folder")
-    if not os.access(probe, os.W_OK | os.X_OK):
-        raise FlagError(flag, f"{path}: {probe} is not writable")
+# ---------------------------------------------------------------------------------------------
+# signals: SIGINT and SIGTERM are one interrupt (exit 130), taken once
+# ---------------------------------------------------------------------------------------------
+HELD = (signal.SIGINT, signal.SIGTERM)
+
+
+class _Signals:
+    installed = False   # interrupt_policy is active in this process
+    fired = False       # an interrupt was taken: later ones are ignored while the command cleans up
+
+
+def _on_signal(signum, frame):
+    if _Signals.fired:
+        return
+    _Signals.fired = True
+    raise KeyboardInterrupt
+
+
+def interrupted() -> bool:
+    """Whether SIGINT or SIGTERM arrived during the current interrupt_policy."""
+    return _Signals.fired
+
+
+@contextmanager
+def interrupt_policy():
+    """The commands' policy: SIGINT and SIGTERM both raise KeyboardInterrupt (main thread; exit 130),
+    once — a second signal while the command cleans up (ends its workers, removes what it wrote) is
+    ignored. A signal the caller ignores stays ignored."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = {s: signal.getsignal(s) for s in HELD}
+    _Signals.fired = False
+    try:
+        for s in HELD:
+            if previous[s] is not signal.SIG_IGN:
+                signal.signal(s, _on_signal)
+        _Signals.installed = True
+        yield
+    finally:
+        _Signals.installed = False
+        for s, handler in previous.items():
+            signal.signal(s, handler if handler is not None else signal.SIG_DFL)
+
+
+def child_signals(parent: int | None = None) -> None:
+    """In a worker process this process forked: SIGINT ignored (the parent takes Ctrl-C for the
+    group), SIGTERM back to its default (the parent ends workers with it), and on Linux SIGTERM
+    from the kernel if the parent dies (PR_SET_PDEATHSIG), so no worker outlives it."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    _Signals.installed = False
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        import ctypes
+        PR_SET_PDEATHSIG = 1
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, int(signal.SIGTERM))
+    except (OSError, AttributeError):
+        return
+    if parent is not None and os.getppid() != parent:  # the parent died before prctl took effect
+        os._exit(1)
+
+
+@contextmanager
+def signals_deferred():
+    """Hold SIGINT/SIGTERM back while a group of renames completes (main thread only)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, set(HELD))
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
 class _Interrupt:
@@ -120,24 +438,30 @@ class _Interrupt:
 
 @contextmanager
 def interrupts_deferred():
-    """While the loop runs, SIGINT only sets a flag that the loop reads between steps: a
-    KeyboardInterrupt raised inside a compiled kernel would surface as a SystemError."""
+    """While the loop runs, SIGINT (and SIGTERM, under interrupt_policy) only set a flag that the
+    loop reads between steps: a KeyboardInterrupt raised inside a compiled kernel would surface as a
+    SystemError. A signal the caller ignores, or a SIGTERM left at its default (a worker process), is
+    left as it is."""
     flag = _Interrupt()
     if threading.current_thread() is not threading.main_thread():
         yield flag
         return
 
     def handler(signum, frame):
-        flag.requested = True
+        if not _Signals.fired:
+            flag.requested = True
+        if _Signals.installed:
+            _Signals.fired = True
 
-    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:  # the caller ignores Ctrl-C: keep it so
-        yield flag
-        return
-    previous = signal.signal(signal.SIGINT, handler)
+    taken = [signal.SIGINT] if signal.getsignal(signal.SIGINT) is not signal.SIG_IGN else []
+    if signal.getsignal(signal.SIGTERM) is _on_signal:
+        taken.append(signal.SIGTERM)
+    previous = {s: signal.signal(s, handler) for s in taken}
     try:
         yield flag
     finally:
-        signal.signal(signal.SIGINT, previous)
+        for s, h in previous.items():
+            signal.signal(s, h)
 
 
 def progress_bar(total: int, progress: bool | None, unit: str = "step", **options):

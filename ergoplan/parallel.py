@@ -12,7 +12,7 @@ import os
 import signal
 import threading
 import uuid
-from contextlib import ExitStack
+from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass
 
 from .errors import FlagError, one_line
@@ -24,8 +24,11 @@ def _forked_task(i: int):
     return _FORKED[i]()
 
 
-def _worker_ignores_sigint() -> None:
-    signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C is the parent's to take
+def _worker_init(parent: int) -> None:
+    # Ctrl-C is the parent's to take; the pool ends workers with SIGTERM, which must kill them
+    # quietly (not raise inside a task); and a worker dies with its parent, even by SIGKILL
+    from .io import child_signals
+    child_signals(parent)
 
 
 def fork_workers(requested: int | None = None) -> int:
@@ -46,15 +49,16 @@ def run_tasks(tasks: list, workers: int = 1, interrupt=None) -> list:
     """Call each of ``tasks`` (callables without arguments, deterministic) and return their results in
     order. With ``workers`` > 1 they run in that many forked processes, which inherit the tasks and the
     state they read (copy-on-write: nothing is pickled but the results), so the results are the serial
-    ones. A Ctrl-C noted on ``interrupt`` ends the workers and raises KeyboardInterrupt; a task's
-    exception is raised here."""
+    ones. A Ctrl-C or SIGTERM noted on ``interrupt`` ends the workers and raises KeyboardInterrupt; a
+    task's exception is raised here. Workers ignore SIGINT, die of SIGTERM, and die with this process."""
     global _FORKED
     if workers <= 1 or len(tasks) < 2:
         return [task() for task in tasks]
     import multiprocessing as mp
     _FORKED = tasks
     try:
-        with mp.get_context("fork").Pool(min(workers, len(tasks)), initializer=_worker_ignores_sigint) as pool:
+        with mp.get_context("fork").Pool(min(workers, len(tasks)), initializer=_worker_init,
+                                          initargs=(os.getpid(),)) as pool:
             pending = pool.map_async(_forked_task, range(len(tasks)), chunksize=1)
             while not pending.ready():
                 pending.wait(0.05)
@@ -88,26 +92,104 @@ def run_jobs(fn, jobs: list[Job], done, *, workers: int | None = None, scheduler
         for i, job in enumerate(jobs):
             done(i, fn(*job.args))
         return
-    from distributed import Client, LocalCluster, as_completed
+    from distributed import LocalCluster, as_completed
 
     with ExitStack() as stack:
         if workers is not None:
-            cluster = stack.enter_context(LocalCluster(
-                n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                dashboard_address=None, silence_logs=logging.ERROR))
-            client = stack.enter_context(Client(cluster))
+            with _sigint_ignored():   # the cluster's processes inherit it: Ctrl-C is ours to take
+                cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                       dashboard_address=None, silence_logs=logging.ERROR)
+            stack.callback(_close, cluster)
+            client = _connect(cluster, CONNECT_SECONDS)
         else:
-            try:
-                client = stack.enter_context(Client(scheduler, timeout=10))
-            except (OSError, ValueError, TypeError) as exc:
-                raise FlagError("--scheduler", f"cannot connect to {scheduler!r} ({one_line(exc, kind=True)})") from None
+            client = _connect(scheduler, CONNECT_SECONDS)
+        stack.callback(_close, client)
         tag = uuid.uuid4().hex[:8]
         futures = {client.submit(fn, *job.args, pure=False, key=f"ergoplan-{tag}-{i}-{job.name}",
                                  priority=job.priority): i for i, job in enumerate(jobs)}
-        for fut in as_completed(futures):
-            try:
-                result = fut.result()
-            except Exception as exc:  # noqa: BLE001 - a lost worker, a result that could not travel
-                result = exc
-            done(futures[fut], result)
-            fut.release()
+        try:
+            for fut in as_completed(futures):
+                try:
+                    result = fut.result()
+                except Exception as exc:  # noqa: BLE001 - a lost worker, a result that could not travel
+                    result = exc
+                done(futures[fut], result)
+                fut.release()
+        except BaseException:
+            # an interrupt or a failure: no graceful shutdown (seconds, and tracebacks from the
+            # workers); end the local cluster's processes now, then close quietly
+            logging.disable(logging.CRITICAL)
+            _kill_children()
+            raise
+
+
+#: Seconds the connection to a scheduler (TCP connect and Dask's handshake) may take.
+CONNECT_SECONDS = 15.0
+
+
+def _connect(address, seconds: float):
+    """A distributed Client of ``address`` (a scheduler address or a LocalCluster), or FlagError
+    naming --scheduler if none answers within ``seconds``: Client's own timeout does not cover the
+    handshake with something that accepts the connection and then says nothing, so the whole
+    connection runs on a thread with a hard deadline (a hung thread is a daemon, left behind)."""
+    from distributed import Client
+
+    box: dict = {}
+
+    def target():
+        try:
+            box["client"] = Client(address, timeout=seconds)
+        except BaseException as exc:  # noqa: BLE001 - reported below
+            box["error"] = exc
+
+    thread = threading.Thread(target=target, name="ergoplan-connect", daemon=True)
+    thread.start()
+    thread.join(seconds + 1.0)
+    if "client" in box:
+        return box["client"]
+    where = "the local cluster" if not isinstance(address, str) else repr(_shorten(address))
+    if thread.is_alive():
+        raise FlagError("--scheduler", f"cannot connect to {where}: no Dask scheduler answered within "
+                                       f"{seconds:g} s (is something else listening there?)")
+    exc = box.get("error")
+    if isinstance(exc, KeyboardInterrupt):
+        raise exc
+    raise FlagError("--scheduler", f"cannot connect to {where} ({one_line(exc, kind=True)[:200]}): "
+                                   f"expected the address of a Dask scheduler") from None
+
+
+def _shorten(text: str, width: int = 80) -> str:
+    return text if len(text) <= width else text[:width - 1] + "…"
+
+
+def _close(thing) -> None:
+    """Close a Client or LocalCluster within a second or two, quietly, whatever state it is in."""
+    try:
+        thing.close(timeout=2)
+    except TypeError:
+        thing.close()
+    except BaseException:  # noqa: BLE001 - shutting down after a failure or an interrupt
+        pass
+
+
+def _kill_children() -> None:
+    """SIGKILL every process this process started through multiprocessing (a local Dask cluster's
+    workers): they hold no output of ours."""
+    import multiprocessing as mp
+    for child in mp.active_children():
+        try:
+            child.kill()
+        except (OSError, AttributeError):
+            pass
+
+
+@contextmanager
+def _sigint_ignored():
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)

@@ -1,5 +1,6 @@
-"""Sizes of a run: the horizon K and team N a request resolves to, and the memory guard that refuses,
-before anything is allocated, a grid or trace too large for this machine."""
+"""Sizes of a run: the horizon K and team N a request resolves to, and the one memory guard that
+refuses, before anything is allocated, whatever grows with the input beyond this machine: the grid and
+ledger, the trace, the SMC peer's mode arrays, the MPC's NLP, a report's runs and a sweep's runs."""
 from __future__ import annotations
 
 import os
@@ -15,6 +16,13 @@ MAX_CELLS = 20_000_000
 BYTES_PER_CELL = 100
 #: Share of the machine's memory a run may plan to use.
 MEMORY_SHARE = 0.8
+#: SMC peer: (modes, modes) float64 arrays alive at once (h, 1/h, Λ, φ, C and a step's temporaries).
+SMC_ARRAYS = 12
+#: MPC: bytes of CasADi expression graph and solver workspace per pair of (horizon point, agent)
+#: positions (the NLP's overlap terms grow as (H·N)²; see ergoplan/motion/mpc/nlp.py).
+MPC_BYTES_PER_PAIR = 4096
+#: Most runs one sweep file may expand to (each writes a folder and a row).
+MAX_SWEEP_RUNS = 100_000
 
 
 def physical_memory() -> int:
@@ -30,24 +38,83 @@ def trace_bytes(steps: int, agents: int) -> int:
     return (steps + 1) * (agents * 16 + 8 + 8 + 1)
 
 
+def _gib(n: float) -> str:
+    return f"{n / 2**30:.1f} GiB"
+
+
+def motion_bytes(problem: Problem, motion: str | None, agents: int) -> tuple[int, str]:
+    """Memory the motion model allocates beyond the grid and trace, and the field that sets it."""
+    if motion == "smc":
+        return SMC_ARRAYS * 8 * problem.smc.modes ** 2, "smc.modes"
+    if motion == "mpc":
+        points = problem.mpc.horizon * agents
+        return MPC_BYTES_PER_PAIR * points * (points - 1) // 2, "mpc.horizon"
+    return 0, ""
+
+
+def run_bytes(problem: Problem, steps: int, agents: int, motion: str | None = None) -> int:
+    """Planned peak memory of one run: grid and ledger, trace, the motion's own arrays (bytes)."""
+    nx, ny = problem.domain.shape
+    return nx * ny * BYTES_PER_CELL + trace_bytes(steps, agents) + motion_bytes(problem, motion, agents)[0]
+
+
 def check_resources(problem: Problem, steps: int, agents: int, *, max_cells: int = MAX_CELLS,
-                    memory: int | None = None) -> None:
-    """Refuse, before allocating, a grid above ``max_cells`` or a run (grid, ledger and trace) that
-    would need more than 80 % of the machine's memory — with the size it would need."""
+                    memory: int | None = None, motion: str | None = None, copies: int = 1,
+                    what: str = "this run") -> None:
+    """Refuse (ResourceError, exit 2), before allocating, a grid above ``max_cells`` or a run (grid,
+    ledger, trace and the ``motion``'s own arrays: SMC modes², MPC (horizon·agents)²) that would need more
+    than 80 % of the machine's memory — naming the field that makes it large and the size it would need.
+    ``copies``: runs held at once (parallel workers)."""
     nx, ny = problem.domain.shape
     cells = nx * ny
     if cells > max_cells:
         raise ResourceError(f"{problem.source}: domain.resolution: grid of {nx} x {ny} = {cells:,} cells "
                             f"(~{cells * BYTES_PER_CELL / 2**30:.1f} GiB) exceeds the limit of {max_cells:,} "
                             f"cells; coarsen the resolution or raise --max-cells")
+    if motion == "smc" and problem.smc.modes > max(nx, ny):
+        raise ResourceError(f"{problem.source}: smc.modes: found {problem.smc.modes}, expected at most "
+                            f"{max(nx, ny)} (the cells along the grid's longer axis: finer cosines alias on "
+                            f"the cell centres)")
     memory = physical_memory() if memory is None else memory
     grid_need, trace_need = cells * BYTES_PER_CELL, trace_bytes(steps, agents)
-    if memory and grid_need + trace_need > MEMORY_SHARE * memory:
-        field = "run.steps" if trace_need > grid_need else "domain.resolution"
-        raise ResourceError(f"{problem.source}: {field}: this run needs ~{(grid_need + trace_need) / 2**30:.1f} GiB "
-                            f"(grid {grid_need / 2**30:.1f} GiB for {cells:,} cells, trace {trace_need / 2**30:.1f} GiB "
-                            f"for {steps:,} steps x {agents} agents), over {MEMORY_SHARE:.0%} of this machine's "
-                            f"{memory / 2**30:.0f} GiB")
+    motion_need, motion_field = motion_bytes(problem, motion, agents)
+    parts = {"domain.resolution": grid_need, "run.steps": trace_need}
+    if motion_field:
+        parts[motion_field] = motion_need
+    need = copies * sum(parts.values())
+    if memory and need > MEMORY_SHARE * memory:
+        field = max(parts, key=parts.get)
+        detail = (f"grid {_gib(grid_need)} for {cells:,} cells, trace {_gib(trace_need)} for {steps:,} steps "
+                  f"x {agents} agents")
+        if motion == "smc":
+            detail += f", SMC {_gib(motion_need)} for {problem.smc.modes} modes per axis"
+        elif motion == "mpc":
+            detail += f", MPC {_gib(motion_need)} for horizon {problem.mpc.horizon} x {agents} agents"
+        if copies > 1:
+            detail += f"; {copies} at once"
+        raise ResourceError(f"{problem.source}: {field}: {what} needs ~{_gib(need)} ({detail}), over "
+                            f"{MEMORY_SHARE:.0%} of this machine's {memory / 2**30:.0f} GiB")
+
+
+def check_runs(problem: Problem, specs, workers: int, *, memory: int | None = None, kept: int | None = None,
+               what: str = "these runs") -> None:
+    """Refuse a set of runs (RunSpec with agents and steps resolved) that would not fit at once:
+    each alone (check_resources), ``workers`` of the largest at the same time, plus the traces of
+    ``kept`` of them held in memory afterwards (a report reads them all back; default all)."""
+    specs = list(specs)
+    if not specs:
+        return
+    for spec in specs:
+        check_resources(problem, spec.steps, spec.agents, memory=memory, motion=spec.motion)
+    sizes = sorted((run_bytes(problem, s.steps, s.agents, s.motion) for s in specs), reverse=True)
+    traces = sorted((trace_bytes(s.steps, s.agents) for s in specs), reverse=True)
+    need = sum(sizes[:max(1, workers)]) + sum(traces[:len(traces) if kept is None else kept])
+    memory = physical_memory() if memory is None else memory
+    if memory and need > MEMORY_SHARE * memory:
+        K = max(s.steps for s in specs)
+        raise ResourceError(f"{problem.source}: run.steps: {what} need ~{_gib(need)} ({len(specs)} runs of up to "
+                            f"{K:,} steps, {min(workers, len(specs))} at once, every trace kept), over "
+                            f"{MEMORY_SHARE:.0%} of this machine's {memory / 2**30:.0f} GiB")
 
 
 def resolve_agents(problem: Problem, agents: int | None) -> int:

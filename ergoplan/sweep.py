@@ -30,8 +30,11 @@ is exactly ``ergoplan run PROBLEM --schedule … --motion … --law … --agents
 (same call to ``simulate``, so the V arrays are bit-identical; only ``wall_seconds`` differs).
 
 Outputs in DIR: ``runs/<name>/`` (summary.json, trace.npz, waypoints.csv via ``write_run``), and
-``sweep.json`` = ``{"runs": [row, …], …}`` and ``sweep.csv`` (the rows' scalar columns), written
-atomically once every run has finished. A row holds the run's identity (name, problem_file, agents,
+``sweep.json`` = ``{"runs": [row, …], …}`` and ``sweep.csv`` (the rows' scalar columns). The run folders
+are staged beside ``runs/`` and replace it (an earlier sweep's, recognised by its ``.ergoplan`` marker)
+once every run has finished, then the two tables are renamed together: an interrupted or failed sweep
+leaves DIR as it was. ``--out`` is checked before the first run, and a sweep whose runs cannot fit in
+memory (its ``steps``, its team sizes) is refused before the first run too. A row holds the run's identity (name, problem_file, agents,
 schedule, motion, law, mode, steps) and its summary fields, except the visit list (kept in the run's
 own summary.json; the row has ``n_visits``). A run that fails has ``error`` (one line) and
 ``error_type`` in its row, no run folder, and does not stop the others.
@@ -40,17 +43,20 @@ from __future__ import annotations
 
 import csv
 import io
+import math
 import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .errors import one_line
-from .io import json_bytes, progress_bar, write_files_atomic
+from .errors import ProblemError, ResourceError, one_line
+from .io import (check_folder_replaceable, check_writable, json_bytes, progress_bar, staged_folder,
+                 write_files_atomic)
 from .options import LAWS, MODES, MOTIONS, SCHEDULES, RunSpec
 from .parallel import Job, run_jobs
-from .problem import Problem, _Checker, _show, load_problem, read_file, toml_document
+from .problem import Problem, _Checker, _clip, _show, load_problem, read_file, toml_document
+from .resources import MAX_SWEEP_RUNS, check_runs
 from .sim import run
 from .trace import write_run
 
@@ -91,6 +97,7 @@ class Sweep:
     source: str
     runs: tuple[SweepRun, ...]
     problems: dict[str, Problem] = field(default_factory=dict)   # keyed by SweepRun.problem_file
+    steps: int | None = None   # the sweep file's own ``steps`` (None: each problem's run.steps)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -118,9 +125,9 @@ def sweep_from_dict(doc: dict, source: str, base: str | Path = ".") -> Sweep:
         if value not in problems:
             resolved = base / value
             if not resolved.exists():
-                raise ck.fail(name, f"found {value!r}: no such file {str(resolved)!r}")
+                raise ck.fail(name, f"found {_clip(repr(value))}: no such file")
             if not resolved.is_file():
-                raise ck.fail(name, f"found {value!r}: {str(resolved)!r} is not a file")
+                raise ck.fail(name, f"found {_clip(repr(value))}: {_clip(str(resolved))!r} is not a regular file")
             problems[value] = load_problem(resolved)   # its own errors name the problem file and field
         return value
 
@@ -166,6 +173,10 @@ def sweep_from_dict(doc: dict, source: str, base: str | Path = ".") -> Sweep:
                 if v not in choices:
                     raise ck.fail(f"{where}.{key}[{i}]", f"found {_show(v)}, expected one of {', '.join(choices)}")
             lists[key] = tuple(values)
+        count = len(files) * len(agents or [None]) * math.prod(len(v) for v in lists.values())
+        if len(runs) + count > MAX_SWEEP_RUNS:
+            raise ck.fail(where, f"expands to {len(runs) + count:,} runs (with the blocks before it), expected "
+                                 f"at most {MAX_SWEEP_RUNS:,}")
         for f in files:
             problem = problems[f]
             k = problem.run.steps if steps is None else steps
@@ -178,7 +189,25 @@ def sweep_from_dict(doc: dict, source: str, base: str | Path = ".") -> Sweep:
         if other != f:
             raise ck.fail("grid.problem", f"found {other!r} and {f!r}, which share the name {Path(f).stem!r} "
                                           f"that names their run folders; expected problem files with distinct names")
-    return Sweep(source, tuple(runs.values()), problems)
+    sweep = Sweep(source, tuple(runs.values()), problems, steps)
+    check_sweep_resources(sweep, 1)
+    return sweep
+
+
+def check_sweep_resources(sweep: Sweep, workers: int, memory: int | None = None) -> None:
+    """Refuse, before the first run, a sweep whose runs cannot fit in memory (each run alone, and
+    ``workers`` of them at once), naming the sweep file's ``steps`` when that is what makes them large."""
+    for f, problem in sweep.problems.items():
+        specs = [run.spec for run in sweep.runs if run.problem_file == f]
+        try:
+            check_runs(problem, specs, workers, memory=memory, kept=1, what="the sweep's runs")
+        except ResourceError as exc:
+            text = str(exc)
+            prefix = f"{problem.source}: run.steps: "
+            if sweep.steps is not None and text.startswith(prefix):
+                raise ProblemError(sweep.source, "steps", f"found {sweep.steps:,}: {text[len(prefix):]} "
+                                                          f"(problem {f})") from None
+            raise
 
 
 def _list(ck: _Checker, value: Any, name: str) -> list:
@@ -245,37 +274,44 @@ def run_sweep(sweep_path: str | Path, out_dir: str | Path, workers: int | None =
     """
     sweep = load_sweep(sweep_path)
     out_dir = Path(out_dir)
+    check_sweep_out(out_dir)
+    check_sweep_resources(sweep, workers or 1)
     t0 = time.perf_counter()
     rows: list[dict | None] = [None] * len(sweep.runs)
-
-    def finish(i: int, trace, error: dict | None) -> None:
-        run = sweep.runs[i]
-        summary = write_run(trace, out_dir / "runs" / run.name) if trace is not None else None
-        rows[i] = _row(run, summary, error)
-
     # a redraw per finished run (runs are seconds apart, so no throttling is needed)
     bar = progress_bar(len(sweep.runs), progress, unit="run", mininterval=0, miniters=1)
     jobs = [Job((sweep.problems[run.problem_file], run.spec), run.name,
                 priority=run.spec.agents * run.spec.steps)   # larger teams first: a shorter tail
             for run in sweep.runs]
-
-    def done(i: int, result) -> None:
-        finish(i, *((None, _error(result)) if isinstance(result, BaseException) else result))
-        if bar is not None:
-            bar.update(1)
-
     try:
-        run_jobs(execute_run, jobs, done, workers=workers, scheduler=scheduler)
+        # the run folders are staged beside DIR/runs and replace it only once every run has finished
+        with staged_folder(out_dir / "runs") as staged:
+            def done(i: int, result) -> None:
+                trace, error = (None, _error(result)) if isinstance(result, BaseException) else result
+                run = sweep.runs[i]
+                summary = write_run(trace, staged / run.name) if trace is not None else None
+                rows[i] = _row(run, summary, error)
+                if bar is not None:
+                    bar.update(1)
+
+            run_jobs(execute_run, jobs, done, workers=workers, scheduler=scheduler)
+            result = {"sweep": sweep.source, "workers": workers, "scheduler": scheduler,
+                      "wall_seconds": time.perf_counter() - t0, "runs": rows}
+            table = {"sweep.json": json_bytes(result), "sweep.csv": sweep_csv(rows)}
+        write_files_atomic(out_dir, table)   # the table in both forms, renamed together
     finally:
         if bar is not None:
             bar.close()
-
-    result = {"sweep": sweep.source, "workers": workers, "scheduler": scheduler,
-              "wall_seconds": time.perf_counter() - t0, "runs": rows}
-    write_files_atomic(out_dir, {  # the table in both forms, renamed together
-        "sweep.json": json_bytes(result),
-        "sweep.csv": sweep_csv(rows)})
     return result
+
+
+def check_sweep_out(out_dir: str | Path) -> None:
+    """``--out`` of a sweep, before any run: a folder (or nothing) whose sweep.json and sweep.csv are
+    regular files or absent, and whose runs/ is absent or a folder an earlier sweep wrote."""
+    out_dir = Path(out_dir)
+    check_writable(out_dir, folder=True, names=("sweep.json", "sweep.csv"))
+    if (out_dir / "runs").exists() or (out_dir / "runs").is_symlink():
+        check_folder_replaceable(out_dir / "runs")
 
 
 def sweep_csv(rows: list[dict]) -> bytes:

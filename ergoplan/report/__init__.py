@@ -11,10 +11,8 @@ from __future__ import annotations
 
 import os
 import platform
-import shutil
 import subprocess
 import sys
-import tempfile
 import time
 from dataclasses import dataclass
 from datetime import datetime, timezone
@@ -23,15 +21,14 @@ from pathlib import Path
 
 
 from ..density import Grid
-from ..errors import FlagError
 from ..problem import Problem, load_problem
-from ..io import DIR_MODE, atomic_path
-from ..resources import check_resources, resolve_steps
+from ..io import atomic_path, check_folder_replaceable, check_writable, staged_folder
+from ..resources import check_runs, resolve_steps
 from . import figures as F
 from .claims import evaluate_claims, is_paper_problem
 from .runs import METHODS, PAPER_K, ReportPlan, RunResult, default_budgets, plan_runs, replay, run_all, stderr_log
 
-__all__ = ["build_report", "ReportInfo", "METHODS", "plan_runs", "run_all"]
+__all__ = ["build_report", "check_report_out", "ReportInfo", "METHODS", "plan_runs", "run_all"]
 
 #: rcParams of every page: TrueType fonts embedded (not Type 3), rasters at 150 dpi.
 RC = {"pdf.fonttype": 42, "ps.fonttype": 42, "pdf.compression": 9, "savefig.dpi": 150,
@@ -62,52 +59,51 @@ def build_report(problem_path: str | Path, out_pdf: str | Path, steps: int | Non
     (default: stderr when it is a terminal).
     """
     t0 = time.perf_counter()
+    out_pdf = Path(out_pdf)
+    runs_dir = Path(runs_dir) if runs_dir is not None else default_runs_dir(out_pdf)
+    check_report_out(out_pdf, runs_dir)
     problem = load_problem(problem_path)
     K = resolve_steps(problem, steps)
     plan = plan_runs(problem, K, methods=methods)
-    check_resources(problem, K, max(s.agents for s in plan.specs))
+    # every run alone, `workers` of them at once, and every trace read back for the pages
+    check_runs(problem, plan.specs, workers or os.cpu_count() or 1, what="the report's runs")
     grid = Grid.from_problem(problem)
-    out_pdf = Path(out_pdf)
-    if out_pdf.is_dir():
-        raise FlagError("--out", f"found the folder {str(out_pdf)!r}, expected a PDF file path")
-    runs_dir = Path(runs_dir) if runs_dir is not None else out_pdf.with_name(out_pdf.stem + "_runs")
     if log is None and sys.stderr.isatty():
         log = stderr_log
     command = command or f"build_report({str(problem_path)!r}, {str(out_pdf)!r}, steps={steps}, workers={workers})"
 
-    runs_dir.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_path(out_pdf) as tmp_pdf:
-        tmp_runs = Path(tempfile.mkdtemp(prefix=f".{runs_dir.name}.", suffix=".part", dir=runs_dir.parent))
-        try:
-            if log:
-                log(f"report: {len(plan.specs)} runs of K = {K} on {workers or os.cpu_count()} workers")
-            t_runs = time.perf_counter()
-            per_run, all_runs = default_budgets(K)
-            results = run_all(problem, plan.specs, tmp_runs, workers=workers, log=log,
-                              run_budget=per_run if run_budget is None else run_budget,
-                              total_budget=all_runs if total_budget is None else total_budget)
-            runs_seconds = time.perf_counter() - t_runs
-            if log:
-                log(f"report: runs done in {runs_seconds:.1f} s; drawing the pages")
-            pages = write_pdf(tmp_pdf, problem, grid, plan, results, command=command, workers=workers,
-                              runs_seconds=runs_seconds, runs_dir=runs_dir)
-            os.chmod(tmp_runs, DIR_MODE)  # mkdtemp makes it owner-only
-            _replace_dir(tmp_runs, runs_dir)
-        except BaseException:
-            shutil.rmtree(tmp_runs, ignore_errors=True)
-            raise
+    # the PDF and the runs folder are staged under temporary names and renamed at the end (the runs
+    # folder first); any exception, an interrupt included, removes both stages
+    with atomic_path(out_pdf) as tmp_pdf, staged_folder(runs_dir) as tmp_runs:
+        if log:
+            log(f"report: {len(plan.specs)} runs of K = {K} on {workers or os.cpu_count()} workers")
+        t_runs = time.perf_counter()
+        per_run, all_runs = default_budgets(K)
+        results = run_all(problem, plan.specs, tmp_runs, workers=workers, log=log,
+                          run_budget=per_run if run_budget is None else run_budget,
+                          total_budget=all_runs if total_budget is None else total_budget)
+        runs_seconds = time.perf_counter() - t_runs
+        if log:
+            log(f"report: runs done in {runs_seconds:.1f} s; drawing the pages")
+        pages = write_pdf(tmp_pdf, problem, grid, plan, results, command=command, workers=workers,
+                          runs_seconds=runs_seconds, runs_dir=runs_dir)
     return ReportInfo(out_pdf, runs_dir, pages, runs_seconds, time.perf_counter() - t0)
 
 
-def _replace_dir(new: Path, final: Path) -> None:
-    """Put ``new`` at ``final``, replacing an older folder there."""
-    old = None
-    if final.exists():
-        old = final.with_name(f".{final.name}.old.{os.getpid()}")
-        os.replace(final, old)
-    os.replace(new, final)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
+def default_runs_dir(out_pdf: str | Path) -> Path:
+    """``<stem>_runs`` beside the PDF."""
+    out_pdf = Path(out_pdf)
+    return out_pdf.with_name(out_pdf.stem + "_runs")
+
+
+def check_report_out(out_pdf: str | Path, runs_dir: str | Path | None = None) -> None:
+    """``--out`` of a report, before any work: the PDF path is nothing or a regular file (an earlier
+    report), and the runs folder beside it nothing or a folder an earlier report wrote."""
+    out_pdf = Path(out_pdf)
+    check_writable(out_pdf, folder=False)
+    runs_dir = Path(runs_dir) if runs_dir is not None else default_runs_dir(out_pdf)
+    if runs_dir.exists() or runs_dir.is_symlink():
+        check_folder_replaceable(runs_dir)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -8,7 +8,8 @@ whose summary.json and trace.npz are written into the report's runs folder. A me
 Each run is its own process (at most ``workers`` at a time), which writes its folder and
 is read back from it, so the report's numbers are literally those of the runs' summary.json. A run
 over its time budget is ended and shown as not available, so one slow method cannot stall the report.
-Workers ignore SIGINT: an interrupt reaches only the parent, which ends the processes it started.
+Workers ignore SIGINT and die of SIGTERM, and of their parent's death (PR_SET_PDEATHSIG): an
+interrupt (SIGINT or SIGTERM) reaches the parent, which ends the processes it started.
 """
 from __future__ import annotations
 
@@ -16,7 +17,6 @@ import json
 import multiprocessing as mp
 import os
 import shutil
-import signal
 import sys
 import time
 from multiprocessing.connection import wait as mp_wait
@@ -29,7 +29,7 @@ from ..density import DensityLedger, Grid
 from ..errors import one_line
 from ..options import RunSpec
 from ..problem import Problem
-from ..io import write_json_atomic
+from ..io import child_signals, write_json_atomic
 
 #: The paper's horizon and its Fig. 3 snapshot steps (Section VI).
 PAPER_K = 10_000
@@ -185,29 +185,13 @@ def load_result(spec: RunSpec, runs_dir: str | Path, elapsed: float = 0.0, exitc
 
 
 def _worker(problem: Problem, spec: RunSpec, runs_dir: str, parent: int) -> None:
-    # The parent handles interrupts and ends this process. simulate() installs its own SIGINT handler
-    # for its loop, so a Ctrl-C to the process group can still end the run here: quietly, no traceback.
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    _die_with_parent(parent)
+    # The parent takes SIGINT and SIGTERM and ends this process with SIGTERM, which kills it at once
+    # (default action; simulate() leaves a default SIGTERM alone); it dies with the parent too.
+    child_signals(parent)
     try:
         run_one(problem, spec, runs_dir)
     except KeyboardInterrupt:
         os._exit(130)
-
-
-def _die_with_parent(parent: int) -> None:
-    """Linux: have the kernel send SIGTERM to this worker if the report's process dies (even by
-    SIGKILL), so that no orphaned run keeps going. Elsewhere a no-op."""
-    if not sys.platform.startswith("linux"):
-        return
-    try:
-        import ctypes
-        PR_SET_PDEATHSIG = 1
-        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, int(signal.SIGTERM))
-    except (OSError, AttributeError):
-        return
-    if os.getppid() != parent:  # the parent died before prctl took effect
-        os._exit(1)
 
 
 def default_budgets(steps: int) -> tuple[float, float]:

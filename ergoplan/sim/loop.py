@@ -72,7 +72,7 @@ def simulate(problem: Problem, *, schedule: str = "greedy", motion: str = "paper
         schedule, law = "none", None
     elif schedule == "none":
         raise FlagError("--schedule", f"found 'none', expected one of greedy, planned with --motion {motion}")
-    check_resources(problem, K, N, max_cells=max_cells)
+    check_resources(problem, K, N, max_cells=max_cells, motion=motion)
     grid = Grid.from_problem(problem)
     ledger = ledger_class(grid, N, max_steps=K)
     sched = make_schedule(schedule, problem, grid, N, K, mode=mode, look_ahead=look_ahead, **(schedule_options or {}))
