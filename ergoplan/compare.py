@@ -57,3 +57,177 @@ def format_table(comparison: dict) -> str:
             f"{m['V_integral']:>10.1f} {ratio:>6.3f} {m['V_final']:>8.4f} {th:>9} {len(m['visits']):>6} "
             f"{m['wall_seconds']:>6.1f}s")
     return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------------------
+# Ensembles over start sets: ``ergoplan compare --ensemble M``
+# ---------------------------------------------------------------------------------------------
+ENSEMBLE_FILES = ("ensemble.json", "ensemble.csv")
+
+
+def method_specs(law: str = "combined", look_ahead: bool = True) -> dict:
+    """Every method by its ``RunSpec.method`` name (greedy, planned-theorem1, planned-free, the same with
+    -mpc, smc), with the in-hole ``law`` and, for planned with the paper's laws, ``look_ahead``."""
+    specs = [RunSpec(schedule, motion, law, mode, look_ahead)
+             for motion in ("paper", "mpc") for schedule, mode in
+             (("greedy", None), ("planned", "theorem1"), ("planned", "free"))]
+    return {spec.method: spec for spec in specs + [RunSpec(motion="smc")]}
+
+
+def ensemble_specs(methods=None, *, motion: str = "paper", law: str = "combined", peers: bool = False,
+                   look_ahead: bool = True) -> list[RunSpec]:
+    """The methods of an ensemble, the baseline (the first greedy method) first: ``methods`` names of
+    ``method_specs`` (``--methods``), or by default those of ``comparison_specs(motion, law, peers)``."""
+    from .errors import FlagError
+
+    if methods is None:
+        specs = [spec if spec.schedule != "planned" else RunSpec("planned", spec.motion, law, spec.mode, look_ahead)
+                 for spec in comparison_specs(motion, law, peers)]
+    else:
+        known = method_specs(law, look_ahead)
+        names = list(methods)
+        if not names:
+            raise FlagError("--methods", "found no method, expected a comma-separated list of "
+                                         + ", ".join(known))
+        for name in names:
+            if name not in known:
+                raise FlagError("--methods", f"found {name!r}, expected some of {', '.join(known)}")
+            if names.count(name) > 1:
+                raise FlagError("--methods", f"found {name!r} twice, expected each method once")
+        specs = [known[n] for n in names]
+    greedy = [s for s in specs if s.schedule == "greedy"]
+    if not greedy:
+        raise FlagError("--methods", f"found {', '.join(s.method for s in specs)}, expected a greedy method "
+                                     "among them (the baseline of the paired ratios)")
+    return [greedy[0]] + [s for s in specs if s is not greedy[0]]
+
+
+def start_region(problem):
+    """Where an ensemble's starts may go: the domain outside every hole ellipse (Mahalanobis radius
+    ``holes.radius``), with the problem's listed starts for "jitter"."""
+    import numpy as np
+
+    from .density.grid import mahalanobis2
+    from .ensemble import StartRegion
+
+    r2 = problem.holes.radius ** 2
+    means, covs = problem.means, problem.covs
+
+    def in_any_hole(points):
+        points = np.asarray(points, dtype=float)
+        inside = np.zeros(points.shape[:-1], dtype=bool)
+        for mean, cov in zip(means, covs):
+            inside |= mahalanobis2(points, mean, cov) <= r2
+        return inside
+
+    return StartRegion(tuple(problem.domain.lower), tuple(problem.domain.upper), in_any_hole,
+                       starts=problem.starts(), source=problem.source)
+
+
+def with_starts(problem, starts):
+    """``problem`` whose team is exactly ``starts`` (N, 2) (grid units)."""
+    from dataclasses import replace
+
+    start = tuple((float(x), float(y)) for x, y in starts)
+    return replace(problem, agents=replace(problem.agents, start=start, team=len(start)))
+
+
+def ensemble_run(problem, spec: RunSpec, index: int, starts) -> dict:
+    """One run of an ensemble (a job of ``parallel.run_jobs``): ``spec`` on ``problem`` from start set
+    ``index``'s ``starts``. Returns its row; never raises (a failure is the row's ``error``)."""
+    import time
+
+    from .errors import one_line
+    from .sim import run
+
+    t0 = time.perf_counter()
+    row = {"method": spec.method, "set": int(index), "V_integral": None, "V_final": None, "error": None}
+    try:
+        trace = run(with_starts(problem, starts), spec)
+        V = trace.V
+        row.update(V_integral=float(V.sum()), V_final=float(V[-1]))
+    except Exception as exc:  # noqa: BLE001 - the row carries it; one bad run cannot stop the others
+        row["error"] = one_line(exc, kind=True)
+    row["wall_seconds"] = time.perf_counter() - t0
+    return row
+
+
+def _cost(spec: RunSpec) -> float:
+    """Rough relative cost of a run, to start the long ones first (a shorter tail)."""
+    if spec.motion == "mpc":
+        return 100.0
+    if spec.motion == "smc":
+        return 10.0
+    return 50.0 if spec.look_ahead else 1.0
+
+
+def draw_ensemble(problem, count: int, seed: int | None = None, agents: int | None = None):
+    """The ensemble's start sets, (count, N, 2) grid units, from ``seed`` (default ``run.seed``) as the
+    problem's [ensemble] table says. Raises FlagError / ProblemError (naming the flag or field)."""
+    from .ensemble import draw_start_sets
+    from .resources import resolve_agents
+
+    N = resolve_agents(problem, agents)
+    seed = problem.run.seed if seed is None else seed
+    e = problem.ensemble
+    return draw_start_sets(start_region(problem), N, count, seed, kind=e.starts, radius=e.radius)
+
+
+def run_ensemble(problem, specs: list[RunSpec], start_sets, *, steps: int | None = None, seed: int = 0,
+                 workers: int | None = None, scheduler: str | None = None, progress: bool | None = None,
+                 n_resamples: int = 9999) -> tuple[dict, list[dict]]:
+    """Run every method of ``specs`` on every start set, one ``run_jobs`` job per (set, method), and
+    return (ensemble.json's document, the rows in (set, method) order). ``specs[0]`` is the baseline."""
+    import time
+
+    from .ensemble import summarize_ensemble
+    from .errors import one_line
+    from .io import progress_bar
+    from .parallel import Job, run_jobs
+    from .resources import check_resources, resolve_steps
+
+    K = resolve_steps(problem, steps)
+    N = int(start_sets.shape[1])
+    check_resources(problem, K, N)
+    specs = [s.with_team(N, K) for s in specs]
+    jobs = [Job((problem, spec, i, start_sets[i]), f"set{i}-{spec.method}", priority=_cost(spec))
+            for i in range(len(start_sets)) for spec in specs]
+    rows: list[dict | None] = [None] * len(jobs)
+    bar = progress_bar(len(jobs), progress, unit="run", mininterval=0, miniters=1)
+
+    def done(i: int, result) -> None:
+        if isinstance(result, BaseException):   # lost on the way (a dead worker)
+            _, spec, index, _ = jobs[i].args
+            result = {"method": spec.method, "set": index, "V_integral": None, "V_final": None,
+                      "error": one_line(result, kind=True), "wall_seconds": None}
+        rows[i] = result
+        if bar is not None:
+            bar.update(1)
+
+    t0 = time.perf_counter()
+    try:
+        run_jobs(ensemble_run, jobs, done, workers=workers, scheduler=scheduler)
+    finally:
+        if bar is not None:
+            bar.close()
+    wall = time.perf_counter() - t0
+    summary = summarize_ensemble(rows, baseline=specs[0].method, n_resamples=n_resamples, seed=seed)
+    doc = {
+        "problem": problem.name, "problem_file": problem.source, "steps": K, "agents": N,
+        "count": len(start_sets), "seed": seed, "starts": problem.ensemble.starts, "radius": problem.ensemble.radius,
+        "methods": [{"method": s.method, "label": s.label, "schedule": s.schedule, "motion": s.motion,
+                     "law": s.law, "mode": s.mode, "look_ahead": s.look_ahead} for s in specs],
+        "baseline": specs[0].method, "workers": workers, "scheduler": scheduler, "wall_seconds": wall,
+        "start_sets": [[[float(x), float(y)] for x, y in s] for s in start_sets],
+        "summary": summary,
+        "runs": rows,
+    }
+    return doc, rows
+
+
+def ensemble_files(doc: dict, rows: list[dict]) -> dict[str, bytes]:
+    """ensemble.json and ensemble.csv's bytes, for ``io.write_files_atomic``."""
+    from .ensemble import ensemble_csv
+    from .io import json_bytes
+
+    return {"ensemble.json": json_bytes(doc), "ensemble.csv": ensemble_csv(rows)}
