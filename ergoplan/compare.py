@@ -103,24 +103,25 @@ def ensemble_specs(methods=None, *, motion: str = "paper", law: str = "combined"
 
 
 def start_region(problem):
-    """Where an ensemble's starts may go: the domain outside every hole ellipse (Mahalanobis radius
-    ``holes.radius``), with the problem's listed starts for "jitter"."""
+    """Where an ensemble's starts may go: the domain outside every hole (as ``Grid.in_hole`` tests it:
+    the ellipse of a mixture's hole, the cells of a map's) and outside every no-go zone, with the
+    problem's listed starts for "jitter"."""
     import numpy as np
 
-    from .density.grid import mahalanobis2
+    from .density import Grid
     from .ensemble import StartRegion
 
-    r2 = problem.holes.radius ** 2
-    means, covs = problem.means, problem.covs
+    grid = Grid.from_problem(problem)
 
     def in_any_hole(points):
         points = np.asarray(points, dtype=float)
         inside = np.zeros(points.shape[:-1], dtype=bool)
-        for mean, cov in zip(means, covs):
-            inside |= mahalanobis2(points, mean, cov) <= r2
+        for hole in range(1, grid.n_holes + 1):
+            inside |= grid.in_hole(points, hole)
         return inside
 
-    return StartRegion(tuple(problem.domain.lower), tuple(problem.domain.upper), in_any_hole,
+    blocked = grid.zones.contains if grid.zones is not None else None
+    return StartRegion(tuple(problem.domain.lower), tuple(problem.domain.upper), in_any_hole, blocked=blocked,
                        starts=problem.starts(), source=problem.source)
 
 
