@@ -195,8 +195,12 @@ def sweep_from_dict(doc: dict, source: str, base: str | Path = ".") -> Sweep:
 
 
 def check_sweep_resources(sweep: Sweep, workers: int, memory: int | None = None) -> None:
-    """Refuse, before the first run, a sweep whose runs cannot fit in memory (each run alone, and
-    ``workers`` of them at once), naming the sweep file's ``steps`` when that is what makes them large."""
+    """Refuse (ProblemError naming the sweep file's ``steps``), before the first run, a sweep whose
+    own ``steps`` makes its runs too large for memory (each run alone, and ``workers`` of them at once).
+    A problem file too large by itself (its grid, its run.steps, its smc.modes) is that run's fault:
+    its row fails with the guard's message and the other runs go on."""
+    if sweep.steps is None:
+        return
     for f, problem in sweep.problems.items():
         specs = [run.spec for run in sweep.runs if run.problem_file == f]
         try:
@@ -204,10 +208,9 @@ def check_sweep_resources(sweep: Sweep, workers: int, memory: int | None = None)
         except ResourceError as exc:
             text = str(exc)
             prefix = f"{problem.source}: run.steps: "
-            if sweep.steps is not None and text.startswith(prefix):
+            if text.startswith(prefix):
                 raise ProblemError(sweep.source, "steps", f"found {sweep.steps:,}: {text[len(prefix):]} "
                                                           f"(problem {f})") from None
-            raise
 
 
 def _list(ck: _Checker, value: Any, name: str) -> list:
