@@ -279,7 +279,7 @@ def cmd_compare(args) -> int:
 
 def _compare_ensemble(args, problem, out: Path) -> int:
     """``compare --ensemble M``: every method on M start sets; ensemble.json, ensemble.csv, the table."""
-    from .compare import draw_ensemble, ensemble_files, ensemble_specs, run_ensemble
+    from .compare import ENSEMBLE_FILES, draw_ensemble, ensemble_files, ensemble_specs, run_ensemble
     from .ensemble import format_ensemble_table
     from .io import check_writable, write_files_atomic
 
@@ -292,7 +292,7 @@ def _compare_ensemble(args, problem, out: Path) -> int:
         methods = None
     specs = ensemble_specs(methods, motion=args.motion or "paper", law=args.law, peers=args.peers,
                            look_ahead=args.look_ahead != "off")
-    check_writable(out, folder=True)
+    check_writable(out, folder=True, names=ENSEMBLE_FILES)
     seed = problem.run.seed if args.seed is None else args.seed
     start_sets = draw_ensemble(problem, args.ensemble, seed, args.agents)
     doc, rows = run_ensemble(problem, specs, start_sets, steps=args.steps, seed=seed, workers=args.workers,
@@ -309,7 +309,10 @@ def cmd_report(args) -> int:
     from .report import build_report, check_report_out
 
     check_report_out(args.out)
-    build_report(args.problem, args.out, steps=args.steps, workers=args.workers, command=_command_line())
+    if args.seed is not None and args.ensemble is None:
+        raise FlagError("--seed", "applies only with --ensemble M")
+    build_report(args.problem, args.out, steps=args.steps, workers=args.workers, command=_command_line(),
+                 ensemble=args.ensemble, seed=args.seed)
     print(f"report -> {args.out}")
     return 0
 

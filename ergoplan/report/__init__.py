@@ -25,7 +25,9 @@ from ..problem import Problem, load_problem
 from ..io import atomic_path, check_folder_replaceable, check_writable, staged_folder
 from ..resources import check_runs, resolve_steps
 from . import figures as F
+from ..compare import draw_ensemble
 from .claims import evaluate_claims, is_paper_problem
+from .ensemble import ensemble_claim, ensemble_page, run_report_ensemble
 from .runs import METHODS, PAPER_K, ReportPlan, RunResult, default_budgets, plan_runs, replay, run_all, stderr_log
 
 __all__ = ["build_report", "check_report_out", "ReportInfo", "METHODS", "plan_runs", "run_all"]
@@ -47,7 +49,8 @@ class ReportInfo:
 def build_report(problem_path: str | Path, out_pdf: str | Path, steps: int | None = None,
                  workers: int | None = None, command: str | None = None, *, runs_dir: str | Path | None = None,
                  methods=None, run_budget: float | None = None,
-                 total_budget: float | None = None, log=None) -> ReportInfo:
+                 total_budget: float | None = None, log=None, ensemble: int | None = None,
+                 seed: int | None = None) -> ReportInfo:
     """Run what the report needs and write the PDF ``out_pdf`` (atomically).
 
     ``steps``: horizon K of every run (default: the problem's run.steps); Fig. 3's snapshot steps are
@@ -56,7 +59,8 @@ def build_report(problem_path: str | Path, out_pdf: str | Path, steps: int | Non
     ``methods``: names of ``runs.METHODS`` to compare (default: all of them). ``run_budget`` / ``total_budget``:
     seconds one run / all runs may take before they are ended and shown as not available (default
     ``runs.default_budgets(K)``: 450 s / 480 s at K = 10000). ``log``: a callable told about progress
-    (default: stderr when it is a terminal).
+    (default: stderr when it is a terminal). ``ensemble``: also run the comparison's methods on that many
+    start sets drawn from ``seed`` (default run.seed) and add the ensemble page (``report.ensemble``).
     """
     t0 = time.perf_counter()
     out_pdf = Path(out_pdf)
@@ -68,6 +72,8 @@ def build_report(problem_path: str | Path, out_pdf: str | Path, steps: int | Non
     # every run alone, `workers` of them at once, and every trace read back for the pages
     check_runs(problem, plan.specs, workers or os.cpu_count() or 1, what="the report's runs")
     grid = Grid.from_problem(problem)
+    seed = problem.run.seed if seed is None else seed
+    start_sets = draw_ensemble(problem, ensemble, seed, plan.team) if ensemble is not None else None
     if log is None and sys.stderr.isatty():
         log = stderr_log
     command = command or f"build_report({str(problem_path)!r}, {str(out_pdf)!r}, steps={steps}, workers={workers})"
@@ -85,8 +91,10 @@ def build_report(problem_path: str | Path, out_pdf: str | Path, steps: int | Non
         runs_seconds = time.perf_counter() - t_runs
         if log:
             log(f"report: runs done in {runs_seconds:.1f} s; drawing the pages")
+        ens = None if start_sets is None else run_report_ensemble(problem, plan, start_sets, seed, tmp_runs,
+                                                                  workers=workers, log=log)
         pages = write_pdf(tmp_pdf, problem, grid, plan, results, command=command, workers=workers,
-                          runs_seconds=runs_seconds, runs_dir=runs_dir)
+                          runs_seconds=runs_seconds, runs_dir=runs_dir, ensemble=ens)
     return ReportInfo(out_pdf, runs_dir, pages, runs_seconds, time.perf_counter() - t0)
 
 
@@ -108,14 +116,14 @@ def check_report_out(out_pdf: str | Path, runs_dir: str | Path | None = None) ->
 
 # ---------------------------------------------------------------------------------------------
 def write_pdf(path: Path, problem: Problem, grid: Grid, plan: ReportPlan, results: dict[str, RunResult], *,
-              command: str, workers: int | None, runs_seconds: float, runs_dir: Path) -> int:
+              command: str, workers: int | None, runs_seconds: float, runs_dir: Path, ensemble=None) -> int:
     """Assemble every page into the PDF at ``path``; returns the page count."""
     import matplotlib
     from matplotlib.backends.backend_pdf import PdfPages
 
     with matplotlib.rc_context(RC):
         pages = list(make_pages(problem, grid, plan, results, command=command, workers=workers,
-                                runs_seconds=runs_seconds, runs_dir=runs_dir))
+                                runs_seconds=runs_seconds, runs_dir=runs_dir, ensemble=ensemble))
         footer = f"ergoplan report - {problem.name} - K = {plan.steps}"
         meta = {"Title": f"ergoplan report: {problem.name}", "Author": "ergoplan",
                 "Subject": "Ergodic multi-agent exploration: the paper's figures, planned vs greedy",
@@ -128,7 +136,7 @@ def write_pdf(path: Path, problem: Problem, grid: Grid, plan: ReportPlan, result
     return count
 
 
-def make_pages(problem, grid, plan, results, *, command, workers, runs_seconds, runs_dir):
+def make_pages(problem, grid, plan, results, *, command, workers, runs_seconds, runs_dir, ensemble=None):
     compare = [results[k] for k in plan.compare]
     fig4 = plan.fig4_results(results)
     greedy = results[plan.compare[0]]
@@ -138,9 +146,11 @@ def make_pages(problem, grid, plan, results, *, command, workers, runs_seconds, 
     note = "" if plan.steps == PAPER_K else f"K = {plan.steps} (the paper's is {PAPER_K})."
     yield F.figure4_page(fig4, plan.skipped, note)
     yield F.compare_page(compare, greedy)
+    if ensemble is not None:
+        yield ensemble_page(ensemble)
     yield F.timelines_page(compare, grid.n_holes, problem.weights)
     yield from F.theorem1_pages(compare)
-    claims = evaluate_claims(plan, results, problem)
+    claims = evaluate_claims(plan, results, problem) + ([ensemble_claim(ensemble)] if ensemble else [])
     note = "" if is_paper_problem(problem) else \
         "This problem is not the paper's Section VI set-up; the claims are checked on it as stated. "
     if plan.steps != PAPER_K:
