@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .nogo import FreeSpace, NoGo, check_nogo, waypoints
+from .nogo import FreeSpace, NoGo, check_nogo, string_pull, waypoints
 
 
 @dataclass(frozen=True, eq=False)
@@ -192,15 +192,27 @@ def transit_lengths(zones: Zones, hole_masks, starts):
     from_start = np.full((len(starts), m), np.inf)
     between = np.zeros((m, m))
     space = zones.space
+    cy = space.shape[1]
     for i, mask in enumerate(masks, start=1):
         dist, _ = space.distances(mask, key=("hole", i))
         for j, s in enumerate(starts):
-            path = zones.free_path(s, mask, i)
-            if path is not None:
-                from_start[j, i - 1] = path.length
+            from_start[j, i - 1] = _pulled_length(zones, s, mask, i)
         for k, other in enumerate(masks, start=1):
             if k == i:
                 continue
             cells = space._targets(other)
-            between[k - 1, i - 1] = float(dist[cells].min()) if cells.size else math.inf
+            if not cells.size or not np.isfinite(dist[cells]).any():
+                between[k - 1, i - 1] = math.inf
+                continue
+            c = int(cells[np.argmin(dist[cells])])   # hole k's cell nearest to hole i on the graph
+            between[k - 1, i - 1] = _pulled_length(zones, space.centre(c // cy, c % cy), mask, i)
     return from_start, between
+
+
+def _pulled_length(zones: Zones, point, mask, hole: int) -> float:
+    """Length of the string-pulled free path (what the mission walks), inf if cut off."""
+    path = zones.free_path(point, mask, hole)
+    if path is None:
+        return math.inf
+    pts = string_pull(path.points, zones)
+    return float(np.hypot(*np.diff(pts, axis=0).T).sum()) if len(pts) > 1 else 0.0
