@@ -109,8 +109,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ensemble", type=_positive_int, metavar="M",
                    help="run every method on M start sets instead of the problem's starts: each set is the "
                         "team's N starts drawn uniformly over the domain outside every hole and no-go "
-                        "zone (the problem's [ensemble] starts = \"jitter\" with radius R: its listed starts, each moved within R), "
-                        "reproducibly from run.seed; writes ensemble.json and ensemble.csv and prints the "
+                        "zone (the problem's [ensemble] starts = \"jitter\" with radius R: its listed starts, "
+                        "each moved within R), reproducibly from run.seed; writes ensemble.json and ensemble.csv and prints the "
                         "paired statistics against greedy")
     p.add_argument("--seed", type=_nonnegative_int, metavar="S", help="with --ensemble: seed of the start sets "
                                                                        "(default: the problem's run.seed)")
