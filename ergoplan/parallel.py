@@ -96,9 +96,10 @@ def run_jobs(fn, jobs: list[Job], done, *, workers: int | None = None, scheduler
 
     with ExitStack() as stack:
         if workers is not None:
-            with _sigint_ignored():   # the cluster's processes inherit it: Ctrl-C is ours to take
+            with _starting_workers() as started:
                 cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
                                        dashboard_address=None, silence_logs=logging.ERROR)
+                started.append(cluster)
             stack.callback(_close, cluster)
             client = _connect(cluster, CONNECT_SECONDS)
         else:
@@ -166,10 +167,12 @@ def _close(thing) -> None:
     """Close a Client or LocalCluster within a second or two, quietly, whatever state it is in."""
     try:
         thing.close(timeout=2)
-    except TypeError:
-        thing.close()
     except BaseException:  # noqa: BLE001 - shutting down after a failure or an interrupt
         pass
+    # distributed closes every cluster again at exit, and complains about one it could not close
+    instances = getattr(type(thing), "_instances", None)
+    if instances is not None and hasattr(instances, "discard"):
+        instances.discard(thing)
 
 
 def _kill_children() -> None:
@@ -184,12 +187,29 @@ def _kill_children() -> None:
 
 
 @contextmanager
-def _sigint_ignored():
+def _starting_workers():
+    """While a local cluster starts: SIGINT ignored (its worker processes inherit that, so a Ctrl-C to
+    the process group is the parent's alone; a Ctrl-C during the start is lost) and SIGTERM only
+    noted; a noted SIGTERM then kills the cluster (appended by the caller to the yielded list) and is
+    raised as the command's interrupt."""
+    started: list = []
     if threading.current_thread() is not threading.main_thread():
-        yield
+        yield started
         return
-    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    noted = []
+    previous_int = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    previous_term = signal.signal(signal.SIGTERM, lambda signum, frame: noted.append(signum))
     try:
-        yield
+        yield started
     finally:
-        signal.signal(signal.SIGINT, previous)
+        signal.signal(signal.SIGINT, previous_int if previous_int is not None else signal.SIG_DFL)
+        signal.signal(signal.SIGTERM, previous_term if previous_term is not None else signal.SIG_DFL)
+        if noted:
+            logging.disable(logging.CRITICAL)
+            _kill_children()
+            for cluster in started:
+                _close(cluster)
+            if callable(previous_term):
+                previous_term(signal.SIGTERM, None)
+            elif previous_term is not signal.SIG_IGN:
+                raise KeyboardInterrupt

@@ -123,3 +123,40 @@ class Oracle:
 @pytest.fixture
 def oracle_for():
     return Oracle
+
+
+# ---------------------------------------------------------------------------------------------
+# one factory for small problem files, one check for "bad input: one line, exit 2"
+# ---------------------------------------------------------------------------------------------
+def small_problem_text(text: str = TINY_TOML, *, steps: int | None = None, edits: dict | None = None) -> str:
+    """A tiny problem's TOML (default TINY_TOML), with ``steps`` as run.steps and each ``old: new``
+    of ``edits`` applied once (every ``old`` must occur)."""
+    if steps is not None:
+        text = text.replace("steps = 400", f"steps = {steps}")
+    for old, new in (edits or {}).items():
+        assert old in text, old
+        text = text.replace(old, new, 1)
+    return text
+
+
+@pytest.fixture
+def problem_file(tmp_path):
+    """``problem_file(name="tiny.toml", text=TINY_TOML, steps=None, edits=None)`` writes a small problem
+    file under tmp_path and returns its path."""
+    def write(name: str = "tiny.toml", text: str = TINY_TOML, *, steps: int | None = None,
+              edits: dict | None = None) -> Path:
+        path = tmp_path / name
+        path.write_text(small_problem_text(text, steps=steps, edits=edits))
+        return path
+    return write
+
+
+def assert_one_line_error(code: int, err: str, *needles: str, exit_code: int = 2) -> str:
+    """The contract for bad input: exit ``exit_code``, exactly one line on stderr starting with
+    "ergoplan: ", no traceback, and every one of ``needles`` in it. Returns the line."""
+    lines = err.strip().splitlines()
+    assert code == exit_code, err
+    assert len(lines) == 1 and lines[0].startswith("ergoplan: ") and "Traceback" not in err, err
+    for needle in needles:
+        assert needle in lines[0], (needle, lines[0])
+    return lines[0]
