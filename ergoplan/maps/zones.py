@@ -2,7 +2,7 @@
 step check every step passes through (``Zones.constrain``) and the free-path transit lengths.
 
 Obstacles are the ``[[nogo]]`` polygons (exact, closed sets) and the cells a no-go raster mask blocks
-(their squares; line of sight sampled every quarter cell, ``FreeSpace.segments_blocked``). A step is
+(their squares; each segment sampled every 1/8 cell). A step is
 blocked when it ends inside or meets either; ``clip`` shortens it to just before the first contact.
 
 Units: world (grid) units; steps are the unit of time.
@@ -108,7 +108,10 @@ class Zones:
         path = self.free_path(point, hole_mask, hole)
         if path is None:
             return None
-        return waypoints(path, v_max, self)
+        # string-pulling tests every later vertex from every anchor: cheap against the exact polygons
+        # (bounding boxes first), slow against sampled raster cells, so a raster-only map walks the
+        # 8-grid path (at most 8 % longer than the pulled one)
+        return waypoints(path, v_max, self, pull=self.nogo is not None and self.raster_blocked is None)
 
     def check(self, hole_masks, starts, source: str, field: str = "nogo") -> None:
         """ProblemError if a start is in a zone, a zone covers a hole or cuts it off from every start."""
@@ -125,15 +128,21 @@ class Zones:
 
 
 def _squares_blocked(space: FreeSpace, raster_blocked, p0, p1) -> np.ndarray:
-    """Segments meeting a raster-blocked cell's square, sampled every quarter cell (ends included)."""
-    out = np.zeros(len(p0), dtype=bool)
-    n = int(np.ceil(np.max(np.abs(p1 - p0) / space.fine_cell, initial=0) * 4)) + 1
-    for k in range(n + 1):
-        q = np.floor((p0 + (p1 - p0) * (k / n) - space.lower) / space.fine_cell).astype(int)
-        ix = np.clip(q[:, 0], 0, space.fine_shape[0] - 1)
-        iy = np.clip(q[:, 1], 0, space.fine_shape[1] - 1)
-        out |= raster_blocked[ix, iy]
-    return out
+    """Segments meeting a raster-blocked cell's square, sampled every 1/8 cell (ends included): a
+    segment may cut a sliver under 1/8 cell off a blocked cell's corner. Each segment gets its own
+    samples, so the answer never depends on the batch it comes in."""
+    m = len(p0)
+    if m == 0:
+        return np.zeros(0, dtype=bool)
+    d = p1 - p0
+    n_j = np.ceil(np.max(np.abs(d) / space.fine_cell, axis=1) * 8).astype(np.int64) + 1
+    start = np.concatenate([[0], np.cumsum(n_j + 1)[:-1]])
+    seg = np.repeat(np.arange(m), n_j + 1)
+    t = (np.arange(int((n_j + 1).sum())) - start[seg]) / n_j[seg]
+    q = np.floor((p0[seg] + d[seg] * t[:, None] - space.lower) / space.fine_cell).astype(np.int64)
+    ix = np.minimum(np.maximum(q[:, 0], 0), space.fine_shape[0] - 1)
+    iy = np.minimum(np.maximum(q[:, 1], 0), space.fine_shape[1] - 1)
+    return np.bincount(seg, weights=raster_blocked[ix, iy], minlength=m) > 0
 
 
 class TransitGuide:

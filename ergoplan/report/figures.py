@@ -75,7 +75,12 @@ def field_image(ax, grid, field, vlim: float, max_cells: int = 400):
 
 
 def hole_outlines(ax, grid, numbers: bool = False) -> None:
-    """The holes X_i as dashed Mahalanobis ellipses of radius r (and their numbers)."""
+    """The holes X_i as dashed outlines (and their numbers), and the no-go zones filled grey: a
+    mixture's holes as their Mahalanobis ellipses of radius r, a map's as the contour of their cells."""
+    zone_patches(ax, grid)
+    if getattr(grid, "hole_kind", "ellipse") == "mask":
+        _mask_outlines(ax, grid, numbers)
+        return
     for i in range(grid.n_holes):
         cov = np.linalg.inv(grid.hole_inv_cov[i])
         w, v = np.linalg.eigh(cov)
@@ -87,6 +92,37 @@ def hole_outlines(ax, grid, numbers: bool = False) -> None:
             off = 0.75 * r * math.sqrt(w.max()) + 0.01 * float(grid.upper[0] - grid.lower[0])
             ax.text(grid.means[i][0] + off, grid.means[i][1] + off, str(i + 1), fontsize=11,
                     weight="bold", color="k")
+
+
+def _mask_outlines(ax, grid, numbers: bool) -> None:
+    """Each hole's cells outlined by the 0.5 contour of its mask (block-averaged to ≤ 400 per axis)."""
+    xs, ys = grid.centres()
+    for i in range(1, grid.n_holes + 1):
+        m, block = downsample(grid.hole_mask_2d(i).astype(float), 400)
+        cx = xs[0] + (np.arange(m.shape[0]) * block + (block - 1) / 2) * grid.resolution
+        cy = ys[0] + (np.arange(m.shape[1]) * block + (block - 1) / 2) * grid.resolution
+        ax.contour(cx, cy, m.T, levels=[0.5], colors="0.2", linewidths=0.6, linestyles="--")
+        if numbers:
+            off = 0.01 * float(grid.upper[0] - grid.lower[0])
+            ax.text(grid.means[i - 1][0] + off, grid.means[i - 1][1] + off, str(i), fontsize=11,
+                    weight="bold", color="k")
+
+
+def zone_patches(ax, grid) -> None:
+    """The no-go zones: polygons filled grey (hatched), raster-mask cells as a grey overlay."""
+    zones = getattr(grid, "zones", None)
+    if zones is None:
+        return
+    from matplotlib.patches import Polygon
+    if zones.nogo is not None:
+        for poly in zones.nogo.polygons:
+            ax.add_patch(Polygon(poly, closed=True, fc="0.55", ec="k", lw=0.6, hatch="//", alpha=0.9, zorder=3))
+    if zones.raster_blocked is not None and zones.raster_blocked.any():
+        m, block = downsample(zones.raster_blocked.astype(float), 400)
+        x0, y0 = grid.lower
+        extent = (x0, x0 + m.shape[0] * block * grid.resolution, y0, y0 + m.shape[1] * block * grid.resolution)
+        ax.imshow(np.ma.masked_less(m.T, 0.5), origin="lower", extent=extent, cmap="Greys", vmin=0, vmax=1.6,
+                  interpolation="nearest", rasterized=True, zorder=3)
 
 
 def plot_reference(grid, starts: np.ndarray, extra_starts: np.ndarray | None = None, ax=None,
