@@ -70,15 +70,22 @@ def _run_flags(p: argparse.ArgumentParser) -> None:
     _add_choice(p, "--look-ahead", ("on", "off"), "on",
                 "planned schedule with the paper's laws: choose the order and each departure by simulating "
                 "candidates (default on; off follows the plan's dwell times)")
+    _split_flag(p)
     _team_flags(p)
     p.add_argument("--max-cells", type=_positive_int, default=None, metavar="C",
                    help=f"refuse grids above this many cells (default {MAX_CELLS:.0e})")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
+def _split_flag(p) -> None:
+    _add_choice(p, "--split", ("on", "off"), "off",
+                "on: each agent its own hole schedule, Theorem 1 per agent; off (default): the paper's whole team")
+
+
 def _spec(args) -> RunSpec:
     """The run the flags ask for."""
-    return RunSpec(args.schedule, args.motion, args.law, args.mode, args.look_ahead == "on", args.agents, args.steps)
+    return RunSpec(args.schedule, args.motion, args.law, args.mode, args.look_ahead == "on", args.agents, args.steps,
+                   split=args.split == "on")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -97,6 +104,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("problem")
     _team_flags(p)
     _add_choice(p, "--mode", MODES, "theorem1", "enforce Theorem 1 (default) or not")
+    _split_flag(p)
     p.add_argument("--out", required=True, help="schedule.json path")
 
     p = sub.add_parser("compare", help="planned vs greedy (and peers) on the same ledger; writes comparison.json "
@@ -105,6 +113,7 @@ def build_parser() -> argparse.ArgumentParser:
     _team_flags(p)
     _add_choice(p, "--motion", MOTIONS[:2], None, "motion of every schedule method (default paper)")
     _add_choice(p, "--law", LAWS, "combined", "in-hole law of the paper (default combined)")
+    _split_flag(p)
     p.add_argument("--peers", action="store_true", help="also run the SMC peer")
     p.add_argument("--ensemble", type=_positive_int, metavar="M",
                    help="run every method on M start sets instead of the problem's starts: each set is the "
@@ -133,6 +142,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=_positive_int, metavar="K", help="horizon K (default: the problem's run.steps)")
     p.add_argument("--workers", type=_positive_int, default=None, metavar="N",
                    help="parallel processes for the report's runs (default: the cores)")
+    _add_choice(p, "--split", ("on", "off"), "off",
+                "on: Fig. 4 also shows split teams (each agent its own hole schedule) against the whole team; "
+                "off (default): the paper's whole team only")
     p.add_argument("--ensemble", type=_positive_int, metavar="M",
                    help="add the ensemble page: the comparison's methods on M start sets drawn as by "
                         "'compare --ensemble' (box plots of the paired ratios to greedy, the table), and "

@@ -30,9 +30,12 @@ class RunSpec:
     agents: int | None = None         # N: the first N starts
     steps: int | None = None          # K (steps)
     label: str = field(default="", compare=False)
+    split: bool = False               # each agent its own hole schedule (the paper: the whole team)
 
     def __post_init__(self):
         check_choice("--motion", self.motion, MOTIONS)
+        if self.motion == "smc" and self.split:
+            raise FlagError("--split", "found 'on' with --motion smc, expected off: the SMC peer has no holes to split over")
         if self.motion == "smc":
             values = {"schedule": "none", "law": None, "mode": None, "look_ahead": False}
         else:
@@ -53,7 +56,8 @@ class RunSpec:
         """The schedule's name in a comparison of one motion: greedy, planned-theorem1, planned-free, smc."""
         if self.motion == "smc":
             return "smc"
-        return self.schedule if self.mode is None else f"{self.schedule}-{self.mode}"
+        name = self.schedule if self.mode is None else f"{self.schedule}-{self.mode}"
+        return name + ("-split" if self.split else "")
 
     @property
     def method(self) -> str:
@@ -65,11 +69,11 @@ class RunSpec:
         if self.motion == "smc":
             return "SMC peer (Fourier)"
         name = "greedy" if self.schedule == "greedy" else f"planned {self.mode}"
-        return name + (" + MPC" if self.motion == "mpc" else "")
+        return name + (" split" if self.split else "") + (" + MPC" if self.motion == "mpc" else "")
 
     @property
     def key(self) -> str:
-        """A folder name for the run: ``<schedule>[-<mode>]_<motion>_<law>_N<agents>``."""
+        """A folder name for the run: ``<schedule>[-<mode>][-split]_<motion>_<law>_N<agents>``."""
         return f"{self.schedule_method if self.motion != 'smc' else 'none'}_{self.motion}_{self.law or 'none'}_N{self.agents}"
 
     def with_team(self, agents: int | None = None, steps: int | None = None) -> "RunSpec":
@@ -80,8 +84,8 @@ class RunSpec:
     def simulate_kwargs(self) -> dict:
         """Keyword arguments of ``ergoplan.simulate`` for this run."""
         return {"schedule": self.schedule, "motion": self.motion, "law": self.law or "combined",
-                "mode": self.mode or "theorem1", "look_ahead": self.look_ahead, "steps": self.steps,
-                "agents": self.agents}
+                "mode": self.mode or "theorem1", "look_ahead": self.look_ahead, "split": self.split,
+                "steps": self.steps, "agents": self.agents}
 
 
 def check_choice(flag: str, value, choices) -> None:

@@ -27,12 +27,22 @@ class Trace:
     V: np.ndarray            # (K+1,) V_k
     positions: np.ndarray    # (K+1, N, 2) grid units; positions[k] deposits into ρ_k
     target: np.ndarray       # (K+1,) 1-based target hole, 0 when the method has none
-    phase: np.ndarray        # (K+1,) 0 in transit, 1 when every agent is in the target hole
+    phase: np.ndarray        # (K+1,) 0 in transit, 1 when every agent is in the (its, split) target hole
     visits: list[Visit]
     first_hole: int | None
     grid: dict               # lower, upper, resolution, shape
     wall_seconds: float = 0.0
     extra: dict = field(default_factory=dict)  # method-specific figures (mpc_*, plan_*)
+    agent_target: np.ndarray | None = None   # (K+1, N) each agent's target hole (whole team: target repeated)
+    agent_phase: np.ndarray | None = None    # (K+1, N) 1 while that agent is in its target hole
+    split: bool = False                      # each agent its own schedule (target is then 0)
+
+    def __post_init__(self):
+        N = self.positions.shape[1]
+        if self.agent_target is None:
+            self.agent_target = np.repeat(np.asarray(self.target)[:, None], N, axis=1)
+        if self.agent_phase is None:
+            self.agent_phase = np.repeat(np.asarray(self.phase)[:, None], N, axis=1)
 
     @property
     def steps(self) -> int:
@@ -61,6 +71,7 @@ def summarize(trace: Trace) -> dict:
         "schedule": trace.schedule,
         "motion": trace.motion,
         "law": trace.law,
+        "split": trace.split,
         "steps": trace.steps,
         "agents": trace.agents,
         "V_final": float(V[-1]),
@@ -80,17 +91,20 @@ def summarize(trace: Trace) -> dict:
 
 
 def trace_arrays(trace: Trace) -> dict[str, np.ndarray]:
-    """The four arrays of trace.npz (DESIGN.md)."""
+    """The arrays of trace.npz (DESIGN.md)."""
     return {
         "V": np.asarray(trace.V, dtype=np.float64),
         "positions": np.asarray(trace.positions, dtype=np.float64),
         "target": np.asarray(trace.target, dtype=np.int64),
         "phase": np.asarray(trace.phase, dtype=np.int8),
+        "agent_target": np.asarray(trace.agent_target, dtype=np.int64),
+        "agent_phase": np.asarray(trace.agent_phase, dtype=np.int8),
     }
 
 
 def waypoints_csv(trace: Trace) -> bytes:
-    """The mission hand-off: one row per step and agent, ``k,agent,x,y,target,phase``."""
+    """The mission hand-off: one row per step and agent, ``k,agent,x,y,target,phase`` (agent 1-based;
+    target and phase that agent's)."""
     K1, N, _ = trace.positions.shape
     k = np.repeat(np.arange(K1), N)
     agent = np.tile(np.arange(1, N + 1), K1)
@@ -98,8 +112,8 @@ def waypoints_csv(trace: Trace) -> bytes:
     buf = io.StringIO()
     buf.write("k,agent,x,y,target,phase\n")
     rows = np.column_stack([k, agent])
-    tgt = np.repeat(trace.target, N)
-    ph = np.repeat(trace.phase, N)
+    tgt = np.asarray(trace.agent_target).reshape(-1)
+    ph = np.asarray(trace.agent_phase).reshape(-1)
     for (kk, aa), (x, y), t, p in zip(rows, xy, tgt, ph):
         buf.write(f"{kk},{aa},{x:.6f},{y:.6f},{t},{p}\n")
     return buf.getvalue().encode()

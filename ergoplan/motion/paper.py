@@ -84,13 +84,28 @@ class PaperMotion:
                           float(grid.resolution), int(grid.shape[0]), int(grid.shape[1]))
         self._holes = {}   # target → (mean, cells), read once
 
-    def step(self, ledger, positions: np.ndarray, in_hole: np.ndarray, target: int) -> np.ndarray:
-        """Next (N, 2) positions; ``in_hole[j]`` says agent j has reached hole ``target`` (1-based)."""
+    def _hole(self, target: int):
         hole = self._holes.get(target)
         if hole is None:
             g = self.grid
             hole = self._holes[target] = (g.means[target - 1], g.hole_cell_indices(target))
+        return hole
+
+    def step(self, ledger, positions: np.ndarray, in_hole: np.ndarray, target) -> np.ndarray:
+        """Next (N, 2) positions; ``in_hole[j]`` says agent j has reached its target hole: ``target``
+        (1-based), the team's, or an (N,) array of each agent's (a split team; agents move independently,
+        so each group sharing a hole takes the same compiled step)."""
         lx, ly, ux, uy, res, nx, ny = self._geometry
         S, rho_star, M = ledger.kernel_view()
-        return paper_step(S, rho_star, M, positions, in_hole, hole[0], hole[1], self._law,
-                          self.v_max, lx, ly, ux, uy, res, nx, ny, np.empty_like(positions))
+        if np.ndim(target) == 0:
+            mean, cells = self._hole(int(target))
+            return paper_step(S, rho_star, M, positions, in_hole, mean, cells, self._law,
+                              self.v_max, lx, ly, ux, uy, res, nx, ny, np.empty_like(positions))
+        out = np.empty_like(positions)
+        for hole in np.unique(target):
+            group = np.flatnonzero(target == hole)
+            mean, cells = self._hole(int(hole))
+            out[group] = paper_step(S, rho_star, M, np.ascontiguousarray(positions[group]), in_hole[group], mean,
+                                    cells, self._law, self.v_max, lx, ly, ux, uy, res, nx, ny,
+                                    np.empty((len(group), 2)))
+        return out

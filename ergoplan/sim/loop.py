@@ -21,8 +21,12 @@ from .mission import Mission
 
 
 def make_schedule(name: str, problem: Problem, grid: Grid, n_agents: int, steps: int, *,
-                  mode: str = "theorem1", look_ahead: bool = True, **options):
-    """The schedule ``name`` (None for "none"); ``options`` are PlanSettings fields of the planned one."""
+                  mode: str = "theorem1", look_ahead: bool = True, split: bool = False, **options):
+    """The schedule ``name`` (None for "none"); ``options`` are PlanSettings fields of the planned one.
+    ``split``: each agent its own hole schedule."""
+    if split:
+        from ..schedule.split import make_split_schedule
+        return make_split_schedule(name, problem, grid, n_agents, steps, mode=mode, **options)
     if name == "greedy":
         from ..schedule.greedy import GreedySchedule
         return GreedySchedule.from_problem(problem, grid)
@@ -52,14 +56,15 @@ def make_motion(name: str, problem: Problem, grid: Grid, n_agents: int, law: str
 
 
 def simulate(problem: Problem, *, schedule: str = "greedy", motion: str = "paper", law: str = "combined",
-             mode: str = "theorem1", look_ahead: bool = True,
+             mode: str = "theorem1", look_ahead: bool = True, split: bool = False,
              steps: int | None = None, agents: int | None = None, progress: bool | None = None,
              schedule_options: dict | None = None, motion_options: dict | None = None,
              max_cells: int = MAX_CELLS, ledger_class=DensityLedger) -> Trace:
     """Run one mission on ``problem`` and return its Trace.
 
     ``steps`` (K) and ``agents`` (N, the first N starts) default to the problem file's (run.steps,
-    agents.team). ``mode`` (theorem1 | free) and ``look_ahead`` apply to the planned schedule;
+    agents.team). ``split``: each agent its own target hole and visits (default: the paper's whole
+    team). ``mode`` (theorem1 | free) and ``look_ahead`` apply to the planned schedule;
     ``schedule_options`` are further PlanSettings fields of it, ``motion_options`` MPCConfig fields.
     The SMC peer (``motion="smc"``) has no schedule; ``schedule`` is then ignored and reported as "none".
     ``progress``: a tqdm bar on stderr (default: when stderr is a terminal). ``ledger_class`` swaps
@@ -69,30 +74,39 @@ def simulate(problem: Problem, *, schedule: str = "greedy", motion: str = "paper
     K = resolve_steps(problem, steps)
     N = resolve_agents(problem, agents)
     if motion == "smc":
+        if split:
+            raise FlagError("--split", "found 'on' with --motion smc, expected off: the SMC peer has no holes to split over")
         schedule, law = "none", None
     elif schedule == "none":
         raise FlagError("--schedule", f"found 'none', expected one of greedy, planned with --motion {motion}")
     check_resources(problem, K, N, max_cells=max_cells, motion=motion)
     grid = Grid.from_problem(problem)
     ledger = ledger_class(grid, N, max_steps=K)
-    sched = make_schedule(schedule, problem, grid, N, K, mode=mode, look_ahead=look_ahead, **(schedule_options or {}))
+    sched = make_schedule(schedule, problem, grid, N, K, mode=mode, look_ahead=look_ahead, split=split,
+                          **(schedule_options or {}))
     mover = make_motion(motion, problem, grid, N, law or "combined", **(motion_options or {}))
 
     V = np.empty(K + 1)
     positions = np.empty((K + 1, N, 2))
     target = np.zeros(K + 1, dtype=np.int64)
     phase = np.zeros(K + 1, dtype=np.int8)
+    agent_target = np.zeros((K + 1, N), dtype=np.int64) if split else None
+    agent_phase = np.zeros((K + 1, N), dtype=np.int8) if split else None
     bar = None
     try:
         with interrupts_deferred() as interrupt:
-            mission = Mission.begin(problem, grid, ledger, sched, mover, N)
+            mission = Mission.begin(problem, grid, ledger, sched, mover, N, split=split)
             mission.interrupt = interrupt
             if sched is not None and hasattr(sched, "attach"):
                 sched.attach(mission)   # a schedule that looks ahead simulates clones of this mission
             tracker = mission.tracker
             positions[0], V[0] = mission.pos, mission.V
-            first = tracker.target if sched is not None else None
-            target[0], phase[0] = tracker.target, tracker.all_arrived
+            first = (tracker.target.tolist() if split else tracker.target) if sched is not None else None
+            if split:   # no one team target: target 0, phase 1 once every agent is in its own hole
+                agent_target[0], agent_phase[0] = tracker.target, tracker.in_hole
+                phase[0] = tracker.all_arrived
+            else:
+                target[0], phase[0] = tracker.target, tracker.all_arrived
             bar = progress_bar(K, progress)
             for k in range(K):
                 mission.check_interrupt()   # Ctrl-C, taken between steps (never inside a kernel)
@@ -102,7 +116,11 @@ def simulate(problem: Problem, *, schedule: str = "greedy", motion: str = "paper
                     raise SolverError(f"motion {motion!r} gave a non-finite position at step {k + 1} "
                                       f"({exc}); nothing was written") from None
                 positions[k + 1] = mission.pos
-                target[k + 1], phase[k + 1] = tracker.target, tracker.all_arrived
+                if split:
+                    agent_target[k + 1], agent_phase[k + 1] = tracker.target, tracker.in_hole
+                    phase[k + 1] = tracker.all_arrived
+                else:
+                    target[k + 1], phase[k + 1] = tracker.target, tracker.all_arrived
                 if bar is not None and (k + 1) % 100 == 0:
                     bar.update(100)
     finally:
@@ -116,8 +134,11 @@ def simulate(problem: Problem, *, schedule: str = "greedy", motion: str = "paper
         if part is not None and hasattr(part, "stats"):
             extra.update(part.stats())
     lower, upper = problem.domain.lower, problem.domain.upper
+    if not split:   # the whole team's target and phase, for every agent
+        agent_target, agent_phase = np.repeat(target[:, None], N, axis=1), np.repeat(phase[:, None], N, axis=1)
     return Trace(problem=problem.name, schedule=schedule, motion=motion, law=law, V=V, positions=positions,
-                 target=target, phase=phase, visits=tracker.visits, first_hole=first,
+                 target=target, phase=phase, agent_target=agent_target, agent_phase=agent_phase,
+                 split=split, visits=tracker.visits, first_hole=first,
                  grid={"lower": list(lower), "upper": list(upper), "resolution": problem.domain.resolution,
                        "shape": list(grid.shape)},
                  wall_seconds=time.perf_counter() - t0, extra=extra)

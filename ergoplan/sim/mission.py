@@ -3,11 +3,14 @@ from __future__ import annotations
 
 from ..density import Grid
 from ..problem import Problem
-from .visits import VisitTracker
+from .visits import SplitTracker, VisitTracker
 
 
 class Mission:
     """The state one step of the flow changes: the ledger, the positions and the visit tracker.
+
+    A whole team (the paper) has one target hole and one ``VisitTracker``; a split team (``split``) a
+    ``SplitTracker`` with a target per agent, and its schedule's departures are ``{agent: Departure}``.
 
     ``advance(leave)`` is the whole step k → k+1 (apply the schedule's departure, move, deposit,
     classify); ``simulate`` drives it and records the trace, and a schedule that looks ahead runs
@@ -32,8 +35,9 @@ class Mission:
             raise KeyboardInterrupt
 
     @classmethod
-    def begin(cls, problem: Problem, grid: Grid, ledger, sched, mover, n_agents: int) -> "Mission":
-        """Step 0: deposit the starts; the schedule (if any) picks the first hole."""
+    def begin(cls, problem: Problem, grid: Grid, ledger, sched, mover, n_agents: int,
+              split: bool = False) -> "Mission":
+        """Step 0: deposit the starts; the schedule (if any) picks the first hole (each agent's, split)."""
         pos = problem.starts(n_agents).copy()
         V0 = ledger.deposit(pos)
         zones = getattr(grid, "zones", None)
@@ -41,22 +45,34 @@ class Mission:
         if zones is not None and sched is not None:
             from ..maps.zones import TransitGuide
             guide = TransitGuide(zones, grid, problem.agents.v_max)
-        mission = cls(ledger, mover, VisitTracker(grid, n_agents), pos, 0, V0, V0, sched is not None,
-                      zones=zones, guide=guide)
+        tracker = SplitTracker(grid, n_agents) if split else VisitTracker(grid, n_agents)
+        mission = cls(ledger, mover, tracker, pos, 0, V0, V0, sched is not None, zones=zones, guide=guide)
         if sched is not None:
             mission.first_visit(sched.first_hole(ledger, pos))
         return mission
 
-    def first_visit(self, hole: int) -> None:
-        """(Re)start the mission's first visit, at step 0, for ``hole``."""
-        self.tracker.begin(0, hole, 0, self.ledger.omega2_mass(), self.pos)
+    def first_visit(self, hole) -> None:
+        """(Re)start the mission's first visit, at step 0, for ``hole`` (a hole per agent, split)."""
+        a = self.ledger.omega2_mass()
+        if isinstance(self.tracker, SplitTracker):
+            for j, h in enumerate(hole):
+                self.tracker.begin(j, 0, int(h), 0, a, self.pos)
+        else:
+            self.tracker.begin(0, hole, 0, a, self.pos)
 
     def advance(self, leave) -> float:
-        """One step: leave for ``leave.hole`` first if given, move, deposit; returns V_{k+1}."""
+        """One step: leave for ``leave.hole`` first if given (split: ``{agent: Departure}``), move,
+        deposit; returns V_{k+1}."""
         tracker = self.tracker
-        if leave is not None:
-            tracker.close(self.k, capped=leave.capped)
-            tracker.begin(self.k, leave.hole, leave.cycle, self.ledger.omega2_mass(), self.pos)
+        if leave:
+            a = self.ledger.omega2_mass()
+            if isinstance(tracker, SplitTracker):
+                for j, dep in leave.items():
+                    tracker.agents[j].close(self.k, capped=dep.capped)
+                    tracker.begin(j, self.k, dep.hole, dep.cycle, a, self.pos)
+            else:
+                tracker.close(self.k, capped=leave.capped)
+                tracker.begin(self.k, leave.hole, leave.cycle, a, self.pos)
         pos = self.mover.step(self.ledger, self.pos, tracker.in_hole, tracker.target)
         if self.zones is not None:
             if self.guide is not None:   # transit: the free path (its step count is Theorem 1's h)

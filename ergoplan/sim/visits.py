@@ -6,6 +6,9 @@ leave the previous hole (k_s = 0 for the first visit). Agent j's deposits at k_s
 transit steps h^j (outside the target hole), those from arrive^j (first step inside the target ellipse)
 to the departure step are its dwell steps h'^j. Theorem 1 uses the team means h = (1/N)Σh^j,
 h' = (1/N)Σh'^j and a = ∫_{Ω2} ρ_{k_s} dx: it holds when h' > a/(1−a)·h.
+
+A split team (``SplitTracker``) keeps one such tracker per agent: agent j's visit starts when it leaves
+its previous hole, h and h' are its own steps and a = ∫_{Ω2} ρ_k at the start of its transit.
 """
 from __future__ import annotations
 
@@ -37,6 +40,7 @@ class Visit:
     theorem1_ok: bool             # h' > bound
     capped: bool = False          # left at the dwell cap before its departure rule held
     complete: bool = True         # False for the visit the horizon cut short
+    agent: int | list[int] | None = None   # 0-based: one agent (split team) or the list (whole team)
 
     def to_json(self) -> dict:
         d = asdict(self)
@@ -48,9 +52,10 @@ class Visit:
 class VisitTracker:
     """Per-agent phase (transit → in hole) and the visit list for one run."""
 
-    def __init__(self, grid, n_agents: int):
+    def __init__(self, grid, n_agents: int, agent: int | None = None):
         self.grid = grid
         self.n = n_agents
+        self.agent = list(range(n_agents)) if agent is None else int(agent)   # what the visits record
         self.visits: list[Visit] = []
         self.target = 0
         self.cycle = 0
@@ -129,6 +134,54 @@ class VisitTracker:
         visit = Visit(hole=self.target, cycle=self.cycle, start=self.start, arrive=self.team_arrive,
                       depart=k if complete else None, transit_steps=h, dwell_steps=hp, a=self.a,
                       theorem1_bound=bound, theorem1_ok=bool(self.all_arrived and hp > bound),
-                      capped=capped, complete=complete)
+                      capped=capped, complete=complete, agent=self.agent)
         self.visits.append(visit)
         return visit
+
+
+class SplitTracker:
+    """A split team: agent j has its own target hole and visits, tracked by its own one-agent
+    ``VisitTracker`` (``agents[j]``), so Theorem 1 is per agent. ``target``/``in_hole`` are (N,) arrays."""
+
+    def __init__(self, grid, n_agents: int):
+        self.n = n_agents
+        self.agents = [VisitTracker(grid, 1, agent=j) for j in range(n_agents)]
+
+    @property
+    def target(self) -> np.ndarray:
+        return np.array([t.target for t in self.agents], dtype=np.int64)
+
+    @property
+    def in_hole(self) -> np.ndarray:
+        return np.array([t.in_hole[0] for t in self.agents])
+
+    @property
+    def start(self) -> np.ndarray:
+        return np.array([t.start for t in self.agents], dtype=np.int64)
+
+    @property
+    def all_arrived(self) -> bool:
+        return all(t.all_arrived for t in self.agents)
+
+    @property
+    def visits(self) -> list[Visit]:
+        """Every agent's visits, by start step then agent."""
+        return sorted((v for t in self.agents for v in t.visits), key=lambda v: (v.start, v.agent))
+
+    def begin(self, j: int, k: int, hole: int, cycle: int, a: float, positions: np.ndarray) -> None:
+        """Agent j starts a visit to ``hole`` at step k (positions: the team's (N, 2))."""
+        self.agents[j].begin(k, hole, cycle, a, positions[j:j + 1])
+
+    def observe(self, k: int, positions: np.ndarray) -> None:
+        for j, t in enumerate(self.agents):
+            t.observe(k, positions[j:j + 1])
+
+    def close(self, k: int, *, complete: bool = True) -> None:
+        """End every agent's current visit at step k (the horizon)."""
+        for t in self.agents:
+            t.close(k, complete=complete)
+
+    def copy(self) -> "SplitTracker":
+        new = object.__new__(SplitTracker)
+        new.n, new.agents = self.n, [t.copy() for t in self.agents]
+        return new
