@@ -162,17 +162,21 @@ class TransitGuide:
     def copy(self) -> "TransitGuide":
         return TransitGuide(self.zones, self.grid, self.v_max, dict(self.legs))
 
-    def step(self, pos: np.ndarray, proposed: np.ndarray, in_hole: np.ndarray, target: int, visit) -> np.ndarray:
-        """``proposed`` with each agent in transit moved to its next free-path waypoint instead."""
+    def step(self, pos: np.ndarray, proposed: np.ndarray, in_hole: np.ndarray, target, visit) -> np.ndarray:
+        """``proposed`` with each agent in transit moved to its next free-path waypoint instead.
+        ``target`` and ``visit`` (the visit's start step) are the team's, or (N,) per agent (split team)."""
         out = proposed
+        targets = np.broadcast_to(np.asarray(target, dtype=np.int64), (len(pos),))
+        visits = np.broadcast_to(np.asarray(visit, dtype=np.int64), (len(pos),))
         for j in range(len(pos)):
-            if in_hole[j] or target < 1:
+            t = int(targets[j])
+            if in_hole[j] or t < 1:
                 self.legs.pop(j, None)
                 continue
-            key = (target, visit)
+            key = (t, int(visits[j]))
             leg = self.legs.get(j)
             if leg is None or leg[0] != key:
-                wps = self.zones.transit_waypoints(pos[j], self.grid.hole_mask_2d(target), target, self.v_max)
+                wps = self.zones.transit_waypoints(pos[j], self.grid.hole_mask_2d(t), t, self.v_max)
                 leg = (key, wps, 0)
             _, wps, i = leg
             if wps is None or i >= len(wps):
