@@ -16,6 +16,7 @@ import time
 import numpy as np
 
 from .density.grid import Grid
+from .density.ledger import KernelView
 from .problem import load_problem
 from .sim import simulate
 
@@ -43,6 +44,9 @@ class NumpyLedger:
     @property
     def M(self) -> float:
         return self._M
+
+    def kernel_view(self) -> KernelView:
+        return KernelView(self._S, self._rs, self._M)
 
     def deposit(self, positions: np.ndarray) -> float:
         g = self.grid

@@ -40,13 +40,16 @@ def make_schedule(name: str, problem: Problem, grid: Grid, n_agents: int, steps:
     raise FlagError("--schedule", f"found {name!r}, expected one of {', '.join(SCHEDULES)}")
 
 
-def make_motion(name: str, problem: Problem, grid: Grid, n_agents: int, law: str, **options):
+def make_motion(name: str, problem: Problem, grid: Grid, n_agents: int, law: str, *, split: bool = False, **options):
     if law not in LAWS:
         raise FlagError("--law", f"found {law!r}, expected one of {', '.join(LAWS)}")
     if name == "paper":
         from ..motion.paper import PaperMotion
         return PaperMotion(grid, problem.agents.v_max, law)
     if name == "mpc":
+        if split:
+            from ..motion.mpc.split import SplitMPCMotion
+            return SplitMPCMotion(problem, grid, n_agents, law=law, **options)
         from ..motion.mpc import MPCMotion
         return MPCMotion(problem, grid, n_agents, law=law, **options)
     if name == "smc":
@@ -84,7 +87,7 @@ def simulate(problem: Problem, *, schedule: str = "greedy", motion: str = "paper
     ledger = ledger_class(grid, N, max_steps=K)
     sched = make_schedule(schedule, problem, grid, N, K, mode=mode, look_ahead=look_ahead, split=split,
                           **(schedule_options or {}))
-    mover = make_motion(motion, problem, grid, N, law or "combined", **(motion_options or {}))
+    mover = make_motion(motion, problem, grid, N, law or "combined", split=split, **(motion_options or {}))
 
     V = np.empty(K + 1)
     positions = np.empty((K + 1, N, 2))

@@ -229,16 +229,17 @@ class MPCMotion:
     def _counts(self, ledger, target: int) -> tuple[np.ndarray, np.ndarray]:
         """Counts (H·N, 3) and weights (3,) at which the horizon's deposits are valued (stage-major).
 
-        Stage t's deposits land at M_t = M + N·t. Without look-ahead that is the only count. With it, a
+        Stage t's deposits land at M_t = M + N·t, N the whole team (this motion may steer a group of it). Without look-ahead that is the only count. With it, a
         deposit is valued over its memory until the hole's next visit, T steps on: the trapezoid average of
         the one-deposit change at M_t, M_t + NT/2, M_t + NT with the 1/M′ of V = Σ|e|dA/M′, normalised to
         unit weight. T is the hole's last absence (steps from the team's departure to its return), the
         mean over the other holes before its first return, and 0 — no look-ahead — before any."""
-        M_t = ledger.M + self.N * np.arange(1, self.cfg.horizon + 1, dtype=float)
+        team = ledger.n_agents   # every agent of the team deposits each step, also those of other holes
+        M_t = ledger.M + team * np.arange(1, self.cfg.horizon + 1, dtype=float)
         if not self.cfg.lookahead:
             return np.repeat(M_t, self.N)[:, None], np.ones(1)
         seen = list(self._absence.values())
-        dM = self.N * self._absence.get(target, float(np.mean(seen)) if seen else 0.0)
+        dM = team * self._absence.get(target, float(np.mean(seen)) if seen else 0.0)
         grid = np.array([0.0, 0.5, 1.0]) * dM
         counts = np.repeat(M_t[:, None] + grid[None], self.N, axis=0)
         w = np.array([0.5, 1.0, 0.5]) * M_t[0] / (M_t[0] + grid)

@@ -1,0 +1,50 @@
+"""The MPC for a split team: agents in different holes do not interact (their deposits and costs are far
+apart), so each group of agents sharing a target hole is steered by its own team MPC (``MPCMotion`` for
+that group's size, built once per (hole, size) and kept with its warm starts)."""
+from __future__ import annotations
+
+import numpy as np
+
+from .motion import MPCMotion
+
+
+class SplitMPCMotion:
+    """``step(ledger, positions, in_hole, target)`` with ``target`` (N,): one MPC per group sharing a hole."""
+
+    name = "mpc"
+    stateful = True
+
+    def __init__(self, problem, grid, n_agents: int, law: str = "combined", **options):
+        self.problem, self.grid, self.N, self.law, self.options = problem, grid, int(n_agents), law, options
+        self.groups: dict[tuple[int, int], MPCMotion] = {}
+
+    def step(self, ledger, positions: np.ndarray, in_hole: np.ndarray, target) -> np.ndarray:
+        target = np.broadcast_to(np.asarray(target), (len(positions),))
+        out = np.empty_like(positions)
+        for hole in np.unique(target):
+            idx = np.flatnonzero(target == hole)
+            key = (int(hole), len(idx))
+            mover = self.groups.get(key)
+            if mover is None:
+                mover = self.groups[key] = MPCMotion(self.problem, self.grid, len(idx), self.law, **self.options)
+            out[idx] = mover.step(ledger, np.ascontiguousarray(positions[idx]), in_hole[idx], int(hole))
+        return out
+
+    def stats(self) -> dict:
+        """The groups' MPC figures summed (counts) or pooled (solve times); ``mpc_groups`` MPCs were built."""
+        movers = list(self.groups.values())
+        if not movers:
+            return {"mpc_groups": 0}
+        out = {"mpc_groups": len(movers)}
+        ms = np.concatenate([np.array(m.solve_ms) for m in movers if m.solve_ms] or [np.array([np.nan])])
+        out["mpc_solve_ms_median"] = float(np.median(ms))
+        out["mpc_solve_ms_p95"] = float(np.percentile(ms, 95))
+        for name in ("fallbacks", "builds", "solves", "resolves", "transit_steps", "clipped"):
+            out[f"mpc_{name}"] = int(sum(getattr(m, name) for m in movers))
+        statuses: dict[str, int] = {}
+        for m in movers:
+            for k, v in m.statuses.items():
+                statuses[k] = statuses.get(k, 0) + v
+        out["mpc_statuses"] = statuses
+        out["mpc_horizon"], out["mpc_solver"] = movers[0].cfg.horizon, movers[0].cfg.solver
+        return out
