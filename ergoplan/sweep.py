@@ -11,6 +11,7 @@ A sweep file (TOML) names a problem, a horizon and one or more grids whose lists
     motion = ["paper", "smc"]         # default ["paper"]; also "mpc"
     law = ["combined", "nearest"]     # default ["combined"]
     mode = ["theorem1", "free"]       # planned schedule only; default ["theorem1"]
+    split = ["off", "on"]             # each agent its own hole schedule; default ["off"] (the whole team)
     problem = ["other.toml"]          # optional: cross problems too (overrides the top-level problem)
 
 Every key of a grid block is optional and takes a non-empty list without repeats. A set of runs that is
@@ -60,12 +61,13 @@ from .resources import MAX_SWEEP_RUNS, check_runs
 from .sim import run
 from .trace import write_run
 
-GRID_CHOICES = {"schedule": SCHEDULES[:2], "motion": MOTIONS, "law": LAWS, "mode": MODES}
-GRID_DEFAULTS = {"schedule": ("greedy",), "motion": ("paper",), "law": ("combined",), "mode": ("theorem1",)}
+GRID_CHOICES = {"schedule": SCHEDULES[:2], "motion": MOTIONS, "law": LAWS, "mode": MODES, "split": ("off", "on")}
+GRID_DEFAULTS = {"schedule": ("greedy",), "motion": ("paper",), "law": ("combined",), "mode": ("theorem1",),
+                 "split": ("off",)}
 _TOP = {"problem", "steps", "grid"}
 _GRID = {"problem", "agents", *GRID_CHOICES}
 #: Identity columns, first in every row.
-RUN_FIELDS = ("name", "problem_file", "agents", "schedule", "motion", "law", "mode", "steps")
+RUN_FIELDS = ("name", "problem_file", "agents", "schedule", "motion", "law", "mode", "steps", "split")
 
 
 @dataclass(frozen=True)
@@ -87,7 +89,7 @@ class SweepRun:
         spec = self.spec
         return {"name": self.name, "problem_file": self.problem_file, "agents": spec.agents,
                 "schedule": spec.schedule, "motion": spec.motion, "law": spec.law, "mode": spec.mode,
-                "steps": spec.steps}
+                "steps": spec.steps, "split": spec.split}
 
 
 @dataclass(frozen=True)
@@ -228,10 +230,11 @@ def _list(ck: _Checker, value: Any, name: str) -> list:
 
 def _cross(problem_file: str, agents: int, steps: int, lists: dict) -> list[SweepRun]:
     """The runs of one (problem, agents) cell of a block; RunSpec collapses meaningless combinations
-    (the SMC peer has no schedule, law or mode; greedy no mode), repeats are dropped by the caller."""
-    return [SweepRun(problem_file, RunSpec(schedule, motion, law, mode, True, agents, steps))
+    (the SMC peer has no schedule, law, mode or split; greedy no mode), repeats are dropped by the caller."""
+    return [SweepRun(problem_file, RunSpec(schedule, motion, law, mode, True, agents, steps,
+                                           split=split == "on" and motion != "smc"))
             for motion in lists["motion"] for schedule in lists["schedule"] for law in lists["law"]
-            for mode in (lists["mode"] if schedule == "planned" else (None,))]
+            for mode in (lists["mode"] if schedule == "planned" else (None,)) for split in lists["split"]]
 
 
 # ---------------------------------------------------------------------------------------------

@@ -199,7 +199,7 @@ def test_sweep_through_an_existing_scheduler(files):
 
 def test_a_failing_run_is_reported_in_its_row_and_the_others_finish(files, monkeypatch, capsys):
     # serial, in-process: a run whose simulation raises an internal error mid-sweep
-    import ergoplan.sim as simulator
+    import ergoplan.sim.loop as simulator   # sim.run calls the loop's simulate
 
     real = simulator.simulate
 

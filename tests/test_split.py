@@ -1,0 +1,167 @@
+"""Split teams (``--split on``): each agent its own target hole and visits, Theorem 1 per agent, every
+figure recomputed from the trace with the plain-numpy oracle of conftest."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from conftest import ROOT, Oracle, assert_one_line_error, small_problem_text
+from ergoplan.cli import main
+from ergoplan.problem import parse_problem
+from ergoplan.schedule.split import AllocationQP, assign_first_holes, next_hole
+from ergoplan.sim import simulate
+
+# two holes far apart, one agent starting in each: both are in their own hole from step 0
+TWO = small_problem_text(edits={"start = [[30.0, 35.0], [5.0, 5.0], [55.0, 35.0]]":
+                                "start = [[15.0, 20.0], [45.0, 15.0], [30.0, 35.0]]"})
+
+
+@pytest.fixture(scope="module")
+def two():
+    return parse_problem(TWO, "two.toml")
+
+
+@pytest.fixture(scope="module")
+def split_run(two):
+    return simulate(two, schedule="greedy", split=True, agents=2, steps=300, progress=False)
+
+
+def test_two_agents_in_two_holes_at_once(two, split_run):
+    tr = split_run
+    assert tr.split and tr.agent_target.shape == tr.agent_phase.shape == (301, 2)
+    both_in = (tr.agent_phase[:, 0] == 1) & (tr.agent_phase[:, 1] == 1) & (tr.agent_target[:, 0] != tr.agent_target[:, 1])
+    assert both_in[0] and both_in.sum() > 50           # at step 0 already, and for long stretches
+    oracle = Oracle(two)                               # each deposit where its agent is: V from positions alone
+    np.testing.assert_allclose(tr.V, oracle.V_series(tr.positions), rtol=0, atol=1e-10)
+    for k in np.flatnonzero(both_in)[:20]:             # agent j inside its own target hole's ellipse
+        for j in range(2):
+            mask = oracle.hole_masks[tr.agent_target[k, j] - 1]
+            p = tr.positions[k, j]
+            ix, iy = int(p[0]), int(p[1])
+            assert mask[max(ix - 2, 0):ix + 3, max(iy - 2, 0):iy + 3].any()
+
+
+def test_each_visit_recorded_once_per_agent(split_run):
+    visits = split_run.visits
+    assert {v.agent for v in visits} == {0, 1}
+    for j in (0, 1):
+        mine = [v for v in visits if v.agent == j]
+        assert mine[0].start == 0
+        for a, b in zip(mine, mine[1:]):               # back to back: one visit ends where the next starts
+            assert a.complete and a.depart == b.start and b.start >= a.start
+        assert not mine[-1].complete
+
+
+def _omega2_mass(oracle, positions, k):
+    """∫_{Ω2} ρ_k dx recomputed from positions[0..k] (eq. 4) and the oracle's hole masks."""
+    S = sum(oracle.deposit(p) for step in positions[:k + 1] for p in step)
+    omega2 = np.zeros_like(S, dtype=bool)
+    for m in oracle.hole_masks:
+        omega2 |= m
+    return float((S / (positions.shape[1] * (k + 1)))[omega2].sum() * oracle.dA)
+
+
+def test_per_agent_theorem1_recomputed_from_the_trace(tiny_problem):
+    """h = the agent's own transit steps, h' its own dwell, a = ∫_{Ω2} ρ at the start of its transit."""
+    tr = simulate(tiny_problem, schedule="greedy", split=True, agents=3, steps=250, progress=False)
+    oracle = Oracle(tiny_problem)
+    checked = 0
+    for v in tr.visits:
+        if not v.complete or v.start == 0:
+            continue
+        j = v.agent
+        inside = np.flatnonzero((tr.agent_phase[v.start + 1:, j] == 1)) + v.start + 1
+        arrive = int(inside[0])
+        assert tr.agent_target[arrive, j] == v.hole and v.arrive == arrive
+        h, hp = arrive - v.start - 1, v.depart - arrive + 1
+        a = _omega2_mass(oracle, tr.positions, v.start)
+        bound = a / (1 - a) * h if h > 0 else 0.0
+        assert (v.transit_steps, v.dwell_steps) == (h, hp)
+        assert v.a == pytest.approx(a, abs=1e-9) and v.theorem1_bound == pytest.approx(bound, rel=1e-9, abs=1e-9)
+        assert v.theorem1_ok == (hp > bound)
+        checked += 1
+        if checked == 4:
+            break
+    assert checked == 4
+
+
+def test_one_agent_split_runs_to_completion(tiny_problem):
+    tr = simulate(tiny_problem, schedule="greedy", split=True, agents=1, steps=400, progress=False)
+    assert len(tr.V) == 401 and len(tr.visits) >= 3 and all(v.agent == 0 for v in tr.visits)
+    assert tr.summary()["max_step"] <= 3.0
+
+
+@pytest.mark.parametrize("mode", ["theorem1", "free"])
+def test_planned_split_meets_theorem1_per_agent(tiny_problem, mode):
+    tr = simulate(tiny_problem, schedule="planned", mode=mode, split=True, agents=3, steps=400, progress=False)
+    done = [v for v in tr.visits if v.complete]
+    assert len(done) >= 3
+    if mode == "theorem1":
+        assert all(v.theorem1_ok or v.capped for v in done)
+    assert tr.summary()["max_step"] <= 3.0 + 1e-12
+
+
+def test_allocation_qp_by_hand():
+    qp = AllocationQP(np.array([0.5, 0.5]), np.array([1.0, 1.0]), 2)
+    np.testing.assert_allclose(qp.solve(np.zeros(2), 100, 2 * 101), [1.0, 1.0], atol=1e-5)
+    # hole 1 already holds its share at the window's end: the whole team goes to hole 2
+    r = qp.solve(np.array([101.0, 0.0]), 50, 2 * 101)
+    np.testing.assert_allclose(r, [0.0, 2.0], atol=1e-4)
+    np.testing.assert_array_equal(qp.counts(r), [0, 2])
+    qp3 = AllocationQP(np.array([0.3, 0.3, 0.4]), np.ones(3), 4)
+    r = qp3.solve(np.zeros(3), 200, 4 * 201)        # Σ r = N and 0 ≤ r ≤ N; r ∝ t without history
+    assert r.sum() == pytest.approx(4, abs=1e-6) and np.all(r >= -1e-9)
+    np.testing.assert_allclose(r, [1.2, 1.2, 1.6], atol=1e-4)
+    n = qp3.counts(r)
+    assert n.sum() == 4 and list(n) == [1, 1, 2]
+
+
+def test_first_holes_are_an_assignment():
+    means = np.array([[0.0, 0.0], [10.0, 0.0], [20.0, 0.0]])
+    weights = np.array([0.2, 0.3, 0.5])
+    starts = np.array([[1.0, 0.0], [2.0, 0.0], [3.0, 0.0]])   # all nearest hole 1
+    holes = assign_first_holes(means, weights, starts)
+    assert sorted(holes) == [1, 2, 3]                          # no hole twice while one has none
+    holes = assign_first_holes(means, weights, np.vstack([starts, [[19.0, 0.0]]]))
+    assert sorted(holes) == [1, 2, 3, 3] or sorted(holes).count(3) + sorted(holes).count(1) == 3
+    assert len(set(holes)) == 3
+
+
+def test_next_hole_by_deficit_per_agent():
+    # hole 2 lacks most but already has two agents; hole 3 lacks half as much with none: hole 3
+    assert next_hole(np.array([0.0, 0.2, 0.1]), 1000.0, np.array([0, 2, 0]), np.zeros(3), leaving=1) == 3
+    # the same, but hole 3 is 80 steps away and hole 2 close: 0.2·1000/3 − 0 > 0.1·1000 − 80
+    assert next_hole(np.array([0.0, 0.2, 0.1]), 1000.0, np.array([0, 2, 0]), np.array([0, 0, 80.0]), leaving=1) == 2
+    assert next_hole(np.array([0.9, 0.0, 0.0]), 1000.0, np.zeros(3), np.zeros(3), leaving=1) != 1
+
+
+def test_split_with_smc_is_a_flag_error(problem_file, capsys):
+    code = main(["run", str(problem_file()), "--motion", "smc", "--split", "on", "--steps", "5", "--out",
+                 str(problem_file().parent / "o")])
+    assert_one_line_error(code, capsys.readouterr().err, "--split")
+    assert not (problem_file().parent / "o").exists()
+
+
+def test_whole_team_unchanged_and_outputs_repeat_its_target(tiny_problem):
+    before = json.loads((ROOT / "tests" / "data" / "mixture_before_maps.json").read_text())
+    tr = simulate(tiny_problem, schedule="greedy", steps=400, progress=False)
+    assert float(tr.V.sum()) == before["greedy"] and not tr.split
+    np.testing.assert_array_equal(tr.agent_target, np.repeat(tr.target[:, None], tr.agents, axis=1))
+    np.testing.assert_array_equal(tr.agent_phase, np.repeat(tr.phase[:, None], tr.agents, axis=1))
+    assert all(v.agent == list(range(tr.agents)) for v in tr.visits)
+
+
+def test_outputs_are_per_agent(split_run, tmp_path):
+    from ergoplan.trace import write_run
+    write_run(split_run, tmp_path)
+    z = np.load(tmp_path / "trace.npz")
+    np.testing.assert_array_equal(z["agent_target"], split_run.agent_target)
+    rows = (tmp_path / "waypoints.csv").read_text().splitlines()
+    assert rows[0] == "k,agent,x,y,target,phase"
+    k, agent, _, _, target, phase = rows[1 + 2 * 10 + 1].split(",")   # step 10, agent 2 (1-based)
+    assert (int(k), int(agent)) == (10, 2)
+    assert (int(target), int(phase)) == (split_run.agent_target[10, 1], split_run.agent_phase[10, 1])
+    s = json.loads((tmp_path / "summary.json").read_text())
+    assert s["split"] is True and all(isinstance(v["agent"], int) for v in s["visits"])
