@@ -59,12 +59,22 @@ def run_tasks(tasks: list, workers: int = 1, interrupt=None) -> list:
     try:
         with mp.get_context("fork").Pool(min(workers, len(tasks)), initializer=_worker_init,
                                           initargs=(os.getpid(),)) as pool:
-            pending = pool.map_async(_forked_task, range(len(tasks)), chunksize=1)
-            while not pending.ready():
-                pending.wait(0.05)
-                if interrupt is not None and interrupt.requested:
-                    raise KeyboardInterrupt   # leaving the with-block terminates the workers
-            return pending.get()
+            try:
+                pending = pool.map_async(_forked_task, range(len(tasks)), chunksize=1)
+                while not pending.ready():
+                    pending.wait(0.05)
+                    if interrupt is not None and interrupt.requested:
+                        raise KeyboardInterrupt
+                return pending.get()
+            except BaseException:
+                # kill the workers before the pool closes its pipes under them (a worker caught
+                # writing a result into a closed pipe would print); leaving the with-block reaps them
+                for proc in getattr(pool, "_pool", ()):
+                    try:
+                        proc.kill()
+                    except (OSError, AttributeError):
+                        pass
+                raise
     finally:
         _FORKED = []
 

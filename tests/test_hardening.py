@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
-from conftest import PROBLEMS, ROOT, TINY_TOML
+from conftest import PROBLEMS, ROOT, TINY_TOML, assert_one_line_error
 from ergoplan.cli import main
 from ergoplan.errors import ProblemError, ResourceError
 from ergoplan.problem import parse_problem, problem_from_dict
@@ -99,12 +99,7 @@ def test_every_class_of_bad_file_is_one_line_exit_2_and_writes_nothing(case, tmp
     out = tmp_path / "out"
     code = main(["run", str(src), "--steps", "5", "--quiet", "--out", str(out)])
     err = capsys.readouterr().err
-    assert code == 2, err
-    lines = err.strip().splitlines()
-    assert len(lines) == 1, err
-    assert str(src) in lines[0] and "Traceback" not in err
-    if field:
-        assert field in lines[0]
+    lines = [assert_one_line_error(code, err, str(src), *([field] if field else []))]
     assert not out.exists()
     # `check` says the same
     assert main(["check", str(src)]) == 2
@@ -131,7 +126,7 @@ def test_bad_flags_are_one_line_exit_2(argv, flag, tmp_path, capsys):
     code = main([a.format(**subs) for a in argv] + (["--out", str(tmp_path / "o")] if argv[0] == "run"
                                                     and "--out" not in argv and len(argv) > 1 else []))
     err = capsys.readouterr().err
-    assert code == 2 and len(err.strip().splitlines()) == 1 and flag in err, err
+    assert_one_line_error(code, err, flag)
     assert not (tmp_path / "o").exists()
 
 
@@ -279,7 +274,7 @@ def test_run_that_cannot_fit_in_memory_is_refused_with_its_size(tiny_problem):
 def test_cli_refuses_a_huge_horizon(tmp_path, capsys):
     code = main(["run", str(PROBLEMS / "fig2_3holes.toml"), "--steps", str(10**12), "--out", str(tmp_path / "o")])
     err = capsys.readouterr().err
-    assert code == 2 and "run.steps" in err and "GiB" in err and len(err.strip().splitlines()) == 1
+    assert_one_line_error(code, err, "run.steps", "GiB")
     assert not (tmp_path / "o").exists()
 
 
