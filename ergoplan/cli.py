@@ -303,7 +303,7 @@ def _compare_ensemble(args, problem, out: Path) -> int:
     else:
         methods = None
     specs = ensemble_specs(methods, motion=args.motion or "paper", law=args.law, peers=args.peers,
-                           look_ahead=args.look_ahead != "off")
+                           look_ahead=args.look_ahead != "off", split=args.split == "on")
     check_writable(out, folder=True, names=ENSEMBLE_FILES)
     seed = problem.run.seed if args.seed is None else args.seed
     start_sets = draw_ensemble(problem, args.ensemble, seed, args.agents)

@@ -75,7 +75,7 @@ def method_specs(law: str = "combined", look_ahead: bool = True) -> dict:
 
 
 def ensemble_specs(methods=None, *, motion: str = "paper", law: str = "combined", peers: bool = False,
-                   look_ahead: bool = True) -> list[RunSpec]:
+                   look_ahead: bool = True, split: bool = False) -> list[RunSpec]:
     """The methods of an ensemble, the baseline (the first greedy method) first: ``methods`` names of
     ``method_specs`` (``--methods``), or by default those of ``comparison_specs(motion, law, peers)``."""
     from .errors import FlagError
@@ -95,6 +95,9 @@ def ensemble_specs(methods=None, *, motion: str = "paper", law: str = "combined"
             if names.count(name) > 1:
                 raise FlagError("--methods", f"found {name!r} twice, expected each method once")
         specs = [known[n] for n in names]
+    if split:   # --split on: every schedule method with a split team (the SMC peer has no holes)
+        from dataclasses import replace
+        specs = [s if s.motion == "smc" else replace(s, split=True, label="") for s in specs]
     greedy = [s for s in specs if s.schedule == "greedy"]
     if not greedy:
         raise FlagError("--methods", f"found {', '.join(s.method for s in specs)}, expected a greedy method "
