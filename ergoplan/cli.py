@@ -240,6 +240,8 @@ def cmd_plan(args) -> int:
 
     problem = load_problem(args.problem)
     check_writable(args.out, folder=False)
+    if args.split == "on":
+        return _plan_split(args, problem)
     result = solve_plan(problem, args.steps, args.agents, args.mode)
     if not result.feasible:   # nothing written
         where = f"--steps {args.steps}" if args.steps is not None else f"{problem.source}: run.steps"
@@ -251,6 +253,24 @@ def cmd_plan(args) -> int:
     print(f"plan/{args.mode}: N={result.agents} K={result.steps} order={'-'.join(map(str, result.order))} "
           f"visits={len(result.visits)} predicted V_integral={result.predicted_V_integral:.1f} "
           f"solver={s['name']} {s['status']} in {s['solve_seconds']:.2f}s -> {args.out}")
+    return 0
+
+
+def _plan_split(args, problem) -> int:
+    """``plan --split on``: the per-agent plan of the planned split, decided on the region-mass model."""
+    from .density import Grid
+    from .io import write_json_atomic
+    from .resources import check_resources, resolve_agents, resolve_steps
+    from .schedule.split import solve_split_plan
+
+    K, N = resolve_steps(problem, args.steps), resolve_agents(problem, args.agents)
+    check_resources(problem, K, N)
+    plan = solve_split_plan(problem, Grid.from_problem(problem), N, K, args.mode)
+    write_json_atomic(args.out, {"problem": problem.name, **plan})
+    per_agent = [sum(v["agent"] == j for v in plan["visits"]) for j in range(N)]
+    print(f"plan/{args.mode}/split: N={N} K={K} first holes {plan['first_holes']} visits per agent {per_agent} "
+          f"predicted V_integral={plan['predicted_V_integral']:.1f} solver=osqp ({plan['solver']['solves']} solves) "
+          f"-> {args.out}")
     return 0
 
 

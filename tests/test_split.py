@@ -165,3 +165,30 @@ def test_outputs_are_per_agent(split_run, tmp_path):
     assert (int(target), int(phase)) == (split_run.agent_target[10, 1], split_run.agent_phase[10, 1])
     s = json.loads((tmp_path / "summary.json").read_text())
     assert s["split"] is True and all(isinstance(v["agent"], int) for v in s["visits"])
+
+
+@pytest.mark.parametrize("mode", ["theorem1", "free"])
+def test_split_plan_is_feasible_and_meets_theorem1(problem_file, tmp_path, mode, capsys):
+    """``plan --split on`` on the tiny problem: every agent's visits chain (each starts where the last
+    departed), transit/dwell agree with start/arrive/depart, and in theorem1 mode every complete visit's
+    dwell exceeds a/(1−a)·h, recomputed here from its own fields."""
+    out = tmp_path / "plan.json"
+    assert main(["plan", str(problem_file(steps=600)), "--split", "on", "--mode", mode, "--out", str(out)]) == 0
+    plan = json.loads(out.read_text())
+    assert plan["split"] and plan["agents"] == 3 and plan["steps"] == 600
+    for j in range(3):
+        mine = [v for v in plan["visits"] if v["agent"] == j]
+        assert mine[0]["start"] == 0 and mine[0]["hole"] == plan["first_holes"][j]
+        for a, b in zip(mine, mine[1:]):
+            assert a["complete"] and a["depart"] == b["start"] and a["hole"] != b["hole"]
+        for v in mine:
+            first = v["start"] == 0
+            assert v["arrive"] == v["start"] + v["transit_steps"] + (0 if first else 1)
+            if v["complete"]:
+                assert v["dwell_steps"] == v["depart"] - v["arrive"] + 1
+                h, a = v["transit_steps"], v["a"]
+                bound = a / (1 - a) * h if h > 0 else 0.0
+                assert v["theorem1_ok"] == (v["dwell_steps"] > bound)
+                if mode == "theorem1":
+                    assert v["theorem1_ok"]
+    assert 0 < plan["predicted_V_integral"] < 2 * 601

@@ -258,3 +258,130 @@ class PlannedSplitSchedule:
     def stats(self) -> dict:
         return {"plan_split_window": self.window, "plan_split_solves": self.qp.solves,
                 "plan_split_reassignments": len(self.allocations), "plan_mode": self.mode}
+
+
+# ---------------------------------------------------------------------------------------------
+# ``ergoplan plan --split on``: the planned split decided on the region-mass model, per agent
+# ---------------------------------------------------------------------------------------------
+class _ModelLedger:
+    """The region-mass model in the ledger's place: deposits Z_i per hole (an in-hole deposit lands in
+    its hole with share η_i, the rest, and every transit deposit, in Ω_1)."""
+
+    def __init__(self, n_holes: int):
+        self.Z = np.zeros(n_holes)
+        self.M = 0.0
+
+    def hole_masses(self) -> np.ndarray:
+        return self.Z / self.M
+
+    def omega2_mass(self) -> float:
+        return float(self.Z.sum() / self.M)
+
+
+class _ModelAgent:
+    """One agent's visit on the model, with the tracker's interface the schedule reads."""
+
+    def __init__(self, hole: int, start: int, transit: int, a: float):
+        self.target, self.start, self.transit, self.a = hole, start, int(transit), a
+        self.team_arrive = start + self.transit + 1 if start > 0 else self.transit   # first step inside
+        self._k = start
+
+    @property
+    def all_arrived(self) -> bool:
+        return self._k >= self.team_arrive
+
+    def at(self, k: int) -> "_ModelAgent":
+        self._k = k
+        return self
+
+    def bound(self) -> float:
+        h = self.transit
+        return 0.0 if h <= 0 else (math.inf if self.a >= 1 else self.a / (1 - self.a) * h)
+
+    def theorem1_holds(self, k: int) -> bool:
+        return k >= self.team_arrive and (k - self.team_arrive + 1) > self.bound()
+
+
+class _ModelTracker:
+    def __init__(self, agents: list[_ModelAgent]):
+        self.agents = agents
+
+    @property
+    def target(self) -> np.ndarray:
+        return np.array([a.target for a in self.agents], dtype=np.int64)
+
+    @property
+    def in_hole(self) -> np.ndarray:
+        return np.array([a.all_arrived for a in self.agents])
+
+
+def solve_split_plan(problem, grid, n_agents: int, steps: int, mode: str = "theorem1") -> dict:
+    """The planned split decided up front on the region-mass model: every agent's visits (hole, start,
+    arrive, depart, transit h, dwell h′, a, Theorem 1's bound and verdict), and the model's V_integral
+    (Σ_k of the region lower bound Σ_r |mass_r(ρ_k) − mass_r(ρ*)|). The decisions are the executor's own
+    (``PlannedSplitSchedule``); transit takes the steps straight from the hole left (or the start) to the
+    next hole at v_max (``plan.model.transit_deposits``). The executed run re-solves from the measured
+    ledger at every event instead."""
+    from .plan.model import transit_deposits
+
+    v_max, starts = problem.agents.v_max, problem.starts(n_agents)
+    sched = PlannedSplitSchedule.from_problem(problem, grid, n_agents, steps, mode=mode)
+    m = grid.n_holes
+
+    def transit(point, hole: int) -> int:
+        return int(round(transit_deposits(np.asarray(point)[None], grid.means[hole - 1],
+                                          grid.hole_inv_cov[hole - 1], grid.radius, v_max)))
+
+    model = _ModelLedger(m)
+    model.M = float(n_agents)
+    first = sched.first_hole(_FirstLedger(grid), starts)
+    agents = [_ModelAgent(int(h), 0, transit(starts[j], int(h)), 0.0) for j, h in enumerate(first)]
+    visits: list[dict] = []
+    t_region = grid.hole_target
+    t_omega1 = 1.0 - float(t_region.sum())
+    eta = sched.qp.eta
+    V_sum = 0.0
+    for k in range(steps + 1):
+        tracker = _ModelTracker([a.at(k) for a in agents])
+        if k > 0:
+            for a in agents:   # deposits of step k
+                if a.all_arrived:
+                    model.Z[a.target - 1] += eta[a.target - 1]
+            model.M += n_agents
+        masses = model.Z / model.M
+        V_sum += float(np.abs(masses - t_region).sum() + abs(1.0 - masses.sum() - t_omega1))
+        if k == steps:
+            break
+        for j, dep in sched.decide(k, model, tracker).items():
+            a = agents[j]
+            visits.append(_model_visit(j, a, k))
+            agents[j] = _ModelAgent(dep.hole, k, transit(grid.means[a.target - 1], dep.hole), model.omega2_mass())
+    visits += [_model_visit(j, a, None) for j, a in enumerate(agents)]
+    visits.sort(key=lambda v: (v["start"], v["agent"]))
+    return {"mode": mode, "split": True, "steps": int(steps), "agents": int(n_agents),
+            "first_holes": [int(h) for h in first], "visits": visits,
+            "allocations": sched.allocations, "predicted_V_integral": V_sum,
+            "solver": {"name": "osqp", "solves": sched.qp.solves},
+            "model": "region-mass (Omega_1 and each hole), per agent; V_integral predicted as the sum over k "
+                     "of the region lower bound on V_k"}
+
+
+class _FirstLedger:
+    """Step 0 on the model: the starts' deposits counted in no hole (the allocation then follows ρ*)."""
+
+    def __init__(self, grid):
+        self.M = 0.0
+        self.grid = grid
+
+    def hole_masses(self) -> np.ndarray:
+        return np.zeros(self.grid.n_holes)
+
+
+def _model_visit(j: int, a: _ModelAgent, depart: int | None) -> dict:
+    complete = depart is not None
+    dwell = max(0, (depart if complete else a._k) - a.team_arrive + 1)
+    bound = a.bound()
+    return {"agent": j, "hole": a.target, "start": a.start, "arrive": a.team_arrive, "depart": depart,
+            "transit_steps": a.transit, "dwell_steps": dwell, "a": a.a,
+            "theorem1_bound": None if math.isinf(bound) else bound,
+            "theorem1_ok": bool(dwell > bound), "complete": complete}
