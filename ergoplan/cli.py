@@ -299,10 +299,11 @@ def cmd_compare(args) -> int:
             raise FlagError("--" + flag.replace("_", "-"), "applies only with --ensemble M")
     check_writable(out, folder=True)
     comparison = compare(problem, args.steps, args.agents, motion=args.motion or "paper", law=args.law, peers=args.peers,
-                         progress=_progress(args), on_trace=lambda method, trace: write_run(trace, out / method))
+                         split=args.split == "on", progress=_progress(args),
+                         on_trace=lambda method, trace: write_run(trace, out / method))
     write_json_atomic(out / "comparison.json", comparison)
     print(format_table(comparison))
-    planned = next(m for m in comparison["methods"] if m["method"] == "planned-theorem1")
+    planned = next(m for m in comparison["methods"] if m["method"].startswith("planned-theorem1"))
     if planned["ratio_to_greedy"] is not None and math.isfinite(planned["ratio_to_greedy"]):
         print(f"planned (theorem1) / greedy V_integral = {planned['ratio_to_greedy']:.3f} -> "
               f"{out / 'comparison.json'}")

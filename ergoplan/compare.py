@@ -12,16 +12,17 @@ from __future__ import annotations
 
 from .options import RunSpec
 
-def comparison_specs(motion: str = "paper", law: str = "combined", peers: bool = False) -> list[RunSpec]:
+def comparison_specs(motion: str = "paper", law: str = "combined", peers: bool = False,
+                     split: bool = False) -> list[RunSpec]:
     """The methods of a comparison, greedy first: greedy, planned (theorem1), planned (free) with ``motion``
-    and ``law``, and with ``peers`` the SMC peer."""
-    specs = [RunSpec("greedy", motion, law), RunSpec("planned", motion, law, "theorem1"),
-             RunSpec("planned", motion, law, "free")]
+    and ``law`` (each agent its own schedule with ``split``), and with ``peers`` the SMC peer."""
+    specs = [RunSpec("greedy", motion, law, split=split), RunSpec("planned", motion, law, "theorem1", split=split),
+             RunSpec("planned", motion, law, "free", split=split)]
     return specs + ([RunSpec(motion="smc")] if peers else [])
 
 
 def compare(problem, steps: int | None = None, agents: int | None = None, *, motion: str = "paper",
-            law: str = "combined", peers: bool = False, progress: bool | None = None,
+            law: str = "combined", peers: bool = False, split: bool = False, progress: bool | None = None,
             on_trace=None) -> dict:
     """Run every method and return the comparison document (``comparison.json``'s content).
 
@@ -33,7 +34,7 @@ def compare(problem, steps: int | None = None, agents: int | None = None, *, mot
     K = resolve_steps(problem, steps)
     N = resolve_agents(problem, agents)
     methods = []
-    for spec in comparison_specs(motion, law, peers):
+    for spec in comparison_specs(motion, law, peers, split):
         trace = run(problem, spec.with_team(N, K), progress=progress)
         if on_trace is not None:
             on_trace(spec.schedule_method, trace)
@@ -46,14 +47,15 @@ def compare(problem, steps: int | None = None, agents: int | None = None, *, mot
 
 def format_table(comparison: dict) -> str:
     """The comparison as a fixed-width text table, one method a line."""
-    head = (f"{'method':<18} {'schedule':<9} {'motion':<7} {'law':<9} {'V_integral':>10} {'ratio':>6} "
+    w = max([18] + [len(m["method"]) for m in comparison["methods"]])
+    head = (f"{'method':<{w}} {'schedule':<9} {'motion':<7} {'law':<9} {'V_integral':>10} {'ratio':>6} "
             f"{'V_final':>8} {'theorem1':>9} {'visits':>6} {'wall':>7}")
     lines = [f"{comparison['problem']}: N={comparison['agents']} K={comparison['steps']}", head, "-" * len(head)]
     for m in comparison["methods"]:
         th = f"{m.get('theorem1_held', 0)}/{m.get('theorem1_checked', 0)}" if m["schedule"] != "none" else "-"
         ratio = m["ratio_to_greedy"]
         lines.append(
-            f"{m['method']:<18} {m['schedule']:<9} {m['motion']:<7} {str(m['law'] or '-'):<9} "
+            f"{m['method']:<{w}} {m['schedule']:<9} {m['motion']:<7} {str(m['law'] or '-'):<9} "
             f"{m['V_integral']:>10.1f} {ratio:>6.3f} {m['V_final']:>8.4f} {th:>9} {len(m['visits']):>6} "
             f"{m['wall_seconds']:>6.1f}s")
     return "\n".join(lines)
