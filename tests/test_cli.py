@@ -47,11 +47,16 @@ def test_run_writes_the_designed_files(tmp_path, tiny_toml, oracle_for):
     assert (s["steps"], s["agents"], s["grid"]["shape"]) == (120, 2, [60, 40])
     for v in s["visits"]:
         assert set(v) >= {"hole", "cycle", "start", "arrive", "depart", "transit_steps", "dwell_steps",
-                          "theorem1_bound", "theorem1_ok"}
+                          "theorem1_bound", "theorem1_ok", "agent"}
+        assert v["agent"] == [0, 1]
     with np.load(out / "trace.npz") as z:
-        assert sorted(z.files) == ["V", "phase", "positions", "target"]
+        assert sorted(z.files) == ["V", "agent_phase", "agent_target", "phase", "positions", "target"]
         V, pos, target, phase = z["V"], z["positions"], z["target"], z["phase"]
+        agent_target, agent_phase = z["agent_target"], z["agent_phase"]
     assert V.shape == (121,) and pos.shape == (121, 2, 2) and target.shape == (121,) and phase.shape == (121,)
+    # the whole team: every agent's target and phase are the team's
+    assert np.array_equal(agent_target, np.stack([target, target], axis=1))
+    assert np.array_equal(agent_phase, np.stack([phase, phase], axis=1))
     # every number of the summary from the trace, the V_k by the independent oracle
     V_oracle = oracle_for(parse_problem(tiny_toml, "t")).V_series(pos)
     assert np.abs(V_oracle - V).max() < 1e-9
