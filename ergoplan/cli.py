@@ -345,7 +345,7 @@ def cmd_report(args) -> int:
     if args.seed is not None and args.ensemble is None:
         raise FlagError("--seed", "applies only with --ensemble M")
     build_report(args.problem, args.out, steps=args.steps, workers=args.workers, command=_command_line(),
-                 ensemble=args.ensemble, seed=args.seed)
+                 ensemble=args.ensemble, seed=args.seed, split=args.split == "on")
     print(f"report -> {args.out}")
     return 0
 

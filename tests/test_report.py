@@ -466,3 +466,28 @@ def test_paper_report_full(tmp_path):
     g = summaries["greedy_paper_combined_N3"]
     assert f"{g['V_final']:.4f}" in texts[3] and f"{g['V_integral']:.1f}" in texts[3]
     assert g["first_hole"] == 3
+
+
+def test_split_series_and_their_claim_by_hand():
+    """``--split on``: Fig. 4's team sizes as split teams in four series (the whole team's greedy runs are
+    Fig. 4's own), and the split claim's verdict from hand-made sums."""
+    from ergoplan.report.claims import claim_split_more_agents
+    from ergoplan.report.runs import SPLIT_SERIES
+
+    plan = plan_runs(parse_problem(TINY), 50, methods=(), split=True)
+    assert plan.split_teams == (1, 3, 5, 8) and [label for label, _ in plan.split] == [s[0] for s in SPLIT_SERIES]
+    whole = dict(plan.split)["greedy, whole team (paper law)"]
+    assert set(whole) <= set(plan.fig4)                      # shared with Fig. 4, run once
+    for label, keys in plan.split:
+        for n, key in zip(plan.split_teams, keys):
+            spec = plan.by_key[key]
+            assert spec.agents == n and spec.split == ("split" in label) and spec.steps == 50
+    assert plan_runs(parse_problem(TINY), 50, methods=()).split == ()
+    keys = dict(plan.split)["planned theorem1 split + MPC"]
+    results = {k: RunResult(plan.by_key[k], summary={"V_integral": v}) for k, v in zip(keys, (300.0, 120.0, 80.0, 60.0))}
+    c = claim_split_more_agents(plan, results, "x", keys)
+    assert c.verdict == REPRODUCED and "N = 8: 60.0" in c.measured
+    results[keys[2]] = RunResult(plan.by_key[keys[2]], summary={"V_integral": 130.0})
+    assert claim_split_more_agents(plan, results, "x", keys).verdict.startswith(PARTLY)
+    results[keys[3]] = RunResult(plan.by_key[keys[3]], summary={"V_integral": 300.0})
+    assert claim_split_more_agents(plan, results, "x", keys).verdict == NOT_REPRODUCED

@@ -50,7 +50,7 @@ def build_report(problem_path: str | Path, out_pdf: str | Path, steps: int | Non
                  workers: int | None = None, command: str | None = None, *, runs_dir: str | Path | None = None,
                  methods=None, run_budget: float | None = None,
                  total_budget: float | None = None, log=None, ensemble: int | None = None,
-                 seed: int | None = None) -> ReportInfo:
+                 seed: int | None = None, split: bool = False) -> ReportInfo:
     """Run what the report needs and write the PDF ``out_pdf`` (atomically).
 
     ``steps``: horizon K of every run (default: the problem's run.steps); Fig. 3's snapshot steps are
@@ -61,6 +61,8 @@ def build_report(problem_path: str | Path, out_pdf: str | Path, steps: int | Non
     ``runs.default_budgets(K)``: 450 s / 480 s at K = 10000). ``log``: a callable told about progress
     (default: stderr when it is a terminal). ``ensemble``: also run the comparison's methods on that many
     start sets drawn from ``seed`` (default run.seed) and add the ensemble page (``report.ensemble``).
+    ``split``: Fig. 4's team sizes also as split teams (``runs.SPLIT_SERIES``): Σ V against N whole vs split,
+    the schedule per agent, and the claim for split teams; the budget for all runs grows by one per-run budget.
     """
     t0 = time.perf_counter()
     out_pdf = Path(out_pdf)
@@ -68,7 +70,7 @@ def build_report(problem_path: str | Path, out_pdf: str | Path, steps: int | Non
     check_report_out(out_pdf, runs_dir)
     problem = load_problem(problem_path)
     K = resolve_steps(problem, steps)
-    plan = plan_runs(problem, K, methods=methods)
+    plan = plan_runs(problem, K, methods=methods, split=split)
     # every run alone, `workers` of them at once, and every trace read back for the pages
     check_runs(problem, plan.specs, workers or os.cpu_count() or 1, what="the report's runs")
     grid = Grid.from_problem(problem)
@@ -85,6 +87,8 @@ def build_report(problem_path: str | Path, out_pdf: str | Path, steps: int | Non
             log(f"report: {len(plan.specs)} runs of K = {K} on {workers or os.cpu_count()} workers")
         t_runs = time.perf_counter()
         per_run, all_runs = default_budgets(K)
+        if split:
+            all_runs += per_run
         results = run_all(problem, plan.specs, tmp_runs, workers=workers, log=log,
                           run_budget=per_run if run_budget is None else run_budget,
                           total_budget=all_runs if total_budget is None else total_budget)
@@ -145,10 +149,17 @@ def make_pages(problem, grid, plan, results, *, command, workers, runs_seconds, 
     yield fig3_page(problem, grid, plan, results[plan.fig3])
     note = "" if plan.steps == PAPER_K else f"K = {plan.steps} (the paper's is {PAPER_K})."
     yield F.figure4_page(fig4, plan.skipped, note)
+    if plan.split:
+        series = [(label, [results[k] for k in keys]) for label, keys in plan.split]
+        yield F.split_page(series, plan.split_teams)
     yield F.compare_page(compare, greedy)
     if ensemble is not None:
         yield ensemble_page(ensemble)
     yield F.timelines_page(compare, grid.n_holes, problem.weights)
+    if plan.split:
+        planned = dict(plan.split)["planned theorem1 split + MPC"]
+        team = plan.split_teams.index(plan.team) if plan.team in plan.split_teams else -1
+        yield F.agent_timelines_page(results[planned[team]], grid.n_holes)
     yield from F.theorem1_pages(compare)
     claims = evaluate_claims(plan, results, problem) + ([ensemble_claim(ensemble)] if ensemble else [])
     note = "" if is_paper_problem(problem) else \

@@ -178,7 +178,27 @@ def claim_theorem1(plan: ReportPlan, results) -> Claim:
     return Claim(text, "; ".join(parts) + ".", share_verdict(tot_fell, tot_held, "visits"))
 
 
+def claim_split_more_agents(plan: ReportPlan, results, label: str, keys) -> Claim:
+    """Fig. 4b's claim for a split-team series: Σ V falls strictly as N grows."""
+    text = f"Sum of V_k falls as the team grows (N = {', '.join(map(str, plan.split_teams))}), {label}."
+    runs = [(n, _ok(results, k)) for n, k in zip(plan.split_teams, keys)]
+    runs = [(n, r) for n, r in runs if r is not None]
+    if len(runs) < 2:
+        return Claim(text, "fewer than two team sizes available", "not measured: too few team sizes")
+    vals = [r.summary["V_integral"] for _, r in runs]
+    measured = "sum V_k: " + ", ".join(f"N = {n}: {v:.1f}" for (n, _), v in zip(runs, vals)) + "."
+    if all(x > y for x, y in zip(vals, vals[1:])):
+        verdict = REPRODUCED
+    elif vals[-1] < vals[0]:
+        bad = [f"N = {runs[i + 1][0]} >= N = {runs[i][0]}" for i in range(len(vals) - 1) if vals[i + 1] >= vals[i]]
+        verdict = f"{PARTLY}: the largest team beats N = {runs[0][0]}, but not monotone ({', '.join(bad)})"
+    else:
+        verdict = NOT_REPRODUCED
+    return Claim(text, measured, verdict)
+
+
 def evaluate_claims(plan: ReportPlan, results: dict[str, RunResult], problem: Problem) -> list[Claim]:
+    split = [claim_split_more_agents(plan, results, label, keys) for label, keys in plan.split if "split" in label]
     return [claim_first_hole(plan, results, problem), claim_combined_beats_nearest(plan, results),
-            claim_more_agents(plan, results), claim_keeps_decreasing(plan, results),
+            claim_more_agents(plan, results), *split, claim_keeps_decreasing(plan, results),
             claim_theorem1(plan, results)]

@@ -499,3 +499,59 @@ def claims_page(claims, note: str = "") -> Figure:
             y -= 0.024
         y -= 0.02
     return fig
+
+
+# ---------------------------------------------------------------------------------------------
+# split teams
+# ---------------------------------------------------------------------------------------------
+def plot_sum_vs_team(series: list[tuple[str, list[RunResult]]], teams, ax=None):
+    """Σ_k V_k against the team size N, one line per series (whole team vs split); missing runs skipped."""
+    ax, fig = _axes(ax)
+    for n, (label, results) in enumerate(series):
+        pts = [(N, r.summary["V_integral"]) for N, r in zip(teams, results) if r.ok]
+        if pts:
+            ax.plot(*zip(*pts), marker="o", lw=1.0, ls=METHOD_STYLES[n % len(METHOD_STYLES)], label=label)
+    ax.set_xticks(list(teams))
+    ax.set_xlabel("team size N", fontsize=8)
+    ax.set_ylabel("Σ_k V_k", fontsize=8)
+    ax.set_title("(c) Σ V_k against N: the whole team vs split teams", fontsize=10)
+    ax.grid(True, lw=0.3, alpha=0.5)
+    ax.tick_params(labelsize=7)
+    ax.legend(fontsize=7)
+    return fig
+
+
+def split_page(series: list[tuple[str, list[RunResult]]], teams) -> Figure:
+    """Fig. 4 with split teams: Σ V against N for each series, and V_k of the split + MPC runs."""
+    fig = new_figure()
+    lines = ["Split teams (--split on): each agent its own hole schedule, Theorem 1 per agent. "
+             "Same K and starts as Fig. 4; the whole team is Fig. 4's greedy runs."]
+    for _, results in series:
+        lines += [f"{r.label}: not available: {r.error}" for r in results if not r.ok]
+    page_heading(fig, "Fig. 4 (continued) - split teams", "  ".join(lines))
+    ax1, ax2 = fig.subplots(1, 2, gridspec_kw={"left": 0.09, "right": 0.97, "bottom": 0.1, "top": 0.82,
+                                              "wspace": 0.22})
+    plot_sum_vs_team(series, teams, ax=ax1)
+    mpc = [r for label, results in series if "MPC" in label for r in results]
+    plot_V(mpc, ax=ax2, title="(d) V_k of the split teams with the MPC, log scale", styles=True)
+    return fig
+
+
+def agent_timelines_page(result: RunResult, n_holes: int) -> Figure:
+    """One timeline per agent of a split run: its own dwells (solid) and transits (light) by hole."""
+    fig = new_figure()
+    page_heading(fig, f"Schedule per agent - {result.label}",
+                 "Each agent's own target hole over the run (split team): solid while it is inside that hole, "
+                 "light in transit; dwell bars wide enough carry hole: steps.")
+    if not result.ok or result.agent_target is None:
+        fig.text(0.05, 0.8, f"{result.label}: not available: {result.error}", fontsize=8)
+        return fig
+    N = result.agent_target.shape[1]
+    axes = fig.subplots(N, 1, gridspec_kw={"left": 0.06, "right": 0.97, "bottom": 0.08, "top": 0.84, "hspace": 0.9})
+    for j, ax in enumerate(np.atleast_1d(axes)):
+        agent = RunResult(result.spec, summary=result.summary, target=result.agent_target[:, j],
+                          phase=result.agent_phase[:, j], V=result.V)
+        plot_timeline(agent, n_holes, ax=ax)
+        ax.set_title(f"agent {j}: " + ax.get_title().split(": ", 1)[-1].replace("the team", "it"),
+                     fontsize=8, loc="left")
+    return fig

@@ -64,6 +64,8 @@ class ReportPlan:
     fig4_labels: tuple[str, ...]       # Fig. 4's legend labels, one per key
     compare: tuple[str, ...]           # keys, greedy first
     skipped: tuple[tuple[str, str], ...] = ()  # (label, reason) of Fig. 4 runs that cannot be made
+    split: tuple[tuple[str, tuple[str, ...]], ...] = ()   # (series label, keys by team size) of split teams
+    split_teams: tuple[int, ...] = ()                      # N of each key of a split series
 
     @property
     def by_key(self) -> dict[str, RunSpec]:
@@ -93,9 +95,17 @@ METHODS = {spec.method: spec for spec in (
     RunSpec(motion="smc"))}
 
 
-def plan_runs(problem: Problem, steps: int | None = None, *, methods=None) -> ReportPlan:
+#: The split-team series of Fig. 4 (``split``): label → (schedule, motion, mode, split).
+SPLIT_SERIES = (("greedy, whole team (paper law)", ("greedy", "paper", None, False)),
+                ("greedy split (paper law)", ("greedy", "paper", None, True)),
+                ("greedy split + MPC", ("greedy", "mpc", None, True)),
+                ("planned theorem1 split + MPC", ("planned", "mpc", "theorem1", True)))
+
+
+def plan_runs(problem: Problem, steps: int | None = None, *, methods=None, split: bool = False) -> ReportPlan:
     """The report's runs on ``problem`` at horizon ``steps`` (default: the problem's run.steps).
-    ``methods``: names of ``METHODS`` to compare (default: all); greedy is always first."""
+    ``methods``: names of ``METHODS`` to compare (default: all); greedy is always first. ``split``: Fig. 4's
+    team sizes also as split teams (``SPLIT_SERIES``), for ΣV against N whole vs split."""
     K = problem.run.steps if steps is None else int(steps)
     n_starts = len(problem.agents.start)
     team = problem.team_size
@@ -123,9 +133,15 @@ def plan_runs(problem: Problem, steps: int | None = None, *, methods=None) -> Re
             continue
         fig4.append(add(make_spec("greedy", "paper", law, n, K, label=label)))
         labels.append(label)
+    series, split_teams = [], tuple(n for n in teams if n <= n_starts)
+    if split:
+        for label, (schedule, motion, mode, on) in SPLIT_SERIES:
+            series.append((label, tuple(add(RunSpec(schedule, motion, "combined", mode, agents=n, steps=K,
+                                                    split=on, label=f"{label}, N = {n}"))
+                                        for n in split_teams)))
     return ReportPlan(steps=K, team=team, snapshots=scaled_snapshots(K), specs=tuple(specs.values()),
                       fig4=tuple(fig4), fig4_labels=tuple(labels), compare=tuple(compare),
-                      skipped=tuple(skipped))
+                      skipped=tuple(skipped), split=tuple(series), split_teams=split_teams if split else ())
 
 
 
@@ -140,6 +156,8 @@ class RunResult:
     positions: np.ndarray | None = None    # (K+1, N, 2)
     target: np.ndarray | None = None       # (K+1,)
     phase: np.ndarray | None = None        # (K+1,)
+    agent_target: np.ndarray | None = None  # (K+1, N)
+    agent_phase: np.ndarray | None = None   # (K+1, N)
     error: str | None = None
     elapsed: float = 0.0                   # seconds of the run's process, writing included
 
@@ -176,7 +194,7 @@ def load_result(spec: RunSpec, runs_dir: str | Path, elapsed: float = 0.0, exitc
     if (folder / "summary.json").exists():
         summary = json.loads((folder / "summary.json").read_text())
         with np.load(folder / "trace.npz") as z:
-            arrays = {name: z[name] for name in ("V", "positions", "target", "phase")}
+            arrays = {name: z[name] for name in ("V", "positions", "target", "phase", "agent_target", "agent_phase")}
         return RunResult(spec, summary=summary, elapsed=elapsed, **arrays)
     if (folder / "error.json").exists():
         return RunResult(spec, error=json.loads((folder / "error.json").read_text())["error"], elapsed=elapsed)
