@@ -35,6 +35,7 @@ class DeficitSeekingMotion:
     """
 
     name = "deficit"
+    stateful = False
 
     def __init__(self, problem, grid, n_agents: int):
         self.grid = grid
@@ -46,6 +47,9 @@ class DeficitSeekingMotion:
         half = enclosing + max(grid.window) * grid.resolution + self.v_max
         self.half_cells = (int(math.ceil(half / grid.resolution)),) * 2
 
+
+    def stats(self) -> dict:
+        return {}
     def step(self, ledger, positions, in_hole, target):
         g = self.grid
         x0 = np.asarray(positions, float)

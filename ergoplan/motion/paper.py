@@ -72,6 +72,7 @@ class PaperMotion:
     """The paper's laws as a motion model: ``step(ledger, positions, in_hole, target)``."""
 
     name = "paper"
+    stateful = False   # each step reads only the ledger and the positions: a mission with it can be cloned
 
     def __init__(self, grid, v_max: float, law: str = "combined"):
         if law not in LAWS:
@@ -83,6 +84,9 @@ class PaperMotion:
         self._geometry = (float(grid.lower[0]), float(grid.lower[1]), float(grid.upper[0]), float(grid.upper[1]),
                           float(grid.resolution), int(grid.shape[0]), int(grid.shape[1]))
         self._holes = {}   # target → (mean, cells), read once
+
+    def stats(self) -> dict:
+        return {}
 
     def _hole(self, target: int):
         hole = self._holes.get(target)

@@ -37,6 +37,12 @@ class GreedySchedule:
         g = problem.greedy
         return cls(grid, problem.weights, g.beta, g.gamma, g.max_dwell, **progress)
 
+    def attach(self, mission) -> None:
+        """Algorithm 1 decides from the ledger alone: nothing to keep of the mission."""
+
+    def stats(self) -> dict:
+        return {}
+
     def c_N(self, cycle: int) -> float:
         """Departure threshold of eq. 16 (mass)."""
         return self.beta * math.exp(-self.gamma * cycle)

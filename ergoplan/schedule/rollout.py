@@ -212,7 +212,7 @@ class LookAhead:
 
     def attach(self, mission, n_holes: int) -> bool:
         """Use ``mission`` if the look-ahead is on, its motion keeps no state and there is a choice."""
-        stateless = not getattr(mission.mover, "stateful", False)
+        stateless = not mission.mover.stateful
         self.mission = mission if self.settings.rollout and stateless and n_holes > 1 else None
         return self.active
 

@@ -100,7 +100,7 @@ def simulate(problem: Problem, *, schedule: str = "greedy", motion: str = "paper
         with interrupts_deferred() as interrupt:
             mission = Mission.begin(problem, grid, ledger, sched, mover, N, split=split)
             mission.interrupt = interrupt
-            if sched is not None and hasattr(sched, "attach"):
+            if sched is not None:
                 sched.attach(mission)   # a schedule that looks ahead simulates clones of this mission
             tracker = mission.tracker
             positions[0], V[0] = mission.pos, mission.V
@@ -134,7 +134,7 @@ def simulate(problem: Problem, *, schedule: str = "greedy", motion: str = "paper
 
     extra = {}
     for part in (sched, mover):
-        if part is not None and hasattr(part, "stats"):
+        if part is not None:
             extra.update(part.stats())
     lower, upper = problem.domain.lower, problem.domain.upper
     if not split:   # the whole team's target and phase, for every agent

@@ -89,7 +89,7 @@ class Mission:
     def clone(self) -> "Mission":
         """An independent copy (the grid and the motion model are shared; a stateful motion cannot
         be cloned and says so)."""
-        if getattr(self.mover, "stateful", False):
+        if self.mover.stateful:
             raise TypeError(f"motion {self.mover.name!r} keeps state between steps and cannot be cloned")
         return Mission(self.ledger.copy(), self.mover, self.tracker.copy(), self.pos.copy(), self.k,
                        self.V, self.V_sum, self.scheduled, self.interrupt, self.zones,
