@@ -63,8 +63,13 @@ def paper_step(S, rs, M, positions, in_hole, target_mean, cells, law, v_max,
             norm = math.sqrt(sx * sx + sy * sy)
             if norm > v_max:  # rounding guard: a convex blend of unit vectors
                 sx, sy = sx * v_max / norm, sy * v_max / norm
-        out[j, 0] = min(max(px + sx, lx), ux)
-        out[j, 1] = min(max(py + sy, ly), uy)
+        ox, oy = min(max(px + sx, lx), ux), min(max(py + sy, ly), uy)
+        # p + s rounds to the nearest float: the move made may exceed v_max by an ulp; shorten it until not
+        while math.sqrt((ox - px) * (ox - px) + (oy - py) * (oy - py)) > v_max:
+            sx, sy = sx * (1.0 - 1e-15), sy * (1.0 - 1e-15)
+            ox, oy = min(max(px + sx, lx), ux), min(max(py + sy, ly), uy)
+        out[j, 0] = ox
+        out[j, 1] = oy
     return out
 
 
