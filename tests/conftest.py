@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 from pathlib import Path
 
 import matplotlib
@@ -37,6 +38,82 @@ mass_cov = [[1.5, 0.0], [0.0, 1.5]]
 [run]
 steps = 400
 """
+
+
+#: A tiny problem with three holes and the eight starts Fig. 4's teams need (the report's tests).
+REPORT_TOML = """
+name = "tiny-report"
+[domain]
+lower = [0.0, 0.0]
+upper = [60.0, 60.0]
+resolution = 1.0
+[[components]]
+weight = 0.5
+mean = [15.0, 45.0]
+cov = [[6.0, 0.0], [0.0, 4.0]]
+[[components]]
+weight = 0.2
+mean = [18.0, 15.0]
+cov = [[4.0, 0.0], [0.0, 5.0]]
+[[components]]
+weight = 0.3
+mean = [45.0, 22.0]
+cov = [[5.0, 0.0], [0.0, 5.0]]
+[agents]
+start = [[30.0, 30.0], [38.0, 45.0], [45.0, 38.0], [8.0, 30.0], [30.0, 8.0], [52.0, 52.0], [4.0, 56.0], [56.0, 4.0]]
+v_max = 3.0
+mass_cov = [[1.5, 0.0], [0.0, 1.5]]
+team = 3
+[run]
+steps = 300
+"""
+
+#: A tiny problem with few SMC modes (the sweep's tests).
+SWEEP_TOML = """
+name = "tiny-sweep"
+[domain]
+lower = [0.0, 0.0]
+upper = [60.0, 60.0]
+resolution = 1.0
+[[components]]
+weight = 0.6
+mean = [18.0, 40.0]
+cov = [[9.0, 0.0], [0.0, 6.0]]
+[[components]]
+weight = 0.4
+mean = [42.0, 18.0]
+cov = [[6.0, 1.0], [1.0, 8.0]]
+[agents]
+start = [[30.0, 30.0], [10.0, 10.0], [50.0, 50.0]]
+v_max = 2.0
+mass_cov = [[1.5, 0.0], [0.0, 1.5]]
+[smc]
+modes = 8
+[run]
+steps = 500
+"""
+
+#: One hole, two agents, a short MPC horizon (the MPC's tests).
+ONE_HOLE_TOML = """
+name = "one-hole"
+[domain]
+lower = [0.0, 0.0]
+upper = [50.0, 50.0]
+resolution = 1.0
+[[components]]
+weight = 1.0
+mean = [25.0, 25.0]
+cov = [[16.0, 0.0], [0.0, 12.0]]
+[agents]
+start = [[25.0, 25.0], [20.0, 28.0]]
+v_max = 4.0
+mass_cov = [[1.5, 0.0], [0.0, 1.5]]
+[mpc]
+horizon = 4
+"""
+
+#: Every small problem of the tests, by name, for ``small_problem_text``.
+SMALL_PROBLEMS = {"tiny": TINY_TOML, "report": REPORT_TOML, "sweep": SWEEP_TOML, "one-hole": ONE_HOLE_TOML}
 
 
 @pytest.fixture
@@ -129,10 +206,13 @@ def oracle_for():
 # one factory for small problem files, one check for "bad input: one line, exit 2"
 # ---------------------------------------------------------------------------------------------
 def small_problem_text(text: str = TINY_TOML, *, steps: int | None = None, edits: dict | None = None) -> str:
-    """A tiny problem's TOML (default TINY_TOML), with ``steps`` as run.steps and each ``old: new``
-    of ``edits`` applied once (every ``old`` must occur)."""
+    """A small problem's TOML: ``text`` is a name of ``SMALL_PROBLEMS`` or the TOML itself (default
+    TINY_TOML), with ``steps`` as run.steps and each ``old: new`` of ``edits`` applied once (every ``old``
+    must occur)."""
+    text = SMALL_PROBLEMS.get(text, text)
     if steps is not None:
-        text = text.replace("steps = 400", f"steps = {steps}")
+        text = re.sub(r"(?m)^steps = \d+", f"steps = {steps}", text) if "steps =" in text else \
+            text + f"[run]\nsteps = {steps}\n"
     for old, new in (edits or {}).items():
         assert old in text, old
         text = text.replace(old, new, 1)

@@ -15,24 +15,9 @@ from ergoplan.motion.mpc import nlp as team_nlp
 from ergoplan.motion.mpc.cost import LocalModels, classify, cost_window, deposit_peak
 from ergoplan.problem import parse_problem
 from ergoplan.sim import simulate
+from conftest import ONE_HOLE_TOML  # noqa: E402
 
-ONE_HOLE = """
-name = "one-hole"
-[domain]
-lower = [0.0, 0.0]
-upper = [50.0, 50.0]
-resolution = 1.0
-[[components]]
-weight = 1.0
-mean = [25.0, 25.0]
-cov = [[16.0, 0.0], [0.0, 12.0]]
-[agents]
-start = [[25.0, 25.0], [20.0, 28.0]]
-v_max = 4.0
-mass_cov = [[1.5, 0.0], [0.0, 1.5]]
-[mpc]
-horizon = 4
-"""
+ONE_HOLE = ONE_HOLE_TOML
 
 
 def _with_mpc(problem, **fields):

@@ -29,36 +29,12 @@ from ergoplan.report.claims import (  # noqa: E402
     claim_more_agents, claim_theorem1, window_means)
 from ergoplan.report.runs import (  # noqa: E402
     RunResult, downsample, load_result, make_spec, plan_runs, replay, run_all, scaled_snapshots)
+from conftest import REPORT_TOML  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 PYTHON = sys.executable
 
-TINY = """
-name = "tiny-report"
-[domain]
-lower = [0.0, 0.0]
-upper = [60.0, 60.0]
-resolution = 1.0
-[[components]]
-weight = 0.5
-mean = [15.0, 45.0]
-cov = [[6.0, 0.0], [0.0, 4.0]]
-[[components]]
-weight = 0.2
-mean = [18.0, 15.0]
-cov = [[4.0, 0.0], [0.0, 5.0]]
-[[components]]
-weight = 0.3
-mean = [45.0, 22.0]
-cov = [[5.0, 0.0], [0.0, 5.0]]
-[agents]
-start = [[30.0, 30.0], [38.0, 45.0], [45.0, 38.0], [8.0, 30.0], [30.0, 8.0], [52.0, 52.0], [4.0, 56.0], [56.0, 4.0]]
-v_max = 3.0
-mass_cov = [[1.5, 0.0], [0.0, 1.5]]
-team = 3
-[run]
-steps = 300
-"""
+TINY = REPORT_TOML
 K_TINY = 300
 TINY_METHODS = ("greedy", "smc")
 

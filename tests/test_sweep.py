@@ -15,32 +15,11 @@ from ergoplan import load_problem, simulate
 from ergoplan.cli import main
 from ergoplan.options import RunSpec
 from ergoplan.sweep import SweepRun, load_sweep, run_sweep
+from conftest import SWEEP_TOML  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
-TINY = """
-name = "tiny-sweep"
-[domain]
-lower = [0.0, 0.0]
-upper = [60.0, 60.0]
-resolution = 1.0
-[[components]]
-weight = 0.6
-mean = [18.0, 40.0]
-cov = [[9.0, 0.0], [0.0, 6.0]]
-[[components]]
-weight = 0.4
-mean = [42.0, 18.0]
-cov = [[6.0, 1.0], [1.0, 8.0]]
-[agents]
-start = [[30.0, 30.0], [10.0, 10.0], [50.0, 50.0]]
-v_max = 2.0
-mass_cov = [[1.5, 0.0], [0.0, 1.5]]
-[smc]
-modes = 8
-[run]
-steps = 500
-"""
+TINY = SWEEP_TOML
 # valid, but a grid of 6000 x 6000 cells: refused at run time (ResourceError), so its row fails
 HUGE = TINY.replace("resolution = 1.0", "resolution = 0.01").replace('"tiny-sweep"', '"huge"')
 
