@@ -345,9 +345,14 @@ def cmd_report(args) -> int:
     if args.seed is not None and args.ensemble is None:
         raise FlagError("--seed", "applies only with --ensemble M")
     build_report(args.problem, args.out, steps=args.steps, workers=args.workers, command=_command_line(),
-                 ensemble=args.ensemble, seed=args.seed, split=args.split == "on")
+                 ensemble=args.ensemble, seed=args.seed, split=args.split == "on",
+                 log=_stderr_line if sys.stderr.isatty() else None)
     print(f"report -> {args.out}")
     return 0
+
+
+def _stderr_line(text: str) -> None:
+    print(text, file=sys.stderr, flush=True)
 
 
 def cmd_animate(args) -> int:

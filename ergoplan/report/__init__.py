@@ -12,7 +12,6 @@ from __future__ import annotations
 import os
 import platform
 import subprocess
-import sys
 import time
 from dataclasses import dataclass
 from datetime import datetime, timezone
@@ -28,7 +27,7 @@ from . import figures as F
 from ..compare import draw_ensemble
 from .claims import evaluate_claims, is_paper_problem
 from .ensemble import ensemble_claim, ensemble_page, run_report_ensemble
-from .runs import METHODS, PAPER_K, ReportPlan, RunResult, default_budgets, plan_runs, replay, run_all, stderr_log
+from .runs import METHODS, PAPER_K, ReportPlan, RunResult, default_budgets, plan_runs, replay, run_all
 
 __all__ = ["build_report", "check_report_out", "ReportInfo", "METHODS", "plan_runs", "run_all"]
 
@@ -59,7 +58,7 @@ def build_report(problem_path: str | Path, out_pdf: str | Path, steps: int | Non
     ``methods``: names of ``runs.METHODS`` to compare (default: all of them). ``run_budget`` / ``total_budget``:
     seconds one run / all runs may take before they are ended and shown as not available (default
     ``runs.default_budgets(K)``: 450 s / 480 s at K = 10000). ``log``: a callable told about progress
-    (default: stderr when it is a terminal). ``ensemble``: also run the comparison's methods on that many
+    (default: none; the CLI passes one writing to stderr when it is a terminal). ``ensemble``: also run the comparison's methods on that many
     start sets drawn from ``seed`` (default run.seed) and add the ensemble page (``report.ensemble``).
     ``split``: Fig. 4's team sizes also as split teams (``runs.SPLIT_SERIES``): Σ V against N whole vs split,
     the schedule per agent, and the claim for split teams; the budget for all runs grows by one per-run budget.
@@ -76,8 +75,6 @@ def build_report(problem_path: str | Path, out_pdf: str | Path, steps: int | Non
     grid = Grid.from_problem(problem)
     seed = problem.run.seed if seed is None else seed
     start_sets = draw_ensemble(problem, ensemble, seed, plan.team) if ensemble is not None else None
-    if log is None and sys.stderr.isatty():
-        log = stderr_log
     command = command or f"build_report({str(problem_path)!r}, {str(out_pdf)!r}, steps={steps}, workers={workers})"
 
     # the PDF and the runs folder are staged under temporary names and renamed at the end (the runs

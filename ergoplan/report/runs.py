@@ -17,7 +17,6 @@ import json
 import multiprocessing as mp
 import os
 import shutil
-import sys
 import time
 from multiprocessing.connection import wait as mp_wait
 from dataclasses import dataclass, replace
@@ -300,8 +299,6 @@ def _end(proc) -> None:
     proc.join()
 
 
-def stderr_log(text: str) -> None:
-    print(text, file=sys.stderr, flush=True)
 
 
 # ---------------------------------------------------------------------------------------------
