@@ -34,14 +34,21 @@ class _Parser(argparse.ArgumentParser):
         raise FlagError(self.prog.split()[-1], message)
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"found {text!r}, expected an integer ≥ 1") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"found {value}, expected an integer ≥ 1")
-    return value
+def _int_at_least(minimum: int):
+    """An argparse type: an integer ≥ ``minimum``, errors in the one-line form."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"found {text!r}, expected an integer ≥ {minimum}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"found {value}, expected an integer ≥ {minimum}")
+        return value
+    return parse
+
+
+_positive_int = _int_at_least(1)
+_nonnegative_int = _int_at_least(0)
 
 
 def _choice(choices):
@@ -272,16 +279,6 @@ def _plan_split(args, problem) -> int:
           f"predicted V_integral={plan['predicted_V_integral']:.1f} solver=osqp ({plan['solver']['solves']} solves) "
           f"-> {args.out}")
     return 0
-
-
-def _nonnegative_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"found {text!r}, expected an integer ≥ 0") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"found {value}, expected an integer ≥ 0")
-    return value
 
 
 def cmd_compare(args) -> int:

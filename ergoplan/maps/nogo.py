@@ -608,18 +608,22 @@ def waypoints(path, v_max: float, obstacles=None, pull: bool = True) -> np.ndarr
 # ---------------------------------------------------------------------------------------------
 # problem-level checks
 # ---------------------------------------------------------------------------------------------
+def check_starts_free(starts: np.ndarray, inside: np.ndarray, source: str) -> None:
+    """ProblemError naming ``agents.start[j]`` for the first start ``inside`` a zone."""
+    if inside.any():
+        j = int(np.flatnonzero(inside)[0])
+        raise ProblemError(source, f"agents.start[{j + 1}]",
+                           f"found the start ({starts[j, 0]:g}, {starts[j, 1]:g}) inside a no-go zone, "
+                           f"expected a start outside every zone")
+
+
 def check_nogo(space: FreeSpace, hole_masks, starts, nogo: NoGo | None = None, source: str = "",
                field: str = "nogo") -> None:
     """ProblemError if a start lies in a zone (``agents.start[j]``), a zone covers every cell of a hole,
     or a hole cannot be reached from any start (``field``)."""
     starts = np.asarray(starts, dtype=float).reshape(-1, 2)
     if nogo is not None and len(nogo):
-        inside = nogo.contains(starts)
-        if inside.any():
-            j = int(np.flatnonzero(inside)[0])
-            raise ProblemError(source, f"agents.start[{j + 1}]",
-                               f"found the start ({starts[j, 0]:g}, {starts[j, 1]:g}) inside a no-go zone, "
-                               f"expected a start outside every zone")
+        check_starts_free(starts, nogo.contains(starts), source)
     for i, mask in enumerate(hole_masks, start=1):
         mask = np.asarray(mask, dtype=bool)
         if not (mask & ~space.fine_blocked).any():

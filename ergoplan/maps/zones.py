@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .nogo import FreeSpace, NoGo, check_nogo, string_pull, waypoints
+from .nogo import FreeSpace, NoGo, check_nogo, check_starts_free, string_pull, waypoints
 
 
 @dataclass(frozen=True, eq=False)
@@ -117,13 +117,7 @@ class Zones:
         """ProblemError if a start is in a zone, a zone covers a hole or cuts it off from every start."""
         starts = np.asarray(starts, dtype=float).reshape(-1, 2)
         if self.raster_blocked is not None:
-            inside = self.contains(starts)
-            if inside.any():
-                from ..errors import ProblemError
-                j = int(np.flatnonzero(inside)[0])
-                raise ProblemError(source, f"agents.start[{j + 1}]",
-                                   f"found the start ({starts[j, 0]:g}, {starts[j, 1]:g}) inside a no-go zone, "
-                                   f"expected a start outside every zone")
+            check_starts_free(starts, self.contains(starts), source)
         check_nogo(self.space, hole_masks, starts, self.nogo, source, field)
 
 
