@@ -22,7 +22,8 @@ from .mission import Mission
 
 def make_schedule(name: str, problem: Problem, grid: Grid, n_agents: int, steps: int, *,
                   mode: str = "theorem1", look_ahead: bool = True, split: bool = False, **options):
-    """The schedule ``name`` (None for "none"); ``options`` are PlanSettings fields of the planned one.
+    """The schedule ``name`` (None for "none"); ``options`` are PlanSettings or LookAheadSettings fields
+    of the planned one.
     ``split``: each agent its own hole schedule."""
     if split:
         from ..schedule.split import make_split_schedule
@@ -68,7 +69,8 @@ def simulate(problem: Problem, *, schedule: str = "greedy", motion: str = "paper
     ``steps`` (K) and ``agents`` (N, the first N starts) default to the problem file's (run.steps,
     agents.team). ``split``: each agent its own target hole and visits (default: the paper's whole
     team). ``mode`` (theorem1 | free) and ``look_ahead`` apply to the planned schedule;
-    ``schedule_options`` are further PlanSettings fields of it, ``motion_options`` MPCConfig fields.
+    ``schedule_options`` are further PlanSettings / rollout.LookAheadSettings fields of it, ``motion_options``
+    MPCMotion options.
     The SMC peer (``motion="smc"``) has no schedule; ``schedule`` is then ignored and reported as "none".
     ``progress``: a tqdm bar on stderr (default: when stderr is a terminal). ``ledger_class`` swaps
     the density core for a drop-in reimplementation (the benchmark's numpy baseline).
