@@ -108,7 +108,8 @@ def run_jobs(fn, jobs: list[Job], done, *, workers: int | None = None, scheduler
         if workers is not None:
             with _starting_workers() as started:
                 cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                                       dashboard_address=None, silence_logs=logging.ERROR)
+                                       # ":0": a free port (None does not disable it, and a busy 8787 warns)
+                                       dashboard_address=":0", silence_logs=logging.ERROR)
                 started.append(cluster)
             stack.callback(_close, cluster)
             client = _connect(cluster, CONNECT_SECONDS)
