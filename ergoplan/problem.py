@@ -253,8 +253,8 @@ class SMCSettings:
 class MPCSettings:
     """Team MPC: horizon (steps), minimum agent separation (grid units, 0 = off), control penalty
     weight (dimensionless, relative to the ledger cost), cost-map window half-width (grid units, 0 = auto).
-    The default horizon, 6, keeps a 10,000-step run of the paper problem within ~2 minutes on 2 cores
-    (the NLP's overlap terms grow as (H·N)²)."""
+    The NLP's overlap terms grow as (H·N)², so the horizon is what sets an MPC run's cost (the README's
+    measured figures give the default's)."""
 
     horizon: int = 6
     separation: float = 0.0
