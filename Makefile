@@ -21,7 +21,7 @@ test-all: install
 	$(BIN)/python -m pytest -q -m ''
 
 report: install
-	$(BIN)/ergoplan report problems/paper_4holes.toml --split on --out reports/paper_4holes.pdf
+	$(BIN)/ergoplan report problems/paper_4holes.toml --out reports/paper_4holes.pdf
 	$(BIN)/ergoplan sweep problems/paper_fig4.sweep.toml --workers 2 --out reports/fig4
 
 bench: install
