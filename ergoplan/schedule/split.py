@@ -233,22 +233,21 @@ class PlannedSplitSchedule:
         r, n = self.allocation(ledger, k)
         m = self.grid.n_holes
         have = np.bincount(targets, minlength=m + 1)[1:]
-        movable = []
+        movable = []   # (agent, whether only the dwell cap lets it leave)
         for j, t in enumerate(tracker.agents):
             if not t.all_arrived or have[t.target - 1] <= n[t.target - 1]:
                 continue
-            capped = k - t.team_arrive + 1 >= self.max_dwell
-            if self.mode == "free" or t.theorem1_holds(k) or capped:
-                movable.append(j)
+            free = self.mode == "free" or t.theorem1_holds(k)
+            if free or k - t.team_arrive + 1 >= self.max_dwell:
+                movable.append((j, not free))
         want = np.repeat(np.arange(1, m + 1), np.maximum(n - have, 0))
         if not movable or not len(want):
             return {}
-        cost = np.array([[self.transit[targets[j] - 1, h - 1] for h in want] for j in movable])
+        cost = np.array([[self.transit[targets[j] - 1, h - 1] for h in want] for j, _ in movable])
         rows, cols = linear_sum_assignment(cost)
         leaves = {}
         for a, b in zip(rows, cols):
-            j, t = movable[a], tracker.agents[movable[a]]
-            capped = k - t.team_arrive + 1 >= self.max_dwell and not (self.mode == "free" or t.theorem1_holds(k))
+            j, capped = movable[a]
             leaves[j] = Departure(int(want[b]), self.passes[j] // m, capped=capped)
             self.passes[j] += 1
         if leaves:
