@@ -50,7 +50,7 @@ class Grid:
     rho_star: np.ndarray       # (nx, ny) ρ* at cell centres, Σ ρ*·dA = 1
     hole_mask: np.ndarray      # (nx·ny,) uint64 bit mask of hole membership
     hole_ptr: np.ndarray       # (m+1,) CSR offsets into hole_cells
-    hole_cells: np.ndarray     # flat indices of each hole's cells, hole by hole
+    hole_cells: np.ndarray     # flat indices of each hole's cells, hole by hole, ascending within a hole
     hole_target: np.ndarray    # (m,) ∫_{X_i} ρ* (mass)
     omega2_target: float       # ∫_{Ω2} ρ* (mass)
     means: np.ndarray          # (m, 2) hole centres

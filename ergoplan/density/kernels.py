@@ -281,18 +281,83 @@ def grad_phi_at(S, rs, M, px, py, lx, ly, res, nx, ny):
 
 
 @njit(cache=True, nogil=True)
-def nearest_deficit(S, rs, M, cells, px, py, lx, ly, res, ny):
-    """Nearest cell centre among ``cells`` with φ_k < 0 (eq. 11); (nan, nan) if there is none."""
-    best = np.inf
-    bx = np.nan
-    by = np.nan
-    for c in cells:
+def _deficit_scan(S, rs, M, cells, lo, hi, px, py, lx, ly, res, ny, best):
+    """Scan ``cells[lo:hi]`` in order; ``best`` = [d², x, y, found] is updated on a strictly nearer cell,
+    so among equal distances the first cell (the lowest index, ``cells`` being ascending) wins."""
+    for t in range(lo, hi):
+        c = cells[t]
         if S[c] < M * rs[c]:
             cx = lx + (c // ny + 0.5) * res
             cy = ly + (c % ny + 0.5) * res
             d2 = (cx - px) ** 2 + (cy - py) ** 2
-            if d2 < best:
-                best = d2
-                bx = cx
-                by = cy
-    return bx, by
+            if d2 < best[0]:
+                best[0] = d2
+                best[1] = cx
+                best[2] = cy
+                best[3] = 1.0
+
+
+@njit(cache=True, nogil=True)
+def nearest_deficit(S, rs, M, cells, px, py, lx, ly, res, ny):
+    """Nearest cell centre among ``cells`` with φ_k < 0 (eq. 11); (nan, nan) if there is none. Among
+    cells at the same distance the lowest flat index wins. ``cells`` are flat indices ``ix·ny + iy``,
+    strictly ascending (as Grid builds them).
+
+    The result is that of scanning every cell, found in growing windows of the cells around the
+    agent's: in a window of columns [a, b] × rows [r0, r1] each column's hole cells are one contiguous
+    run of ``cells`` (binary search). A cell outside the window lies beyond one of its sides, whose
+    centre line is at least ``gap`` away (e.g. columns < a: centre x ≤ lx + (a − ½)·res), so once the
+    best found is nearer than the least gap (less a rounding margin) no cell outside can beat or tie it.
+    The search ends with a plain scan once the window spans all of the hole's columns."""
+    n = cells.shape[0]
+    best = np.empty(4)
+    best[0] = np.inf
+    best[1] = np.nan
+    best[2] = np.nan
+    best[3] = 0.0
+    if n == 0:
+        return np.nan, np.nan
+    ix_lo = cells[0] // ny
+    ix_hi = cells[n - 1] // ny
+    ux = (px - lx) / res
+    uy = (py - ly) / res
+    if not (math.isfinite(ux) and math.isfinite(uy)):
+        _deficit_scan(S, rs, M, cells, 0, n, px, py, lx, ly, res, ny, best)
+        return best[1], best[2]
+    # the agent's cell, clamped to the hole's columns and the grid's rows (before int: ux may be huge)
+    ax = int(math.floor(min(max(ux, float(ix_lo)), float(ix_hi))))
+    ay = int(math.floor(min(max(uy, 0.0), float(ny - 1))))
+    # absolute rounding margin on coordinates (grid units): far above the few ulps of the centres
+    err = 1e-12 * (abs(lx) + abs(ly) + abs(px) + abs(py) + (ix_hi + ny + 2) * res)
+    w = 4
+    while True:
+        a, b = max(ax - w, ix_lo), min(ax + w, ix_hi)
+        if a == ix_lo and b == ix_hi:
+            break
+        r0, r1 = max(ay - w, 0), min(ay + w, ny - 1)
+        best[0] = np.inf
+        best[3] = 0.0
+        lo = np.searchsorted(cells, a * ny + r0)
+        for ix in range(a, b + 1):
+            lo = lo + np.searchsorted(cells[lo:], ix * ny + r0)
+            hi = lo + np.searchsorted(cells[lo:], ix * ny + r1 + 1)
+            _deficit_scan(S, rs, M, cells, lo, hi, px, py, lx, ly, res, ny, best)
+            lo = hi
+        if best[3] != 0.0:
+            gap = np.inf   # the least distance from the agent to a cell centre outside the window
+            if a > ix_lo:
+                gap = min(gap, px - (lx + (a - 0.5) * res))
+            if b < ix_hi:
+                gap = min(gap, lx + (b + 1.5) * res - px)
+            if r0 > 0:
+                gap = min(gap, py - (ly + (r0 - 0.5) * res))
+            if r1 < ny - 1:
+                gap = min(gap, ly + (r1 + 1.5) * res - py)
+            gap -= err
+            if gap > 0.0 and best[0] < gap * gap * (1.0 - 1e-9):
+                return best[1], best[2]
+        w *= 2
+    best[0] = np.inf
+    best[3] = 0.0
+    _deficit_scan(S, rs, M, cells, 0, n, px, py, lx, ly, res, ny, best)
+    return best[1], best[2]
