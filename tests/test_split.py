@@ -10,7 +10,7 @@ import pytest
 from conftest import ROOT, Oracle, assert_one_line_error, small_problem_text
 from ergoplan.cli import main
 from ergoplan.problem import parse_problem
-from ergoplan.schedule.split import AllocationQP, assign_first_holes, next_hole
+from ergoplan.schedule.split import AllocationQP, assign_first_holes, next_hole, rebalance
 from ergoplan.sim import simulate
 
 # two holes far apart, one agent starting in each: both are in their own hole from step 0
@@ -95,7 +95,7 @@ def test_one_agent_split_runs_to_completion(tiny_problem):
 
 @pytest.mark.parametrize("mode", ["theorem1", "free"])
 def test_planned_split_meets_theorem1_per_agent(tiny_problem, mode):
-    tr = simulate(tiny_problem, schedule="planned", mode=mode, split=True, agents=3, steps=400, progress=False)
+    tr = simulate(tiny_problem, schedule="planned", mode=mode, split=True, agents=3, steps=800, progress=False)
     done = [v for v in tr.visits if v.complete]
     assert len(done) >= 3
     if mode == "theorem1":
@@ -192,3 +192,16 @@ def test_split_plan_is_feasible_and_meets_theorem1(problem_file, tmp_path, mode,
                 if mode == "theorem1":
                     assert v["theorem1_ok"]
     assert 0 < plan["predicted_V_integral"] < 2 * 601
+
+
+def test_rebalance_moves_one_agent_at_a_time_while_it_helps():
+    # r = (0.6, 2.4) with all three agents in hole 1: two move (|have − r| sums 4.8 → 2.8 → 0.8), the
+    # third would raise it (0.8 → 1.2); the capped agent is the one kept
+    moves = rebalance(np.array([0.6, 2.4]), np.array([3, 0]), {1: [(0, False), (1, True), (2, False)]})
+    assert moves == [(0, 2, False), (2, 2, False)]
+    # a move that would not lower Σ|have − r| is not made: r = (1.6, 1.4) with (2, 1) (0.8 → 1.2)
+    assert rebalance(np.array([1.6, 1.4]), np.array([2, 1]), {1: [(0, False), (1, False)]}) == []
+    # but from (2, 1) with r = (1.45, 1.55) one agent moves (1.1 → 0.9)
+    assert rebalance(np.array([1.45, 1.55]), np.array([2, 1]), {1: [(0, False), (1, False)]}) == [(0, 2, False)]
+    # only movable agents move: hole 2 has the surplus but nobody there may leave
+    assert rebalance(np.array([2.0, 1.0]), np.array([1, 2]), {1: [(0, False)]}) == []

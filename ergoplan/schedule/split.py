@@ -167,26 +167,59 @@ class AllocationQP:
         return n
 
 
+def rebalance(r: np.ndarray, have: np.ndarray, movable: dict[int, list]) -> list[tuple[int, int, bool]]:
+    """The planned split's moves, one agent at a time: from the hole of largest surplus have_i − r_i (among
+    holes with a movable agent) to the hole of largest shortfall r_i − have_i, while the move lowers
+    Σ_i |have_i − r_i| (surplus + shortfall > 1). ``r`` (m,) relaxed agents per hole, ``have`` (m,) agents
+    there or on the way, ``movable`` 1-based hole → [(agent, capped)] (consumed; an agent not capped leaves
+    first, then the lower index). Returns [(agent, 1-based hole, capped)]."""
+    have = np.asarray(have, dtype=float).copy()
+    moves = []
+    while movable:
+        a = max(movable, key=lambda h: (have[h - 1] - r[h - 1], -h))
+        short = r - have
+        short[a - 1] = -np.inf
+        b = int(np.argmax(short)) + 1
+        if (have[a - 1] - r[a - 1]) + (r[b - 1] - have[b - 1]) <= 1.0:
+            break
+        group = movable[a]
+        j, capped = min(group, key=lambda jc: (jc[1], jc[0]))
+        group.remove((j, capped))
+        if not group:
+            del movable[a]
+        moves.append((j, b, capped))
+        have[a - 1] -= 1
+        have[b - 1] += 1
+    return moves
+
+
 class PlannedSplitSchedule:
     """The planned split: at every event (an agent's arrival or departure) and every ``replan_every``
     steps, the allocation QP (``AllocationQP``) is re-solved from the measured ledger over a window of
-    ``window`` steps (or what is left of the horizon), rounded to integer agents per hole, and the agents
-    are re-assigned to match: agents of a hole that holds more than its count and may leave — arrived, and
-    in ``theorem1`` mode past their own Theorem 1 bound — go to the holes that hold fewer, matched by the
-    transit steps between the hole means (linear_sum_assignment). Agents in transit keep their target.
-    The first holes are the rounded allocation matched to the starts."""
+    T = max(``window``, ``window_fraction``·k) steps (or what is left of the horizon) — the window grows
+    with the mission, so a late imbalance of a few deposits does not move whole agents — and agents are
+    re-assigned one at a time: an agent of the hole of largest surplus (agents there − r_i) goes to the
+    hole of largest shortfall (r_i − agents there or on the way) while that move lowers Σ_i |agents_i − r_i|,
+    i.e. while surplus + shortfall > 1 (what rounding r to integers would move, without rounding's flips
+    between two holes near a half). An agent may leave only once it has arrived, its hole holds at least
+    its share of ρ* (signed deficit ≤ 0, ``at_share``; without it eight agents over four holes churn), and
+    in ``theorem1`` mode its own Theorem 1 bound holds (or at ``max_dwell``, ``capped``). Agents in
+    transit keep their target. The first holes are the rounded allocation matched to the starts by distance
+    (linear_sum_assignment)."""
 
     name = "planned"
     split = True
 
     def __init__(self, grid, n_agents: int, steps: int, v_max: float, mass_cov, mode: str = "theorem1", *,
-                 window: int = 400, replan_every: int = 10, max_dwell: int = 2000):
+                 window: int = 400, window_fraction: float = 0.5, replan_every: int = 10,
+                 at_share: bool = True, max_dwell: int = 2000):
         from ..options import MODES, check_choice
         from .plan.calibration import fill_efficiency_prior
 
         check_choice("--mode", mode, MODES)
         self.grid, self.N, self.K, self.mode = grid, int(n_agents), int(steps), mode
         self.v_max, self.window, self.replan_every, self.max_dwell = float(v_max), int(window), int(replan_every), int(max_dwell)
+        self.window_fraction, self.at_share = float(window_fraction), bool(at_share)
         self.qp = AllocationQP(grid.hole_target, fill_efficiency_prior(grid, mass_cov), n_agents)
         d = np.linalg.norm(grid.means[:, None, :] - grid.means[None, :, :], axis=2)
         self.transit = d / self.v_max
@@ -205,7 +238,7 @@ class PlannedSplitSchedule:
 
     def allocation(self, ledger, k: int) -> tuple[np.ndarray, np.ndarray]:
         """(r, counts) of the allocation QP at step k on the measured ledger."""
-        T = max(1, min(self.window, self.K - k))
+        T = max(1, min(max(self.window, int(self.window_fraction * k)), self.K - k))   # steps
         Z = ledger.hole_masses() * ledger.M            # deposits each hole holds
         r = self.qp.solve(Z, T, self.N * (k + T + 1))
         return r, self.qp.counts(r)
@@ -223,8 +256,6 @@ class PlannedSplitSchedule:
         return holes
 
     def decide(self, k: int, ledger, tracker) -> dict[int, Departure]:
-        from scipy.optimize import linear_sum_assignment
-
         targets, in_hole = tracker.target, tracker.in_hole
         event = (tuple(targets), tuple(in_hole))
         if event == self._events and k - self._last < self.replan_every:
@@ -233,22 +264,18 @@ class PlannedSplitSchedule:
         r, n = self.allocation(ledger, k)
         m = self.grid.n_holes
         have = np.bincount(targets, minlength=m + 1)[1:]
-        movable = []   # (agent, whether only the dwell cap lets it leave)
+        movable: dict[int, list] = {}   # hole → [(agent, whether only the dwell cap lets it leave)]
         for j, t in enumerate(tracker.agents):
-            if not t.all_arrived or have[t.target - 1] <= n[t.target - 1]:
+            if not t.all_arrived:
                 continue
+            if self.at_share and ledger.hole_deficit(t.target) > 0.0:
+                continue   # its hole still holds less than its share of ρ*
             free = self.mode == "free" or t.theorem1_holds(k)
             if free or k - t.team_arrive + 1 >= self.max_dwell:
-                movable.append((j, not free))
-        want = np.repeat(np.arange(1, m + 1), np.maximum(n - have, 0))
-        if not movable or not len(want):
-            return {}
-        cost = np.array([[self.transit[targets[j] - 1, h - 1] for h in want] for j, _ in movable])
-        rows, cols = linear_sum_assignment(cost)
+                movable.setdefault(t.target, []).append((j, not free))
         leaves = {}
-        for a, b in zip(rows, cols):
-            j, capped = movable[a]
-            leaves[j] = Departure(int(want[b]), self.passes[j] // m, capped=capped)
+        for j, hole, capped in rebalance(r, have, movable):
+            leaves[j] = Departure(hole, self.passes[j] // m, capped=capped)
             self.passes[j] += 1
         if leaves:
             self.allocations.append({"k": k, "r": [float(x) for x in r], "counts": [int(x) for x in n]})
@@ -266,8 +293,9 @@ class _ModelLedger:
     """The region-mass model in the ledger's place: deposits Z_i per hole (an in-hole deposit lands in
     its hole with share η_i, the rest, and every transit deposit, in Ω_1)."""
 
-    def __init__(self, n_holes: int):
-        self.Z = np.zeros(n_holes)
+    def __init__(self, hole_target: np.ndarray):
+        self.target = np.asarray(hole_target, dtype=float)
+        self.Z = np.zeros(len(self.target))
         self.M = 0.0
 
     def hole_masses(self) -> np.ndarray:
@@ -275,6 +303,10 @@ class _ModelLedger:
 
     def omega2_mass(self) -> float:
         return float(self.Z.sum() / self.M)
+
+    def hole_deficit(self, hole: int) -> float:
+        """The 1-based hole's signed deficit t_i − Z_i/M (mass)."""
+        return float(self.target[hole - 1] - self.Z[hole - 1] / self.M)
 
 
 class _ModelAgent:
@@ -331,7 +363,7 @@ def solve_split_plan(problem, grid, n_agents: int, steps: int, mode: str = "theo
         return int(round(transit_deposits(np.asarray(point)[None], grid.means[hole - 1],
                                           grid.hole_inv_cov[hole - 1], grid.radius, v_max)))
 
-    model = _ModelLedger(m)
+    model = _ModelLedger(grid.hole_target)
     model.M = float(n_agents)
     first = sched.first_hole(_FirstLedger(grid), starts)
     agents = [_ModelAgent(int(h), 0, transit(starts[j], int(h)), 0.0) for j, h in enumerate(first)]
