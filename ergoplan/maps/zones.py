@@ -1,5 +1,8 @@
 """No-go zones on a problem's grid: the blocked cells, the exact obstacles, the free space, the hard
-step check every step passes through (``Zones.constrain``) and the free-path transit lengths.
+step check every step passes through (``Zones.constrain``), the free-path transit lengths, and what
+the motions that steer round zones themselves read: a step's first contact and the boundary's normal
+there (``Zones.first_contact``, the SMC's reflection) and the zones as convex pieces
+(``convex_pieces``, the MPC's half-plane constraints).
 
 Obstacles are the ``[[nogo]]`` polygons (exact, closed sets) and the cells a no-go raster mask blocks
 (their squares; each segment sampled every 1/8 cell). A step is
@@ -88,6 +91,29 @@ class Zones:
                 lo = mid
         return p + lo * (q - p)
 
+    def first_contact(self, p, q):
+        """Where the step p→q first meets a zone: ``(t, n)``, the contact p + t·(q − p) (t ∈ [0, 1]) and
+        the boundary's unit normal there pointing back to p's side; None if the step is free. A
+        polygon edge gives its own normal; a raster-blocked square the normal of the face crossed
+        (the step's fraction bisected on the sampled test). A step that meets a zone only along an
+        edge (collinear) or at a sampled corner sliver gets n = −(q − p)/|q − p| (straight back)."""
+        p, q = np.asarray(p, dtype=float), np.asarray(q, dtype=float)
+        if not self.segments_blocked(p[None], q[None])[0]:
+            return None
+        r = q - p
+        best = None
+        if self.nogo is not None and len(self.nogo.a):
+            best = _edge_contact(p, r, self.nogo.a, self.nogo.b)
+        if self.raster_blocked is not None and self.raster_blocked.any() and \
+                _squares_blocked(self.space, self.raster_blocked, p[None], q[None])[0]:
+            hit = _square_contact(self.space, self.raster_blocked, p, r)
+            if best is None or hit[0] < best[0]:
+                best = hit
+        if best is None:
+            length = float(np.hypot(*r))
+            return 0.0, (-r / length if length > 0 else np.zeros(2))
+        return best
+
     def constrain(self, pos: np.ndarray, proposed: np.ndarray) -> np.ndarray:
         """``proposed`` (N, 2) with every blocked step p→q shortened to just before the zone."""
         hit = self.segments_blocked(pos, proposed)
@@ -137,6 +163,156 @@ def _squares_blocked(space: FreeSpace, raster_blocked, p0, p1) -> np.ndarray:
     ix = np.minimum(np.maximum(q[:, 0], 0), space.fine_shape[0] - 1)
     iy = np.minimum(np.maximum(q[:, 1], 0), space.fine_shape[1] - 1)
     return np.bincount(seg, weights=raster_blocked[ix, iy], minlength=m) > 0
+
+
+def _edge_contact(p, r, a, b):
+    """First crossing of p + t·r (t ∈ [0, 1]) with an edge a–b, not parallel to it: (t, unit normal
+    of that edge toward p), or None."""
+    s = b - a
+    denom = r[0] * s[:, 1] - r[1] * s[:, 0]
+    ap = a - p
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (ap[:, 0] * s[:, 1] - ap[:, 1] * s[:, 0]) / denom
+        u = (ap[:, 0] * r[1] - ap[:, 1] * r[0]) / denom
+    ok = (denom != 0) & (t >= 0) & (t <= 1) & (u >= 0) & (u <= 1)
+    if not ok.any():
+        return None
+    k = int(np.flatnonzero(ok)[np.argmin(t[ok])])
+    n = np.array([-s[k, 1], s[k, 0]]) / math.hypot(s[k, 0], s[k, 1])
+    if float(n @ (p - a[k])) < 0:
+        n = -n
+    return float(t[k]), n
+
+
+def _square_contact(space: FreeSpace, raster_blocked, p, r):
+    """First contact of p + t·r with the raster-blocked squares (bisection on the sampled test) and
+    the normal of the face crossed there: (t, n)."""
+    lo, hi = 0.0, 1.0
+    for _ in range(50):
+        mid = 0.5 * (lo + hi)
+        if _squares_blocked(space, raster_blocked, p[None], (p + mid * r)[None])[0]:
+            hi = mid
+        else:
+            lo = mid
+    before = np.floor((p + lo * r - space.lower) / space.fine_cell)
+    after = np.floor((p + hi * r - space.lower) / space.fine_cell)
+    n = np.where(before != after, -np.sign(r), 0.0)
+    norm = float(np.hypot(*n))
+    if norm == 0:                                    # a sampled corner sliver: straight back
+        return lo, -r / float(np.hypot(*r))
+    return lo, n / norm
+
+
+def convex_pieces(zones: Zones) -> list[np.ndarray]:
+    """Convex polygons, each (n, 2) counter-clockwise, whose union is every zone: a convex [[nogo]]
+    polygon as it is, a concave one as its ear-clipping triangles merged across their diagonals while
+    the union stays convex (Hertel–Mehlhorn: at most four times the fewest pieces); a raster mask's
+    blocked cells as rectangles (runs of cells along x, merged with the same run in the next rows)."""
+    out: list[np.ndarray] = []
+    if zones.nogo is not None:
+        for poly in zones.nogo.polygons:
+            out.extend(_convex_decomposition(poly))
+    if zones.raster_blocked is not None and zones.raster_blocked.any():
+        cell, lower = zones.space.fine_cell, zones.space.lower
+        for x0, x1, y0, y1 in _rectangles(zones.raster_blocked):
+            lo = lower + np.array([x0, y0]) * cell
+            hi = lower + np.array([x1, y1]) * cell
+            out.append(np.array([[lo[0], lo[1]], [hi[0], lo[1]], [hi[0], hi[1]], [lo[0], hi[1]]]))
+    return out
+
+
+def _signed_area(poly: np.ndarray) -> float:
+    x, y = poly[:, 0], poly[:, 1]
+    return 0.5 * float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
+
+
+def _is_convex(poly: np.ndarray) -> bool:
+    """Counter-clockwise polygon with no reflex vertex (collinear vertices allowed)."""
+    d = np.roll(poly, -1, axis=0) - poly
+    turn = d[:, 0] * np.roll(d, -1, axis=0)[:, 1] - d[:, 1] * np.roll(d, -1, axis=0)[:, 0]
+    return bool(np.all(turn >= -1e-12 * max(float(np.abs(poly).max()), 1.0) ** 2))
+
+
+def _convex_decomposition(poly: np.ndarray) -> list[np.ndarray]:
+    pts = np.asarray(poly, dtype=float)
+    if _signed_area(pts) < 0:
+        pts = pts[::-1]
+    if _is_convex(pts):
+        return [pts.copy()]
+    # ear clipping on vertex indices (a simple polygon always has an ear)
+    idx = list(range(len(pts)))
+    triangles = []
+    while len(idx) > 3:
+        for k in range(len(idx)):
+            i, j, l = idx[k - 1], idx[k], idx[(k + 1) % len(idx)]
+            a, b, c = pts[i], pts[j], pts[l]
+            if (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0]) <= 0:
+                continue                              # reflex or flat: not an ear
+            others = [m for m in idx if m not in (i, j, l)]
+            if others and _in_triangle(pts[others], a, b, c).any():
+                continue
+            triangles.append([i, j, l])
+            del idx[k]
+            break
+        else:                                         # numerically degenerate: cut anyway
+            triangles.append(idx[-1:] + idx[:2])
+            del idx[0]
+    triangles.append(idx)
+    # Hertel–Mehlhorn: drop a diagonal while the two pieces it separates form a convex polygon
+    pieces = [list(t) for t in triangles]
+    merged = True
+    while merged:
+        merged = False
+        for u in range(len(pieces)):
+            for v in range(u + 1, len(pieces)):
+                joined = _join(pieces[u], pieces[v])
+                if joined is not None and _is_convex(pts[joined]):
+                    pieces[u] = joined
+                    del pieces[v]
+                    merged = True
+                    break
+            if merged:
+                break
+    return [pts[p].copy() for p in pieces]
+
+
+def _in_triangle(q: np.ndarray, a, b, c) -> np.ndarray:
+    """Points q (n, 2) inside or on the counter-clockwise triangle a, b, c."""
+    def side(p0, p1):
+        return (p1[0] - p0[0]) * (q[:, 1] - p0[1]) - (p1[1] - p0[1]) * (q[:, 0] - p0[0])
+    return (side(a, b) >= 0) & (side(b, c) >= 0) & (side(c, a) >= 0)
+
+
+def _join(u: list, v: list):
+    """Two counter-clockwise index cycles sharing one edge (i→j in u, j→i in v) as one cycle, or None."""
+    for k in range(len(u)):
+        i, j = u[k], u[(k + 1) % len(u)]
+        for m in range(len(v)):
+            if v[m] == j and v[(m + 1) % len(v)] == i:
+                # u from j round to i, then v's vertices strictly between i and j
+                ru = u[k + 1:] + u[:k + 1]                   # starts at j, ends at i
+                rv = v[m + 1:] + v[:m + 1]                   # starts at i, ends at j
+                return ru + rv[1:-1]
+    return None
+
+
+def _rectangles(blocked: np.ndarray) -> list[tuple[int, int, int, int]]:
+    """Blocked cells [ix, iy] as rectangles (x0, x1, y0, y1) of cell indices, x1/y1 exclusive."""
+    out = []
+    open_runs: dict[tuple[int, int], int] = {}        # (x0, x1) → first row
+    ny = blocked.shape[1]
+    for iy in range(ny + 1):
+        runs = set()
+        if iy < ny:
+            col = np.concatenate([[False], blocked[:, iy], [False]])
+            edges = np.flatnonzero(col[1:] != col[:-1])
+            runs = {(int(a), int(b)) for a, b in zip(edges[::2], edges[1::2])}
+        for run in list(open_runs):
+            if run not in runs:
+                out.append((run[0], run[1], open_runs.pop(run), iy))
+        for run in runs:
+            open_runs.setdefault(run, iy)
+    return out
 
 
 class TransitGuide:

@@ -37,6 +37,15 @@ component exactly 0 there and could never leave it. A step that would cross a wa
 back (reflected) — the mirror image under which the cosine basis is even. Reflection only shortens
 the displacement (|step| ≤ v_max) and keeps x ∈ U.
 
+No-go zones (``grid.zones``) are walls too: a step p → q that would end in or cross a zone is folded
+back off the boundary where it first meets it (q mirrored in the line through the contact point c with
+the boundary's normal n, q ← q − 2((q − c)·n)n, then the domain walls again), up to ``_BOUNCES`` times;
+for a convex zone one fold already clears it (p and the mirrored q lie on the free side of the edge's
+line). A fold never lengthens the step (|q' − p| ≤ |c − p| + |q − c|). A step still blocked after the
+folds (a corner of a concave zone, say) is shortened to just before the zone (``zones.clip``), the same
+guard the simulator applies to every motion; ``stats`` counts both (``smc_zone_reflections``,
+``smc_zone_clips``).
+
 Cost per step: O(K²·N) numpy, no BLAS (einsum without ``optimize``), so results do not depend on the
 BLAS thread count of the process (a Dask worker and the CLI give bit-identical runs).
 """
@@ -45,6 +54,10 @@ from __future__ import annotations
 import math
 
 import numpy as np
+
+#: folds off no-go zones tried per blocked step before it is shortened instead
+_BOUNCES = 4
+
 
 class CosineBasis:
     """The normalised cosine basis f_k on the rectangle [lower, upper] with ``modes`` modes per axis.
@@ -131,6 +144,9 @@ class SMCMotion:
         self.C = np.zeros_like(self.phi)   # Σ_{i<t} Σ_j f_k(x_j^i)
         self.t = 0                         # deposits per agent included in C
         self._last: np.ndarray | None = None
+        self.zones = getattr(grid, "zones", None)   # maps.zones.Zones or None
+        self.zone_reflections = 0          # agent-steps folded back off a zone
+        self.zone_clips = 0                # agent-steps the folds could not free: shortened to the zone
 
     @property
     def coefficients(self) -> np.ndarray:
@@ -159,7 +175,34 @@ class SMCMotion:
         live = norm > 0.0
         move[live] = -self._step_len * B[live] / norm[live, None]
         out = _reflect(positions + move, self.grid.lower, self.grid.upper)
+        if self.zones is not None:
+            out = self._off_zones(positions, out)
         self._last = out
+        return out
+
+    def _off_zones(self, positions: np.ndarray, proposed: np.ndarray) -> np.ndarray:
+        """``proposed`` with every step that ends in or crosses a zone folded back off it (module
+        docstring), or shortened to just before it when the folds do not free it."""
+        zones, lower, upper = self.zones, self.grid.lower, self.grid.upper
+        blocked = zones.segments_blocked(positions, proposed)
+        if not blocked.any():
+            return proposed
+        out = proposed.copy()
+        for j in np.flatnonzero(blocked):
+            p, q = positions[j], out[j]
+            self.zone_reflections += 1
+            for _ in range(_BOUNCES):
+                hit = zones.first_contact(p, q)
+                if hit is None:
+                    break
+                t, n = hit
+                c = p + t * (q - p)
+                q = _reflect((q - 2.0 * float((q - c) @ n) * n)[None], lower, upper)[0]
+            else:
+                if zones.segments_blocked(p[None], q[None])[0]:
+                    self.zone_clips += 1
+                    q = zones.clip(p, q)
+            out[j] = q
         return out
 
     def stats(self) -> dict:
@@ -170,6 +213,9 @@ class SMCMotion:
             if self._last is not None:
                 C, t = C + self.basis.sum_values(self._last), t + 1
             out["smc_metric"] = self.basis.metric(C / (self.n_agents * t), self.phi)
+        if self.zones is not None:
+            out["smc_zone_reflections"] = self.zone_reflections
+            out["smc_zone_clips"] = self.zone_clips
         return out
 
 
