@@ -15,7 +15,10 @@ class MPCConfig:
     (sqpmethod + osqp, ipopt when it fails) or "ipopt"; max_iter: solver iterations per solve; seed_every:
     try the deficit seed at least every this many steps (0 = only when the plan needs it); shortcut: skip
     the solver in far transit; lookahead: value deposits over their memory until the hole's next visit
-    (see ``MPCMotion._counts``), not only at the horizon's counts.
+    (see ``MPCMotion._counts``), not only at the horizon's counts. zone_slots: half-plane constraints
+    per agent and stage against that many nearest convex pieces of the no-go zones (0 = none: a
+    problem without zones gets exactly the NLP it had before); zone_margin: how far every planned
+    position stays from a zone's supporting line (grid units, > 0 with zone slots).
     """
 
     horizon: int
@@ -28,6 +31,8 @@ class MPCConfig:
     seed_every: int = 10
     shortcut: bool = True
     lookahead: bool = True
+    zone_slots: int = 0
+    zone_margin: float = 0.0
 
     def __post_init__(self):
         if self.horizon < 1:
@@ -44,4 +49,8 @@ class MPCConfig:
             raise ValueError(f"max_iter must be >= 1, got {self.max_iter}")
         if self.seed_every < 0:
             raise ValueError(f"seed_every must be >= 0, got {self.seed_every}")
+        if self.zone_slots < 0:
+            raise ValueError(f"zone_slots must be >= 0, got {self.zone_slots}")
+        if self.zone_slots and not self.zone_margin > 0:
+            raise ValueError(f"zone_margin must be > 0 with zone slots, got {self.zone_margin}")
 

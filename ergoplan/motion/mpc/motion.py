@@ -1,5 +1,12 @@
 """MPCMotion: the team MPC's per-step driver — the far-transit shortcut, the initial guesses (shifted plan,
-best single step, deficit seed), one solve, the paper's law as the fallback, the step guard, stats."""
+best single step, deficit seed), one solve, the paper's law as the fallback, the step guard, stats.
+
+With no-go zones (``grid.zones``) every initial guess is first made free (each stage's step clipped to
+the zones) and the NLP carries the zones' half-planes for that guess (``nlp.zone_planes``); a solve whose
+first step breaks them is not taken. Every step this motion returns is still checked against the exact
+zones: ``mpc_zone_clips`` counts the steps of agents in their hole that end in or cross one — the
+steps the simulator's clip shortens (an agent in transit walks the free path instead).
+"""
 from __future__ import annotations
 
 import math
@@ -10,10 +17,12 @@ import numpy as np
 from ..paper import PaperMotion
 from .config import MPCConfig
 from .cost import LocalModels
-from .nlp import TeamNLP
+from .nlp import TeamNLP, ZonePieces, zone_planes
 
 #: constraint violation accepted from the solver, relative to v_max (then clipped onto the limits).
 _VIOLATION_TOL = 1e-3
+#: convex zone pieces constrained per agent and stage (the nearest ones within the trust radius)
+_ZONE_SLOTS = 2
 
 
 class MPCMotion:
@@ -37,10 +46,20 @@ class MPCMotion:
         sigma = math.sqrt(np.linalg.eigvalsh(self.mass_cov).max())
         if max_iter is None:
             max_iter = 3 if solver == "sqp" else 30
+        self.zones = getattr(grid, "zones", None)       # maps.zones.Zones or None
+        self._pieces = None
+        zone = {}
+        if self.zones is not None:
+            from ...maps.zones import convex_pieces
+            self._pieces = ZonePieces(convex_pieces(self.zones))
+            # clear of the zone by more than the solver's accepted violation (_VIOLATION_TOL·v_max)
+            zone = dict(zone_slots=_ZONE_SLOTS,
+                        zone_margin=max(0.05 * grid.resolution, 4.0 * _VIOLATION_TOL * self.v_max))
         self.cfg = MPCConfig(horizon=s.horizon, separation=s.separation, control_weight=s.control_weight,
                              trust_radius=2.0 * sigma if trust_radius is None else float(trust_radius),
                              seed_radius=s.window, solver=solver, max_iter=int(max_iter),
-                             seed_every=int(seed_every), shortcut=bool(shortcut), lookahead=bool(lookahead))
+                             seed_every=int(seed_every), shortcut=bool(shortcut), lookahead=bool(lookahead),
+                             **zone)
         self.fallback = PaperMotion(grid, self.v_max, law)
         self.models = LocalModels(grid, self.mass_cov)
         covs = np.linalg.inv(grid.hole_inv_cov)
@@ -61,6 +80,7 @@ class MPCMotion:
         self.guesses = [0, 0, 0]     # chosen initial guesses: shifted, best step, seed
         self.builds = self.solves = self.resolves = self.fallbacks = self.transit_steps = 0
         self.clipped = 0
+        self.zone_clips = 0                   # agent-steps in the hole that still end in or cross a zone
         self.fallback_steps: list[int] = []   # ledger step k of each fallback (its move is positions[k+1])
         self.solve_ms: list[float] = []
         self.statuses: dict[str, int] = {}
@@ -68,6 +88,15 @@ class MPCMotion:
     # -- the one entry point ------------------------------------------------------------------------
     def step(self, ledger, positions: np.ndarray, in_hole: np.ndarray, target: int) -> np.ndarray:
         """Next (N, 2) positions; no agent moves more than v_max."""
+        new = self._step(ledger, positions, in_hole, target)
+        if self.zones is not None:
+            held = np.asarray(in_hole, dtype=bool)
+            if held.any():
+                self.zone_clips += int(self.zones.segments_blocked(np.asarray(positions, float)[held],
+                                                                   new[held]).sum())
+        return new
+
+    def _step(self, ledger, positions: np.ndarray, in_hole: np.ndarray, target: int) -> np.ndarray:
         x0 = np.asarray(positions, dtype=float)
         mean = self.grid.means[target - 1]
         if target != self._target:                       # the hole's absence, for the look-ahead
@@ -85,14 +114,14 @@ class MPCMotion:
         p, w0, lx0, lg0 = self._initial_guess(nlp, ledger, x0, mean, radius, in_hole, target)
         t0 = time.perf_counter()
         w, lam_x, lam_g, ok, status = nlp.solve(p, w0, lx0, lg0)
-        if ok and np.all(np.isfinite(w)) and nlp.violation(w, x0) > _VIOLATION_TOL:
+        if ok and np.all(np.isfinite(w)) and nlp.violation(w, x0, p) > _VIOLATION_TOL:
             # not converged far enough for the applied step (a cold start, typically): carry on once
             self.resolves += 1
             w, lam_x, lam_g, ok, status = nlp.solve(p, w, lam_x, lam_g)
         self.solve_ms.append(1e3 * (time.perf_counter() - t0))
         self.solves += 1
         self.statuses[status] = self.statuses.get(status, 0) + 1
-        if ok and np.all(np.isfinite(w)) and nlp.violation(w, x0) <= _VIOLATION_TOL:
+        if ok and np.all(np.isfinite(w)) and nlp.violation(w, x0, p) <= _VIOLATION_TOL:
             self._warm, self._warm_target = (w, lam_x, lam_g), target
             u, _ = nlp.decode(w)
             return self._guard(x0, x0 + u[0])
@@ -103,13 +132,16 @@ class MPCMotion:
 
     def stats(self) -> dict:
         ms = np.array(self.solve_ms) if self.solve_ms else np.array([np.nan])
-        return {"mpc_solve_ms_median": float(np.median(ms)), "mpc_solve_ms_p95": float(np.percentile(ms, 95)),
-                "mpc_fallbacks": self.fallbacks, "mpc_builds": self.builds, "mpc_solves": self.solves,
-                "mpc_resolves": self.resolves,
-                "mpc_transit_steps": self.transit_steps, "mpc_guess_shifted": self.guesses[0],
-                "mpc_guess_best_step": self.guesses[1], "mpc_guess_seed": self.guesses[2],
-                "mpc_clipped": self.clipped, "mpc_horizon": self.cfg.horizon, "mpc_solver": self.cfg.solver,
-                "mpc_statuses": dict(self.statuses)}
+        out = {"mpc_solve_ms_median": float(np.median(ms)), "mpc_solve_ms_p95": float(np.percentile(ms, 95)),
+               "mpc_fallbacks": self.fallbacks, "mpc_builds": self.builds, "mpc_solves": self.solves,
+               "mpc_resolves": self.resolves,
+               "mpc_transit_steps": self.transit_steps, "mpc_guess_shifted": self.guesses[0],
+               "mpc_guess_best_step": self.guesses[1], "mpc_guess_seed": self.guesses[2],
+               "mpc_clipped": self.clipped, "mpc_horizon": self.cfg.horizon, "mpc_solver": self.cfg.solver,
+               "mpc_statuses": dict(self.statuses)}
+        if self.zones is not None:
+            out["mpc_zone_clips"] = self.zone_clips
+        return out
 
     # -- pieces ---------------------------------------------------------------------------------------
     def _solver(self) -> TeamNLP:
@@ -162,9 +194,15 @@ class MPCMotion:
         candidates = []
 
         def add(w, lx, lg):
+            planes = None
+            if self.zones is not None:
+                w = self._free_guess(nlp, x0, w)
             _, x = nlp.decode(w)
+            if self.zones is not None:
+                planes = zone_planes(x0, x, self._pieces, self.cfg.zone_slots, self.cfg.trust_radius,
+                                     self.cfg.zone_margin)
             models = self.models(ledger, x, counts, weights)
-            candidates.append((nlp.parameters(x0, models, x, mean, radius), w, lx, lg))
+            candidates.append((nlp.parameters(x0, models, x, mean, radius, planes), w, lx, lg))
             return models
 
         zeros = (np.zeros(nlp.n_w), np.zeros(nlp.n_g))
@@ -182,6 +220,23 @@ class MPCMotion:
         best = int(np.argmin(scores))
         self.guesses[best if self._warm is not None and self._warm_target == target else best + 1] += 1
         return candidates[best]
+
+    def _free_guess(self, nlp: TeamNLP, x0: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """The guess ``w`` with each stage's step shortened to just before the zones (stage by stage,
+        from x_0), so that its steps miss every zone and the half-planes separate them."""
+        u, x = nlp.decode(w)
+        x = x.copy()
+        prev = x0
+        changed = False
+        for t in range(len(x)):
+            hit = self.zones.segments_blocked(prev, x[t])
+            for j in np.flatnonzero(hit):
+                x[t, j] = self.zones.clip(prev[j], x[t, j])
+                changed = True
+            prev = x[t]
+        if not changed:
+            return w
+        return nlp.encode(x - np.concatenate([x0[None], x[:-1]]), x)
 
     def _best_step(self, ledger, x0: np.ndarray, in_hole: np.ndarray, target: int, counts, weights):
         """The best single step, then hold: each agent in the hole takes, among its position and the cell

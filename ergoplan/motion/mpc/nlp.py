@@ -1,6 +1,24 @@
 """TeamNLP: the team MPC as one CasADi NLP, built once per run with everything that changes as parameters;
 its solvers (sqpmethod + osqp, ipopt as the alternative and the backup), and the pure helpers that encode,
-decode and shift solutions for warm starts."""
+decode and shift solutions for warm starts, and that choose the no-go zones' half-planes.
+
+No-go zones enter as hard LINEAR constraints, linearised per solve (``zone_planes``): the zones are cut
+into convex pieces once (``maps.zones.convex_pieces``), and for each agent and stage t the nearest
+pieces of the initial guess's step x̄_{t−1} → x̄_t each get a half-plane n·x ≥ c + margin that holds
+the whole piece on its other side — the maximum-margin separator through the closest pair of points
+(the signed distance's gradient), or the least-penetrating edge normal when the guess touches the
+piece. Both ends of the step, x_{t−1} and x_t, are held on the free side of stage t's planes, so the
+planned step itself (a segment) misses every constrained piece: a convex piece lies wholly behind a
+line both ends clear. Why this form: linear rows are what sqpmethod + osqp solves fastest here (the
+speed limit is the only non-linear constraint, MPC_NOTES.md), each QP iterate satisfies them exactly,
+and they are parameters of the NLP built once — no rebuild, only the planes change. The trust region
+(‖x_t − x̄_t‖ ≤ Δ) keeps every planned step within Δ of the guess's, so a piece further than Δ from the
+guess's step cannot be reached and needs no slot; the guess itself is made free first (each stage
+clipped to the zones) so that the separators exist. A signed-distance penalty would be smooth but
+soft (it trades entry against cost); a full convex decomposition of the free space would need integer
+choices. The simulator's clip stays the hard check behind it (``MPCMotion`` counts the steps it
+still shortens).
+"""
 from __future__ import annotations
 
 import math
@@ -21,9 +39,11 @@ class TeamNLP:
     """The team MPC as one CasADi NLP.
 
     Decision vector, stage-major: w = [u_1, x_1, …, u_H, x_H], each block (N, 2) flattened agent-major.
-    Constraints per stage: dynamics (2N), speed (N), trust region (N), separation (N(N−1)/2).
+    Constraints per stage: dynamics (2N), speed (N), trust region (N), separation (N(N−1)/2); then, with
+    K = ``cfg.zone_slots`` > 0, the zone rows n·x − c ≥ 0: stage t's K planes per agent on x_t
+    (H·N·K rows, stage-major, agent, slot) and on x_{t−1} for t ≥ 1 ((H−1)·N·K rows).
     Parameters: x_0 (2N), per horizon point the 14-number model (stage-major, agent-minor), hole mean (2),
-    the radius of the circle enclosing the hole (1).
+    the radius of the circle enclosing the hole (1), then the zone planes (H, N, K, 3) as (n_x, n_y, c).
     """
 
     def __init__(self, cfg: MPCConfig, n_agents: int, v_max: float, resolution: float,
@@ -34,8 +54,11 @@ class TeamNLP:
         self.pairs = [(i, j) for i in range(self.N) for j in range(i + 1, self.N)]
         self.block = 4 * self.N
         self.gblock = 4 * self.N + (len(self.pairs) if cfg.separation > 0 else 0)
-        self.n_w, self.n_g = self.block * self.H, self.gblock * self.H
-        self.n_p = 2 * self.N + _MODEL * self.N * self.H + 3
+        self.K = int(cfg.zone_slots)
+        self.n_zone_g = self.K * self.N * (2 * self.H - 1)
+        self.n_w, self.n_g = self.block * self.H, self.gblock * self.H + self.n_zone_g
+        self._p_hole = 2 * self.N + _MODEL * self.N * self.H          # mean (2), radius (1), then the planes
+        self.n_p = self._p_hole + 3 + 3 * self.H * self.N * self.K
         self._build(np.asarray(mass_cov, float))
 
     # -- assembly (symbolic, once) ------------------------------------------------------------------
@@ -45,8 +68,8 @@ class TeamNLP:
         p = ca.SX.sym("p", self.n_p)
         x0 = ca.reshape(p[:2 * N], 2, N)
         models = ca.reshape(p[2 * N:2 * N + _MODEL * N * H], _MODEL, N * H)
-        mean = p[self.n_p - 3:self.n_p - 1]
-        radius = p[self.n_p - 1]
+        mean = p[self._p_hole:self._p_hole + 2]
+        radius = p[self._p_hole + 2]
         cov2_inv = np.linalg.inv(2.0 * mass_cov)
         n2_0 = 1.0 / (2.0 * math.pi * math.sqrt(np.linalg.det(2.0 * mass_cov)))     # N(0; 0, 2Σ^R)
 
@@ -57,6 +80,7 @@ class TeamNLP:
         J = 0
         g = []
         pts, Ws = [], []
+        states = [x0]
         prev = x0
         v2 = self.v_max ** 2
         for t in range(H):
@@ -80,6 +104,7 @@ class TeamNLP:
                     g.append(ca.dot(d, d))
             J += cfg.control_weight * ca.sumsqr(u) / v2
             prev = x
+            states.append(x)
         for a in range(len(pts)):                                                # Σ_{a≠b}: the overlaps
             for b in range(a + 1, len(pts)):
                 d = pts[a] - pts[b]
@@ -90,6 +115,18 @@ class TeamNLP:
             d = prev[:, j] - mean
             beyond = ca.sqrt(ca.dot(d, d) + eps ** 2) - radius
             J += 2.0 / self.v_max * 0.5 * (beyond + ca.sqrt(beyond ** 2 + eps ** 2))
+        if self.K:                                                               # zone half-planes
+            planes = ca.reshape(p[self._p_hole + 3:], 3, H * N * self.K)
+
+            def side(t, j, slot, x):     # n·x − c of stage t's plane ``slot`` of agent j
+                c = planes[:, (t * N + j) * self.K + slot]
+                return c[0] * x[0, j] + c[1] * x[1, j] - c[2]
+
+            g.append(ca.vertcat(*[side(t, j, s, states[t + 1]) for t in range(H) for j in range(N)
+                                  for s in range(self.K)]))
+            if H > 1:
+                g.append(ca.vertcat(*[side(t, j, s, states[t]) for t in range(1, H) for j in range(N)
+                                      for s in range(self.K)]))
         g = ca.vertcat(*g)
 
         self.objective = ca.Function("J", [w, p], [J])
@@ -124,13 +161,23 @@ class TeamNLP:
         ubg[:, 3 * N:4 * N] = cfg.trust_radius ** 2
         if cfg.separation > 0:
             lbg[:, 4 * N:], ubg[:, 4 * N:] = cfg.separation ** 2, np.inf
-        self.lbg, self.ubg = lbg.reshape(-1), ubg.reshape(-1)
+        self.lbg = np.concatenate([lbg.reshape(-1), np.zeros(self.n_zone_g)])
+        self.ubg = np.concatenate([ubg.reshape(-1), np.full(self.n_zone_g, np.inf)])
 
     # -- parameters, decoding and warm starts (pure) ------------------------------------------------
-    def parameters(self, x0: np.ndarray, models: np.ndarray, centres: np.ndarray, mean, radius) -> np.ndarray:
-        """p from x_0 (N, 2), the (H·N, 12) models taken at ``centres`` (H, N, 2), the hole."""
+    def parameters(self, x0: np.ndarray, models: np.ndarray, centres: np.ndarray, mean, radius,
+                   planes: np.ndarray | None = None) -> np.ndarray:
+        """p from x_0 (N, 2), the (H·N, 12) models taken at ``centres`` (H, N, 2), the hole, and with zone
+        slots the planes (H, N, K, 3) of ``zone_planes``."""
         m = np.concatenate([models, np.asarray(centres, float).reshape(-1, 2)], axis=1)
-        return np.concatenate([np.asarray(x0, float).ravel(), m.ravel(), np.asarray(mean, float), [radius]])
+        parts = [np.asarray(x0, float).ravel(), m.ravel(), np.asarray(mean, float), [radius]]
+        if self.K:
+            parts.append(np.asarray(planes, float).reshape(-1))
+        return np.concatenate(parts)
+
+    def planes(self, p: np.ndarray) -> np.ndarray:
+        """The zone planes (H, N, K, 3) held in ``p``."""
+        return np.asarray(p, float)[self._p_hole + 3:].reshape(self.H, self.N, self.K, 3)
 
     def encode(self, u: np.ndarray, x: np.ndarray) -> np.ndarray:
         """w from u, x of shape (H, N, 2)."""
@@ -147,20 +194,32 @@ class TeamNLP:
         u = np.concatenate([u[1:], np.zeros((1, self.N, 2))])
         x = np.concatenate([x[1:], x[-1:]])
         lx = np.asarray(lam_x, float).reshape(self.H, self.block)
-        lg = np.asarray(lam_g, float).reshape(self.H, self.gblock)
-        return (self.encode(u, x), np.concatenate([lx[1:], lx[-1:]]).ravel(),
-                np.concatenate([lg[1:], lg[-1:]]).ravel())
+        lam_g = np.asarray(lam_g, float)
+        lg = lam_g[:self.gblock * self.H].reshape(self.H, self.gblock)
+        shifted = [np.concatenate([lg[1:], lg[-1:]]).ravel()]
+        if self.K:
+            on = self.H * self.N * self.K                 # rows on x_t, then on x_{t−1} (t ≥ 1)
+            for rows in (lam_g[self.gblock * self.H:self.gblock * self.H + on],
+                         lam_g[self.gblock * self.H + on:]):
+                if rows.size:
+                    r = rows.reshape(-1, self.N * self.K)
+                    shifted.append(np.concatenate([r[1:], r[-1:]]).ravel())
+        return self.encode(u, x), np.concatenate([lx[1:], lx[-1:]]).ravel(), np.concatenate(shifted)
 
-    def violation(self, w: np.ndarray, x0: np.ndarray) -> float:
+    def violation(self, w: np.ndarray, x0: np.ndarray, p: np.ndarray | None = None) -> float:
         """Largest violation, relative to v_max, of the motion constraints by the step that is applied —
-        the first stage: speed, bounds, separation. (The later stages are only a warm start; the trust
-        region belongs to the model, not to the motion.)"""
+        the first stage: speed, bounds, separation, and (given ``p``, with zone slots) the first
+        stage's zone planes. (The later stages are only a warm start; the trust region belongs to the
+        model, not to the motion.)"""
         u, x = self.decode(w)
         x1 = np.asarray(x0, float) + u[0]
         worst = [np.linalg.norm(u[0], axis=1).max() - self.v_max, (self.lower - x1).max(), (x1 - self.upper).max()]
         if self.cfg.separation > 0 and self.pairs:
             i, j = np.array(self.pairs).T
             worst.append(self.cfg.separation - np.linalg.norm(x1[i] - x1[j], axis=1).min())
+        if self.K and p is not None:
+            pl = self.planes(p)[0]                                               # (N, K, 3)
+            worst.append(float((pl[..., 2] - np.einsum("jki,ji->jk", pl[..., :2], x1)).max()))
         return float(max(worst) / self.v_max)
 
     # -- solving ------------------------------------------------------------------------------------
@@ -182,3 +241,115 @@ class TeamNLP:
         return (np.array(sol["x"]).ravel(), np.array(sol["lam_x"]).ravel(), np.array(sol["lam_g"]).ravel(),
                 status in _IPOPT_OK, status)
 
+
+
+# -- zone half-planes (pure) -------------------------------------------------------------------------
+class ZonePieces:
+    """The no-go zones' convex pieces (each (n, 2) counter-clockwise, world units) with their bounding
+    boxes, for ``zone_planes``."""
+
+    def __init__(self, pieces):
+        self.pieces = [np.asarray(q, float) for q in pieces]
+        self.bbox = (np.array([[*q.min(axis=0), *q.max(axis=0)] for q in self.pieces])
+                     if self.pieces else np.zeros((0, 4)))
+
+    def __len__(self) -> int:
+        return len(self.pieces)
+
+
+def zone_planes(x0: np.ndarray, x: np.ndarray, pieces: ZonePieces, slots: int, reach: float,
+                margin: float) -> np.ndarray:
+    """(H, N, slots, 3) planes (n_x, n_y, c): stage t's step of agent j, x̄_{t−1} → x̄_t (x̄_{−1} = x_0;
+    ``x`` (H, N, 2) the guess), against its ``slots`` nearest convex pieces within ``reach`` (grid units:
+    the trust radius — a piece further from the guess's step cannot be met). Each plane holds its
+    piece on the far side: n·v ≤ c − margin for every vertex v (c includes the margin), n a unit vector.
+    Unused slots are (0, 0, −1), always satisfied. At stage 0 the plane must leave x_0 itself strictly
+    free (x_0 is not a variable): the margin there is at most half x_0's clearance, and a piece x_0
+    does not clear gets no plane."""
+    x0 = np.asarray(x0, float)
+    x = np.asarray(x, float)
+    H, N = x.shape[:2]
+    out = np.zeros((H, N, slots, 3))
+    out[..., 2] = -1.0
+    if not len(pieces) or slots == 0:
+        return out
+    s0 = np.concatenate([x0[None], x[:-1]]).reshape(-1, 2)                    # (H·N, 2) step starts
+    s1 = x.reshape(-1, 2)
+    lo, hi = np.minimum(s0, s1) - reach, np.maximum(s0, s1) + reach
+    b = pieces.bbox
+    near = ((hi[:, None, 0] >= b[None, :, 0]) & (lo[:, None, 0] <= b[None, :, 2])
+            & (hi[:, None, 1] >= b[None, :, 1]) & (lo[:, None, 1] <= b[None, :, 3]))
+    found = [[] for _ in range(len(s0))]
+    for k in np.flatnonzero(near.any(axis=0)):
+        rows = np.flatnonzero(near[:, k])
+        dist, n, c = _separators(s0[rows], s1[rows], pieces.pieces[k], hard=rows < N)
+        for r, d, nn, cc in zip(rows, dist, n, c):
+            if d <= reach and np.isfinite(cc):
+                found[r].append((d, nn, cc))
+    for r, cands in enumerate(found):
+        t, j = divmod(r, N)
+        for slot, (d, nn, cc) in enumerate(sorted(cands, key=lambda e: e[0])[:slots]):
+            m = margin
+            if t == 0:
+                m = min(margin, 0.5 * (float(nn @ x0[j]) - cc))
+            out[t, j, slot] = (nn[0], nn[1], cc + m)
+    return out
+
+
+def _separators(s0: np.ndarray, s1: np.ndarray, piece: np.ndarray, hard: np.ndarray):
+    """For each segment s0[i]–s1[i] and one convex piece: (distance, unit normal n, c = max_v n·v)
+    of the separating line — through the closest pair when they are apart (distance > 0), else the
+    candidate (edge normals, the segment's normals) leaving the segment least inside (distance ≤ 0:
+    minus that penetration). Where ``hard``, the segment's start must be strictly on the free side
+    (n·s0 > c): no such candidate gives c = nan."""
+    V = piece
+    A, B = V, np.roll(V, -1, axis=0)
+    E = B - A
+    d = s1 - s0
+    dd = np.maximum(np.einsum("si,si->s", d, d), 1e-300)
+    # vertices to the segment
+    t = np.clip(np.einsum("svi,si->sv", V[None] - s0[:, None], d) / dd[:, None], 0.0, 1.0)
+    on_seg = s0[:, None] + t[..., None] * d[:, None]                              # (S, v, 2)
+    pairs_a, pairs_b = [on_seg], [np.broadcast_to(V[None], on_seg.shape)]
+    # segment ends to the edges
+    EE = np.maximum(np.einsum("ei,ei->e", E, E), 1e-300)
+    for e in (s0, s1):
+        te = np.clip(np.einsum("sei,ei->se", e[:, None] - A[None], E) / EE[None], 0.0, 1.0)
+        q = A[None] + te[..., None] * E[None]
+        pairs_a.append(np.broadcast_to(e[:, None], q.shape))
+        pairs_b.append(q)
+    a = np.concatenate(pairs_a, axis=1)
+    bq = np.concatenate(pairs_b, axis=1)
+    gap = np.hypot(*(a - bq).transpose(2, 0, 1))                                   # (S, ·)
+    best = np.argmin(gap, axis=1)
+    rows = np.arange(len(s0))
+    dist = gap[rows, best]
+    # does the segment meet the piece? (an end inside, or a crossing of an edge)
+    normals = np.stack([E[:, 1], -E[:, 0]], axis=1) / np.sqrt(EE)[:, None]         # outward (counter-clockwise)
+    offsets = np.einsum("ei,ei->e", normals, A)
+    from ...maps.nogo import segments_intersect
+    meets = np.zeros(len(s0), dtype=bool)
+    for e in (s0, s1):
+        meets |= np.all(e @ normals.T - offsets[None] <= 0.0, axis=1)
+    meets |= segments_intersect(s0[:, None], s1[:, None], A[None], B[None]).any(axis=1)
+    apart = (dist > 0) & ~meets
+    n = np.zeros((len(s0), 2))
+    c = np.full(len(s0), np.nan)
+    if apart.any():
+        diff = a[rows, best] - bq[rows, best]
+        n[apart] = diff[apart] / dist[apart, None]
+        c[apart] = (n[apart] @ V.T).max(axis=1)
+    for i in np.flatnonzero(~apart):
+        seg_n = np.array([-d[i, 1], d[i, 0]]) / math.sqrt(dd[i]) if dd[i] > 1e-300 else np.zeros((0, 2))
+        cands = np.vstack([normals, np.reshape(seg_n, (-1, 2)), -np.reshape(seg_n, (-1, 2))])
+        cs = (cands @ V.T).max(axis=1)
+        sep = np.minimum(cands @ s0[i], cands @ s1[i]) - cs
+        if hard[i]:
+            sep = np.where(cands @ s0[i] - cs > 0.0, sep, -np.inf)
+        k = int(np.argmax(sep))
+        if np.isfinite(sep[k]):
+            n[i], c[i], dist[i] = cands[k], cs[k], sep[k]
+    if hard.any():                                    # the start must clear the plane strictly
+        bad = hard & apart & ~(np.einsum("si,si->s", n, s0) - c > 0.0)
+        c[bad] = np.nan
+    return dist, n, c
