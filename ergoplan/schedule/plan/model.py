@@ -11,8 +11,10 @@ step at hole i adds η_i to Z_i and 1 − η_i to Z_0 (η_i: the fill efficiency
 the hole being left and 1 − ζ to Z_0. The score is Σ_k Σ_r |Z_r(k) − t_r·(k+1)| / (k+1), Σ_k of the
 region lower bound on V_k (``DensityLedger.region_bound``), computed exactly with harmonic numbers
 (``model_V_sum``); Theorem 1 (eq. 9) for visit n reads h′ > a/(1−a)·h with a = Z_Ω2/(k+1) at the start
-of its transit, and every decoded schedule is re-checked exactly (``check_theorem1``). Units: steps for
-times, team-step mass units for Z (divide by k+1 for mass).
+of its transit, and every decoded schedule is re-checked exactly (``check_theorem1``). Transit times are
+the straight walk at v_max (``transit_deposits``, ``transit_matrix``), or with no-go zones the walk
+along the shortest free path round them (``free_transit_deposits``, ``free_transit_matrix``). Units:
+steps for times, team-step mass units for Z (divide by k+1 for mass).
 """
 from __future__ import annotations
 
@@ -434,4 +436,49 @@ def transit_matrix(means: np.ndarray, inv_covs: np.ndarray, radius: float, v_max
         for j in range(m):
             if i != j:
                 T[i, j] = transit_deposits(means[i][None], means[j], inv_covs[j], radius, v_max)
+    return T
+
+
+# -- round no-go zones ----------------------------------------------------------------------------
+def free_transit_deposits(grid, points: np.ndarray, hole: int, v_max: float) -> float:
+    """Team-mean transit steps h (eq. 9) of agents at ``points`` (N, 2) walking the shortest free path
+    round the no-go zones to hole ``hole`` (1-based) at ``v_max`` — the walk the simulator makes
+    (``maps.zones.TransitGuide``: the string-pulled free path cut into steps of at most v_max), counted
+    as the tracker counts: the deposits before the first position inside the hole (0 for an agent
+    already inside; inf for one the zones cut off). Its distance is the free path's length, so h is
+    that length / v_max, whole steps (a step that would cut a zone's corner stops at it)."""
+    mask = grid.hole_mask_2d(hole)
+    h = []
+    for p in np.atleast_2d(np.asarray(points, dtype=float)):
+        if grid.in_hole(p[None], hole)[0]:
+            h.append(0.0)
+            continue
+        wps = grid.zones.transit_waypoints(p, mask, hole, v_max)
+        if wps is None:
+            h.append(math.inf)
+            continue
+        inside = np.flatnonzero(grid.in_hole(wps, hole))
+        h.append(float(inside[0]) if inside.size else float(len(wps)))
+    return float(np.mean(h))
+
+
+def free_transit_matrix(grid, v_max: float) -> np.ndarray:
+    """(m, m) ``transit_matrix`` round the no-go zones: transit steps along the free path from hole i
+    to hole j (``free_transit_deposits``), 0 on the diagonal; computed once per hole pair (the free
+    space caches one Dijkstra per target hole). Agents leave from hole i's centre, as in
+    ``transit_matrix``: its mean if that lies in one of the hole's free cells, else the centre of the
+    hole's cell nearest to it."""
+    m = grid.n_holes
+    xs, ys = grid.centres()
+    T = np.zeros((m, m))
+    for i in range(1, m + 1):
+        mean = grid.means[i - 1]
+        start = mean
+        if not grid.in_hole(mean[None], i)[0] or grid.zones.contains(mean[None])[0]:
+            ix, iy = np.nonzero(grid.hole_mask_2d(i))
+            cells = np.stack([xs[ix], ys[iy]], axis=1)
+            start = cells[np.argmin(np.hypot(*(cells - mean).T))]
+        for j in range(1, m + 1):
+            if j != i:
+                T[i - 1, j - 1] = free_transit_deposits(grid, start[None], j, v_max)
     return T

@@ -13,7 +13,7 @@ import numpy as np
 from ...errors import FlagError
 from ..tours import candidate_tours, tour_length
 from .calibration import Calibration, fill_efficiency_prior, region_targets
-from .model import Decoded, PlanInputs, transit_deposits, transit_matrix
+from .model import Decoded, PlanInputs, free_transit_deposits, free_transit_matrix, transit_deposits, transit_matrix
 from .settings import PlanSettings
 from .solver import Outcome, PlanSolver, map_dwell, search_visits
 
@@ -88,7 +88,12 @@ class Planner:
         self.targets = region_targets(grid)
         v_max = problem.agents.v_max
         self.v_max = v_max
-        geometry = transit_matrix(grid.means, grid.hole_inv_cov, grid.radius, v_max)
+        self.zones = getattr(grid, "zones", None)
+        if self.zones is None:
+            geometry = transit_matrix(grid.means, grid.hole_inv_cov, grid.radius, v_max)
+        else:   # round the no-go zones, along the free path the mission walks
+            geometry = free_transit_matrix(grid, v_max)
+        self._free_first: dict = {}
         self.calibration = Calibration(fill_efficiency_prior(grid, problem.agents.mass_cov),
                                        self.settings.eta_prior_weight, geometry)
         self.solver: PlanSolver | None = None
@@ -105,8 +110,14 @@ class Planner:
                           overfill_weight=self.settings.overfill_weight)
 
     def _first_transit(self, positions: np.ndarray, hole: int) -> float:
-        """Team-mean transit steps from ``positions`` (N, 2) to ``hole``."""
+        """Team-mean transit steps from ``positions`` (N, 2) to ``hole`` (along the free path round
+        no-go zones, cached per positions and hole)."""
         g = self.grid
+        if self.zones is not None:
+            key = (np.asarray(positions, dtype=float).tobytes(), int(hole))
+            if key not in self._free_first:
+                self._free_first[key] = free_transit_deposits(g, positions, hole, self.v_max)
+            return self._free_first[key]
         return transit_deposits(positions, g.means[hole - 1], g.hole_inv_cov[hole - 1], g.radius, self.v_max)
 
     def _solver_for(self, inputs: PlanInputs) -> PlanSolver:
