@@ -387,7 +387,9 @@ def main(argv: list[str] | None = None) -> int:
     """Run one command. Every file it writes goes through ``io``'s output log, so a failure or an
     interrupt (SIGINT or SIGTERM: exit 130) takes back what this invocation wrote."""
     from .io import interrupt_policy, interrupted, output_transaction
+    from .resources import map_large_allocations
 
+    map_large_allocations()   # a grid's arrays: returned when freed, resident only where written
     try:
         with interrupt_policy(), output_transaction():
             args, unknown = build_parser().parse_known_args(argv)

@@ -25,6 +25,24 @@ MPC_BYTES_PER_PAIR = 4096
 MAX_SWEEP_RUNS = 100_000
 
 
+#: glibc mallopt parameter, and the size from which allocations are mapped pages of their own.
+_M_MMAP_THRESHOLD = -3
+MMAP_THRESHOLD = 1 << 20
+
+
+def map_large_allocations() -> bool:
+    """Have glibc serve every allocation of at least 1 MiB from pages of its own (mmap), so that a
+    grid-sized array freed while a map loads goes back to the system, and a zeroed one (the ledger's)
+    takes memory only where it is written. By default the threshold rises with each such free up to
+    32 MiB, above a float64 array of 4·10⁶ cells, which is then served from retained heap and cleared
+    page by page. Returns whether the setting took (False off glibc)."""
+    import ctypes
+    try:
+        return bool(ctypes.CDLL(None).mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD))
+    except (OSError, AttributeError, TypeError):  # pragma: no cover - not glibc
+        return False
+
+
 def physical_memory() -> int:
     """Bytes of RAM on this machine (0 if unknown)."""
     try:
