@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from conftest import PROBLEMS, TINY_TOML, Oracle
+from test_zones_motion import assert_clear_of
 from ergoplan import cli
 from ergoplan.density import Grid
 from ergoplan.errors import ProblemError
@@ -174,12 +175,16 @@ def _assert_no_step_in_or_across(trace, zones):
     p0, p1 = P[:-1].reshape(-1, 2), P[1:].reshape(-1, 2)
     assert not zones.segments_blocked(p0, p1).any()
     assert not zones.contains(P.reshape(-1, 2)).any()
+    if zones.nogo is not None:   # and by an independent segment–polygon clearance (tests/test_zones_motion.py)
+        assert assert_clear_of(P, zones.nogo.polygons) > 0
 
 
-@pytest.mark.parametrize("schedule,motion", [("greedy", "paper"), ("planned", "paper"), ("greedy", "smc")])
+@pytest.mark.parametrize("schedule,motion", [("greedy", "paper"), ("planned", "paper"), ("greedy", "smc"),
+                                             ("greedy", "mpc"), ("planned", "mpc")])
 def test_small_map_runs_never_step_in_or_across_a_zone(schedule, motion, tmp_path):
     problem = load_problem(_write(tmp_path, _blobs()))
-    trace = simulate(problem, schedule=schedule, motion=motion, look_ahead=False, steps=300)
+    trace = simulate(problem, schedule=schedule, motion=motion, look_ahead=False,
+                     steps=150 if motion == "mpc" else 300)
     zones = Grid.from_problem(problem).zones
     _assert_no_step_in_or_across(trace, zones)
     assert np.hypot(*np.diff(trace.positions, axis=0).reshape(-1, 2).T).max() <= problem.agents.v_max * (1 + 1e-12)
