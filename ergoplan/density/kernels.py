@@ -280,21 +280,17 @@ def grad_phi_at(S, rs, M, px, py, lx, ly, res, nx, ny):
     return gx, gy
 
 
-@njit(cache=True, nogil=True)
-def _deficit_scan(S, rs, M, cells, lo, hi, px, py, lx, ly, res, ny, best):
-    """Scan ``cells[lo:hi]`` in order; ``best`` = [d², x, y, found] is updated on a strictly nearer cell,
-    so among equal distances the first cell (the lowest index, ``cells`` being ascending) wins."""
-    for t in range(lo, hi):
-        c = cells[t]
-        if S[c] < M * rs[c]:
-            cx = lx + (c // ny + 0.5) * res
-            cy = ly + (c % ny + 0.5) * res
-            d2 = (cx - px) ** 2 + (cy - py) ** 2
-            if d2 < best[0]:
-                best[0] = d2
-                best[1] = cx
-                best[2] = cy
-                best[3] = 1.0
+@njit(cache=True, nogil=True, inline="always")
+def _first_at_least(cells, lo, value):
+    """Binary search: the first position from ``lo`` on where the ascending ``cells`` reach ``value``."""
+    hi = cells.shape[0]
+    while lo < hi:
+        mid = (lo + hi) >> 1
+        if cells[mid] < value:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
 
 
 @njit(cache=True, nogil=True)
@@ -310,40 +306,47 @@ def nearest_deficit(S, rs, M, cells, px, py, lx, ly, res, ny):
     best found is nearer than the least gap (less a rounding margin) no cell outside can beat or tie it.
     The search ends with a plain scan once the window spans all of the hole's columns."""
     n = cells.shape[0]
-    best = np.empty(4)
-    best[0] = np.inf
-    best[1] = np.nan
-    best[2] = np.nan
-    best[3] = 0.0
     if n == 0:
         return np.nan, np.nan
-    ix_lo = cells[0] // ny
-    ix_hi = cells[n - 1] // ny
     ux = (px - lx) / res
     uy = (py - ly) / res
-    if not (math.isfinite(ux) and math.isfinite(uy)):
-        _deficit_scan(S, rs, M, cells, 0, n, px, py, lx, ly, res, ny, best)
-        return best[1], best[2]
-    # the agent's cell, clamped to the hole's columns and the grid's rows (before int: ux may be huge)
-    ax = int(math.floor(min(max(ux, float(ix_lo)), float(ix_hi))))
-    ay = int(math.floor(min(max(uy, 0.0), float(ny - 1))))
+    full = not (math.isfinite(ux) and math.isfinite(uy))
+    ix_lo = cells[0] // ny
+    ix_hi = cells[n - 1] // ny
+    ax = ay = 0
+    if not full:   # the agent's cell, clamped to the hole's columns and the grid's rows (ux may be huge)
+        ax = int(math.floor(min(max(ux, float(ix_lo)), float(ix_hi))))
+        ay = int(math.floor(min(max(uy, 0.0), float(ny - 1))))
     # absolute rounding margin on coordinates (grid units): far above the few ulps of the centres
     err = 1e-12 * (abs(lx) + abs(ly) + abs(px) + abs(py) + (ix_hi + ny + 2) * res)
     w = 4
     while True:
         a, b = max(ax - w, ix_lo), min(ax + w, ix_hi)
-        if a == ix_lo and b == ix_hi:
-            break
         r0, r1 = max(ay - w, 0), min(ay + w, ny - 1)
-        best[0] = np.inf
-        best[3] = 0.0
-        lo = np.searchsorted(cells, a * ny + r0)
+        full = full or (a == ix_lo and b == ix_hi)
+        if full:
+            a = b = ix_lo
+        best, bx, by = np.inf, np.nan, np.nan
+        lo = 0
         for ix in range(a, b + 1):
-            lo = lo + np.searchsorted(cells[lo:], ix * ny + r0)
-            hi = lo + np.searchsorted(cells[lo:], ix * ny + r1 + 1)
-            _deficit_scan(S, rs, M, cells, lo, hi, px, py, lx, ly, res, ny, best)
+            hi = n
+            if not full:   # this column's cells in rows [r0, r1]: positions [lo, hi)
+                lo = _first_at_least(cells, lo, ix * ny + r0)
+                hi = _first_at_least(cells, lo, ix * ny + r1 + 1)
+            for t in range(lo, hi):   # in order, strictly nearer only: the lowest index wins a tie
+                c = cells[t]
+                if S[c] < M * rs[c]:
+                    cx = lx + (c // ny + 0.5) * res
+                    cy = ly + (c % ny + 0.5) * res
+                    d2 = (cx - px) ** 2 + (cy - py) ** 2
+                    if d2 < best:
+                        best = d2
+                        bx = cx
+                        by = cy
             lo = hi
-        if best[3] != 0.0:
+        if full:
+            return bx, by
+        if best < np.inf:
             gap = np.inf   # the least distance from the agent to a cell centre outside the window
             if a > ix_lo:
                 gap = min(gap, px - (lx + (a - 0.5) * res))
@@ -354,10 +357,6 @@ def nearest_deficit(S, rs, M, cells, px, py, lx, ly, res, ny):
             if r1 < ny - 1:
                 gap = min(gap, ly + (r1 + 1.5) * res - py)
             gap -= err
-            if gap > 0.0 and best[0] < gap * gap * (1.0 - 1e-9):
-                return best[1], best[2]
+            if gap > 0.0 and best < gap * gap * (1.0 - 1e-9):
+                return bx, by
         w *= 2
-    best[0] = np.inf
-    best[3] = 0.0
-    _deficit_scan(S, rs, M, cells, 0, n, px, py, lx, ly, res, ny, best)
-    return best[1], best[2]
