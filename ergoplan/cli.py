@@ -229,7 +229,7 @@ def cmd_run(args) -> int:
     from .sim import run
     from .trace import write_run
 
-    problem = load_problem(args.problem)
+    problem = load_problem(args.problem, max_cells=args.max_cells or MAX_CELLS)
     spec = _spec(args)
     check_writable(args.out, folder=True, names=("summary.json", "trace.npz", "waypoints.csv"))
     trace = run(problem, spec, progress=_progress(args), max_cells=args.max_cells or MAX_CELLS)
@@ -357,7 +357,8 @@ def cmd_animate(args) -> int:
     from .report.animate import animate
 
     spec = _spec(args)
-    gif, trace = animate(load_problem(args.problem), spec, args.out, progress=_progress(args),
+    gif, trace = animate(load_problem(args.problem, max_cells=args.max_cells or MAX_CELLS), spec, args.out,
+                         progress=_progress(args),
                          max_cells=args.max_cells or MAX_CELLS)
     print(f"animate: {gif.frames} frames, one every {gif.stride} steps, of {spec.label}, law "
           f"{trace.law or '-'} N={trace.agents} K={trace.steps} -> {gif.path} ({gif.bytes / 1e6:.2f} MB)")

@@ -17,7 +17,10 @@ from typing import Any
 
 import numpy as np
 
-from .errors import ProblemError
+from .errors import ProblemError, ResourceError
+
+#: Default guard: refuse grids above this many cells (raise with ``max_cells`` / ``--max-cells``).
+MAX_CELLS = 20_000_000
 
 #: Most holes a problem may have (hole membership is kept as a bit mask per cell).
 MAX_HOLES = 62
@@ -383,18 +386,20 @@ def toml_document(raw: bytes | str, source: str, expected: str) -> dict:
         raise ProblemError(source, "", "not usable TOML (nested too deeply)") from None
 
 
-def load_problem(path: str | Path) -> Problem:
-    """Read and validate a problem file; raise ProblemError naming the file and field on any fault."""
-    return parse_problem(read_file(path), str(path))
+def load_problem(path: str | Path, *, max_cells: int = MAX_CELLS) -> Problem:
+    """Read and validate a problem file; raise ProblemError naming the file and field on any fault.
+    ``max_cells``: a raster map is refused (ResourceError) before it is read and resampled onto a grid
+    of more cells than this."""
+    return parse_problem(read_file(path), str(path), max_cells=max_cells)
 
 
-def parse_problem(raw: bytes | str, source: str = "<string>") -> Problem:
+def parse_problem(raw: bytes | str, source: str = "<string>", *, max_cells: int = MAX_CELLS) -> Problem:
     """Parse TOML text (bytes or str) into a validated Problem."""
     doc = toml_document(raw, source, "a TOML problem with [domain], [[components]], [agents]")
-    return problem_from_dict(doc, source)
+    return problem_from_dict(doc, source, max_cells=max_cells)
 
 
-def problem_from_dict(doc: dict, source: str = "<dict>") -> Problem:
+def problem_from_dict(doc: dict, source: str = "<dict>", *, max_cells: int = MAX_CELLS) -> Problem:
     """Validate a TOML document (as a dict) into a Problem."""
     ck = _Checker(source)
     ck.known(doc, _TOP, "")
@@ -528,6 +533,11 @@ def problem_from_dict(doc: dict, source: str = "<dict>") -> Problem:
         control_weight=_nonnegative(ck, m.get("control_weight", MPCSettings.control_weight), "mpc.control_weight"),
         window=_nonnegative(ck, m.get("window", MPCSettings.window), "mpc.window"),
     )
+    if reference is not None or zones:
+        nx, ny = domain.shape
+        if nx * ny > max_cells:   # before a raster is read and resampled onto the grid
+            raise ResourceError(f"{source}: domain.resolution: grid of {nx} x {ny} = {nx * ny:,} cells exceeds "
+                                f"the limit of {max_cells:,} cells; coarsen the resolution or raise --max-cells")
     return Problem(name.strip(), domain, tuple(components), agents, holes, greedy, run, smc, mpc, source,
                    _ensemble_settings(ck, doc), reference, zones,
                    _build_map(domain, reference, holes, zones, starts, source) if reference is not None else None)

@@ -8,10 +8,8 @@ import os
 import numpy as np
 
 from .errors import FlagError, ResourceError
-from .problem import Problem
+from .problem import MAX_CELLS, Problem
 
-#: Default guard: refuse grids above this many cells (raise with ``max_cells`` / ``--max-cells``).
-MAX_CELLS = 20_000_000
 #: Measured peak memory of the grid and ledger per cell (bytes; 77 at 2·10⁷ cells, 98 at 4·10⁶).
 BYTES_PER_CELL = 100
 #: Share of the machine's memory a run may plan to use.

@@ -259,3 +259,17 @@ def test_mixture_problems_unchanged_by_masks():
     for schedule in ("greedy", "planned"):
         trace = simulate(problem, schedule=schedule, look_ahead=False, steps=400)
         assert float(trace.V.sum()) == before[schedule], schedule
+
+
+def test_too_fine_a_map_grid_is_refused_before_the_raster_is_read(tmp_path, capsys):
+    """A grid of more than --max-cells cells is refused naming domain.resolution before the raster is read
+    (here it does not even exist: a read would have failed naming reference.file instead)."""
+    path = _write(tmp_path)                             # no map.npy
+    path.write_text(path.read_text().replace("resolution = 2.0", "resolution = 0.01"))   # 8000 x 8000 cells
+    out = tmp_path / "run"
+    code = cli.main(["run", str(path), "--max-cells", "1000000", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code == 2 and len(err.strip().splitlines()) == 1 and not out.exists()
+    assert "domain.resolution" in err and "64,000,000 cells" in err and "1,000,000" in err, err
+    code, _, err = _check(path, capsys)                # the default limit, 2·10⁷ cells, refuses it too
+    assert code == 2 and "domain.resolution" in err and "reference.file" not in err, err
