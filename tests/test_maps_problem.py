@@ -273,3 +273,20 @@ def test_too_fine_a_map_grid_is_refused_before_the_raster_is_read(tmp_path, caps
     assert "domain.resolution" in err and "64,000,000 cells" in err and "1,000,000" in err, err
     code, _, err = _check(path, capsys)                # the default limit, 2·10⁷ cells, refuses it too
     assert code == 2 and "domain.resolution" in err and "reference.file" not in err, err
+
+
+def test_every_run_of_a_map_report_stays_clear_of_the_zones(tmp_path):
+    """The report on a map with a wall (every method it runs: greedy, planned, MPC, SMC, Fig. 4's teams):
+    each run's trace, read back from the report's runs folder, has no step ending in or crossing a zone."""
+    from types import SimpleNamespace
+
+    from ergoplan.report import build_report
+
+    path = _write(tmp_path, _blobs(), starts="[[10.0, 70.0], [70.0, 10.0], [12.0, 60.0]]")
+    info = build_report(path, tmp_path / "map.pdf", steps=60, workers=2)
+    zones = Grid.from_problem(load_problem(path)).zones
+    traces = sorted(info.runs_dir.glob("*/trace.npz"))
+    motions = {json.loads((t.parent / "summary.json").read_text())["motion"] for t in traces}
+    assert len(traces) >= 8 and motions == {"paper", "mpc", "smc"}, (len(traces), motions)
+    for t in traces:
+        _assert_no_step_in_or_across(SimpleNamespace(positions=np.load(t)["positions"]), zones)
