@@ -105,7 +105,8 @@ def heap_push_all(heap, hpos, key, hsize, cells, S, rs):
 # ---------------------------------------------------------------------------------------------
 @njit(cache=True, nogil=True)
 def deposit_window(px, py, lx, ly, res, nx, ny, inv, wx, wy, out):
-    """Fill ``out[:, :]`` with f at the window's cells; return (ix0, iy0, nwx, nwy)."""
+    """Fill ``out[:, :]`` with f at the window's cells up to a constant factor; return
+    (ix0, iy0, nwx, nwy, scale): f = out·scale, each f with unit mass on the grid."""
     cx = int(math.floor((px - lx) / res))
     cy = int(math.floor((py - ly) / res))
     cx = min(max(cx, 0), nx - 1)
@@ -129,11 +130,7 @@ def deposit_window(px, py, lx, ly, res, nx, ny, inv, wx, wy, out):
             v = math.exp(-0.5 * (out[i, j] - qmin))  # shifted: the largest value is 1, never 0
             out[i, j] = v
             total += v
-    scale = 1.0 / (total * res * res)
-    for i in range(nwx):
-        for j in range(nwy):
-            out[i, j] *= scale
-    return ix0, iy0, nwx, nwy
+    return ix0, iy0, nwx, nwy, 1.0 / (total * res * res)
 
 
 @njit(cache=True, nogil=True)
@@ -148,27 +145,29 @@ def deposit_step(S, rs, positive, heap, hpos, key, hsize, sums, hole_S, mask,
     for j in range(positions.shape[0]):
         if not (math.isfinite(positions[j, 0]) and math.isfinite(positions[j, 1])):
             return np.nan
+    # the sums in locals (registers) for the loop, updated in the same order as cell by cell
+    sp, rp, sn, rn, omega2 = sums[SP], sums[RP], sums[SN], sums[RN], sums[OMEGA2]
     for j in range(positions.shape[0]):
-        ix0, iy0, nwx, nwy = deposit_window(positions[j, 0], positions[j, 1], lx, ly, res, nx, ny,
-                                            inv, wx, wy, work)
+        ix0, iy0, nwx, nwy, scale = deposit_window(positions[j, 0], positions[j, 1], lx, ly, res, nx, ny,
+                                                   inv, wx, wy, work)
         for i in range(nwx):
             base = (ix0 + i) * ny + iy0
             for jj in range(nwy):
                 c = base + jj
-                f = work[i, jj]
+                f = work[i, jj] * scale
                 s_old = S[c]
                 r = rs[c]
                 if positive[c]:
-                    sums[SP] -= s_old
-                    sums[RP] -= r
+                    sp -= s_old
+                    rp -= r
                 else:
-                    sums[SN] -= s_old
-                    sums[RN] -= r
+                    sn -= s_old
+                    rn -= r
                 s_new = s_old + f
                 S[c] = s_new
                 bits = mask[c]
                 if bits != 0:
-                    sums[OMEGA2] += f
+                    omega2 += f
                     h = 0
                     while bits != 0:
                         if bits & np.uint64(1):
@@ -177,16 +176,16 @@ def deposit_step(S, rs, positive, heap, hpos, key, hsize, sums, hole_S, mask,
                         h += 1
                 if s_new >= M * r:
                     positive[c] = True
-                    sums[SP] += s_new
-                    sums[RP] += r
+                    sp += s_new
+                    rp += r
                     # a deposit only raises the threshold: a key already in the heap stays as a
                     # lower bound and is corrected lazily when it reaches the top
                     if hpos[c] < 0 and s_new < M_last * r:
                         _heap_set(heap, hpos, key, hsize, c, s_new / r)
                 else:
                     positive[c] = False
-                    sums[SN] += s_new
-                    sums[RN] += r
+                    sn += s_new
+                    rn += r
                     if hpos[c] >= 0:
                         _heap_remove(heap, hpos, key, hsize, c)
     # cells whose threshold S/ρ* has been passed by M move from P to N; applied in cell order so
@@ -211,11 +210,12 @@ def deposit_step(S, rs, positive, heap, hpos, key, hsize, sums, hole_S, mask,
     for t in range(n_out):
         c = popped[t]
         positive[c] = False
-        sums[SP] -= S[c]
-        sums[RP] -= rs[c]
-        sums[SN] += S[c]
-        sums[RN] += rs[c]
-    return sums[SP] - M * sums[RP] + M * sums[RN] - sums[SN]
+        sp -= S[c]
+        rp -= rs[c]
+        sn += S[c]
+        rn += rs[c]
+    sums[SP], sums[RP], sums[SN], sums[RN], sums[OMEGA2] = sp, rp, sn, rn, omega2
+    return sp - M * rp + M * rn - sn
 
 
 # ---------------------------------------------------------------------------------------------
