@@ -21,6 +21,36 @@ class KernelView(NamedTuple):
     M: float
 
 
+class DepositState(NamedTuple):
+    """The ledger's arrays and the deposit kernel's fixed arguments, for a compiled loop that deposits
+    several steps in one call (``kernels.deposit_step`` takes them in this order, with the positions and
+    M between ``mask`` and ``lx``; see ``DensityLedger.deposited``). The arrays are the ledger's own."""
+
+    S: np.ndarray
+    rs: np.ndarray
+    positive: np.ndarray
+    heap: np.ndarray
+    hpos: np.ndarray
+    key: np.ndarray
+    hsize: np.ndarray
+    sums: np.ndarray
+    hole_S: np.ndarray
+    mask: np.ndarray
+    lx: float
+    ly: float
+    res: float
+    nx: int
+    ny: int
+    inv_cov: np.ndarray
+    wx: int
+    wy: int
+    M_last: float
+    work: np.ndarray
+    popped: np.ndarray
+    cell_area: float
+    hole_target: np.ndarray
+
+
 def _read_only(a: np.ndarray) -> np.ndarray:
     view = a.view()
     view.setflags(write=False)
@@ -64,6 +94,11 @@ class DensityLedger:
         self._M_last = np.inf if max_steps is None else float(n_agents * (max_steps + 1))
         self.k = -1
         self.V = float("nan")
+        self._views()
+
+    def _views(self) -> None:
+        """The read-only views ``kernel_view`` hands out, made once per array."""
+        self._S_view, self._rs_view = _read_only(self._S), _read_only(self._rs)
 
     # -- the one mutator ------------------------------------------------------------------------
     def deposit(self, positions: np.ndarray) -> float:
@@ -88,6 +123,23 @@ class DensityLedger:
         self.V = min(max(num * g.cell_area / self._M, 0.0), 2.0)
         return self.V
 
+    def deposit_state(self) -> DepositState:
+        """The arrays (the ledger's own) and fixed arguments a compiled loop deposits through, with
+        ``kernels.deposit_step`` and the same clamp of V_k as ``deposit``; it must then call
+        ``deposited``. The loop must stop before M would pass ``M_last`` (``deposit`` lifts the bound there)."""
+        g = self.grid
+        return DepositState(self._S, self._rs, self._positive, self._heap, self._hpos, self._key, self._hsize,
+                            self._sums, self._hole_S, g.hole_mask, *self._geometry, self._M_last, self._work,
+                            self._popped, float(g.cell_area), g.hole_target)
+
+    def deposited(self, steps: int, V: float) -> None:
+        """Record that a compiled loop deposited ``steps`` steps of all agents through ``deposit_state``
+        (M never past the announced horizon), the last with value V_k."""
+        if steps:
+            self._M += steps * self.n_agents   # integers: the same float as ``steps`` additions
+            self.k += steps
+            self.V = V
+
     def _lift_bound(self) -> None:
         """Past the announced horizon: put every positive cell with ρ* > 0 back into the heap."""
         self._M_last = np.inf
@@ -98,8 +150,11 @@ class DensityLedger:
         """An independent copy (for look-ahead); the grid is shared (it is read-only)."""
         new = object.__new__(DensityLedger)
         new.__dict__.update(self.__dict__)
-        for name in ("_S", "_positive", "_heap", "_hpos", "_key", "_hsize", "_sums", "_hole_S", "_work", "_popped"):
+        for name in ("_S", "_positive", "_heap", "_hpos", "_key", "_hsize", "_sums", "_hole_S"):
             setattr(new, name, getattr(self, name).copy())
+        # the kernel's scratch space: written before it is read, within one deposit
+        new._work, new._popped = np.empty_like(self._work), np.empty_like(self._popped)
+        new._views()
         return new
 
     # -- reading ----------------------------------------------------------------------------------
@@ -115,7 +170,7 @@ class DensityLedger:
 
     def kernel_view(self) -> KernelView:
         """The flat arrays a compiled motion kernel reads (read-only views, no copy)."""
-        return KernelView(_read_only(self._S), _read_only(self._rs), self._M)
+        return KernelView(self._S_view, self._rs_view, self._M)
 
     @property
     def rho_star(self) -> np.ndarray:

@@ -5,6 +5,10 @@
   gradient (eq. 12, descent direction −∇φ_k) or combined (eqs. 13–14, r = ρ_k/(ρ_k + ρ*) at the agent),
   always at v_max as the paper writes them.
 Positions are clipped to the domain, which only shortens a step.
+
+``paper_steps`` runs several whole-team steps (the law, then the ledger's deposit) in one compiled call
+while the schedule has promised to stay (``Mission.advance_decided``): the same kernels in the same
+order as one ``paper_step`` and one ``DensityLedger.deposit`` per step.
 """
 from __future__ import annotations
 
@@ -13,7 +17,7 @@ import math
 import numpy as np
 from numba import njit
 
-from ..density.kernels import grad_phi_at, nearest_deficit, value_at
+from ..density.kernels import deposit_step, grad_phi_at, nearest_deficit, value_at
 
 LAWS = {"nearest": 0, "gradient": 1, "combined": 2}
 LAW_NEAREST, LAW_GRADIENT, LAW_COMBINED = 0, 1, 2
@@ -73,6 +77,79 @@ def paper_step(S, rs, M, positions, in_hole, target_mean, cells, law, v_max,
     return out
 
 
+# why ``paper_steps`` stopped before its step budget
+RAN, DEFICIT_REACHED, MAY_ARRIVE, STEP_BY_STEP = 0, 1, 2, 3
+
+
+@njit(cache=True, nogil=True)
+def _surely_outside(px, py, hole_kind, mean, inv_cov, radius, mask, bit, lx, ly, ux, uy, res, nx, ny):
+    """True only if the point is certainly outside the hole as ``Grid.in_hole`` decides it: its
+    ellipse (kind 0; a rounding margin on the quadratic form, which numpy may sum differently) or
+    its cells (kind 1, the same arithmetic as ``Grid.in_hole``)."""
+    if hole_kind == 0:
+        dx, dy = px - mean[0], py - mean[1]
+        q = (dx * inv_cov[0, 0] + dy * inv_cov[1, 0]) * dx + (dx * inv_cov[0, 1] + dy * inv_cov[1, 1]) * dy
+        size = (abs(dx * inv_cov[0, 0] * dx) + abs(dy * inv_cov[1, 0] * dx) + abs(dx * inv_cov[0, 1] * dy)
+                + abs(dy * inv_cov[1, 1] * dy))
+        return q - 1e-12 * size > radius * radius
+    if not (lx <= px <= ux and ly <= py <= uy):
+        return True
+    ix = min(max(int(math.floor((px - lx) / res)), 0), nx - 1)
+    iy = min(max(int(math.floor((py - ly) / res)), 0), ny - 1)
+    return ((mask[ix * ny + iy] >> bit) & np.uint64(1)) == 0
+
+
+@njit(cache=True, nogil=True)
+def paper_steps(n_steps, deficit_above, dep, M, positions, in_hole, hole, mean, cells, law, v_max,
+                lx, ly, ux, uy, res, nx, ny, hole_kind, hole_inv_cov, radius, V_sum, V_out, pos_out):
+    """Up to ``n_steps`` whole-team steps toward or in hole ``hole`` (1-based; ``mean``, ``cells``): each
+    ``paper_step`` at ρ_k then ``deposit_step`` (``dep``: the ledger's ``DepositState``, M the deposits
+    so far), ``positions`` (N, 2) updated in place. Stops early, before a step, when the hole's deficit
+    ∫_X (ρ* − ρ_k) dx ≤ ``deficit_above`` (mass; NaN: never) or the step would pass the ledger's horizon
+    or not deposit (non-finite; both left to the step-by-step path), and after a step in which an agent
+    not yet ``in_hole`` may have entered the hole (left to the tracker to classify). ``V_out``/``pos_out``
+    (empty: not kept) get V_{k+1} … and positions[k+1] … of the steps made.
+    Returns (steps made, why it stopped, M, V_k of the last step, V_sum + Σ of the V_k made)."""
+    n = positions.shape[0]
+    keep = V_out.shape[0] > 0
+    new = np.empty_like(positions)
+    bit = np.uint64(hole - 1)
+    V = np.nan
+    everyone_in = True
+    for j in range(n):
+        everyone_in = everyone_in and in_hole[j]
+    for step in range(n_steps):
+        if deficit_above == deficit_above:   # the same arithmetic as DensityLedger.hole_deficit
+            if dep.hole_target[hole - 1] - dep.hole_S[hole - 1] * dep.cell_area / M <= deficit_above:
+                return step, DEFICIT_REACHED, M, V, V_sum
+        M_next = M + n
+        if M_next > dep.M_last:
+            return step, STEP_BY_STEP, M, V, V_sum
+        paper_step(dep.S, dep.rs, M, positions, in_hole, mean, cells, law, v_max, lx, ly, ux, uy, res, nx, ny, new)
+        num = deposit_step(dep.S, dep.rs, dep.positive, dep.heap, dep.hpos, dep.key, dep.hsize, dep.sums,
+                           dep.hole_S, dep.mask, new, dep.lx, dep.ly, dep.res, dep.nx, dep.ny, dep.inv_cov,
+                           dep.wx, dep.wy, M_next, dep.M_last, dep.work, dep.popped)
+        if num != num:   # nothing was deposited
+            return step, STEP_BY_STEP, M, V, V_sum
+        M = M_next
+        positions[:, :] = new
+        V = num * dep.cell_area / M   # clamped to [0, 2] as DensityLedger.deposit's min(max(V, 0), 2)
+        if 0.0 > V:
+            V = 0.0
+        if 2.0 < V:
+            V = 2.0
+        V_sum += V
+        if keep:
+            V_out[step] = V
+            pos_out[step, :, :] = new
+        if not everyone_in:
+            for j in range(n):
+                if not in_hole[j] and not _surely_outside(new[j, 0], new[j, 1], hole_kind, mean, hole_inv_cov,
+                                                          radius, dep.mask, bit, lx, ly, ux, uy, res, nx, ny):
+                    return step + 1, MAY_ARRIVE, M, V, V_sum
+    return n_steps, RAN, M, V, V_sum
+
+
 class PaperMotion:
     """The paper's laws as a motion model: ``step(ledger, positions, in_hole, target)``."""
 
@@ -89,6 +166,8 @@ class PaperMotion:
         self._geometry = (float(grid.lower[0]), float(grid.lower[1]), float(grid.upper[0]), float(grid.upper[1]),
                           float(grid.resolution), int(grid.shape[0]), int(grid.shape[1]))
         self._holes = {}   # target → (mean, cells), read once
+        self._hole_kind = 0 if grid.hole_kind == "ellipse" else 1
+        self._no_record = (np.empty(0), np.empty((0, 0, 2)))
 
     def stats(self) -> dict:
         return {}
@@ -100,16 +179,34 @@ class PaperMotion:
             hole = self._holes[target] = (g.means[target - 1], g.hole_cell_indices(target))
         return hole
 
+    def steps(self, ledger, positions: np.ndarray, in_hole: np.ndarray, target: int, n_steps: int,
+              deficit_above: float | None, V_sum: float, record=None):
+        """Up to ``n_steps`` whole-team steps of ``step`` and ``ledger.deposit`` in one compiled call
+        (``paper_steps``: when and why it stops early). ``record``: (V, positions) arrays for the steps
+        made, else None. Returns (new positions, steps made, why it stopped, V_sum + Σ V_k made); the
+        ledger is advanced by those steps."""
+        lx, ly, ux, uy, res, nx, ny = self._geometry
+        g = self.grid
+        mean, cells = self._hole(target)
+        pos = positions.copy()
+        V_out, pos_out = self._no_record if record is None else record
+        made, why, M, V, V_sum = paper_steps(
+            n_steps, np.nan if deficit_above is None else deficit_above, ledger.deposit_state(), ledger.M, pos,
+            in_hole, target, mean, cells, self._law, self.v_max, lx, ly, ux, uy, res, nx, ny,
+            self._hole_kind, g.hole_inv_cov[target - 1], g.radius, V_sum, V_out, pos_out)
+        ledger.deposited(made, V)
+        return pos, made, why, V_sum
+
     def step(self, ledger, positions: np.ndarray, in_hole: np.ndarray, target) -> np.ndarray:
         """Next (N, 2) positions; ``in_hole[j]`` says agent j has reached its target hole: ``target``
         (1-based), the team's, or an (N,) array of each agent's (a split team; agents move independently,
         so each group sharing a hole takes the same compiled step)."""
         lx, ly, ux, uy, res, nx, ny = self._geometry
         S, rho_star, M = ledger.kernel_view()
-        if np.ndim(target) == 0:
+        if not isinstance(target, np.ndarray) or target.ndim == 0:   # the whole team's hole
             mean, cells = self._hole(int(target))
             return paper_step(S, rho_star, M, positions, in_hole, mean, cells, self._law,
-                              self.v_max, lx, ly, ux, uy, res, nx, ny, np.empty_like(positions))
+                              self.v_max, lx, ly, ux, uy, res, nx, ny, np.empty(positions.shape))
         out = np.empty_like(positions)
         for hole in np.unique(target):
             group = np.flatnonzero(target == hole)

@@ -1,6 +1,7 @@
-"""What every schedule shares: the departure it returns (leave now, for which hole), eq. 15's first
-hole, and the step to the next hole of a cyclic order. Schedules read the ledger and the visit
-tracker; they never deposit (the protocol is ``ergoplan.sim.protocols.Schedule``)."""
+"""What every schedule shares: the departure it returns (leave now, for which hole), how long it
+promises to stay (``Stay``), eq. 15's first hole, and the step to the next hole of a cyclic order.
+Schedules read the ledger and the visit tracker; they never deposit (the protocol is
+``ergoplan.sim.protocols.Schedule``)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -15,6 +16,18 @@ class Departure:
     hole: int
     cycle: int
     capped: bool = False
+
+
+@dataclass(frozen=True)
+class Stay:
+    """A whole-team schedule's promise at step k: its ``decide`` returns None (stay) at steps k … k+steps−1
+    as long as no agent arrives in its target hole and, if ``deficit_above`` is given, the hole's signed
+    deficit ∫_{X(target)} (ρ* − ρ_k) dx at each of those steps stays above it (mass). It lets the
+    simulator advance those steps without asking (``Mission.advance_decided``); ``steps`` = 0 promises
+    nothing. ``FOREVER`` (``sim.visits``) steps: until an arrival."""
+
+    steps: int
+    deficit_above: float | None = None
 
 
 def first_hole_eq15(means: np.ndarray, weights: np.ndarray, starts: np.ndarray) -> int:

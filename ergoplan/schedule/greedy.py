@@ -12,7 +12,8 @@ import math
 
 import numpy as np
 
-from .base import Departure, first_hole_eq15
+from ..sim.visits import FOREVER
+from .base import Departure, Stay, first_hole_eq15
 from .tours import nearest_neighbour_tour
 
 
@@ -52,10 +53,31 @@ class GreedySchedule:
         self.tour = nearest_neighbour_tour(self.grid.means, first)
         return first
 
-    def decide(self, k: int, ledger, tracker) -> Departure | None:
+    def _begin_visit(self, tracker) -> None:
         if tracker.start != self.visit_start:  # a new visit: h̄', h̄'' not reached yet
             self.visit_start = tracker.start
             self.theorem_met = self.deficit_met = False
+
+    def stay(self, k: int, ledger, tracker) -> Stay:
+        """How long ``decide`` is sure to stay from step k (see ``Stay``): the dwell cap and h̄' are steps
+        the tracker gives; h̄'' (the deficit, read from the ledger each step) is the stop condition.
+        The calls it saves would only set a flag the next call sets too (h̄' once met stays met)."""
+        self._begin_visit(tracker)
+        if not tracker.all_arrived or len(self.tour) == 1:
+            return Stay(FOREVER)
+        cap = tracker.team_arrive + self.max_dwell - 1 - k   # steps until k − arrive + 1 ≥ max_dwell
+        if cap <= 0:
+            return Stay(0)
+        theorem = 0 if self.theorem_met else tracker.steps_until_theorem1(k)
+        if self.deficit_met:
+            return Stay(min(theorem, cap))
+        c_N = self.c_N(tracker.cycle)
+        if ledger.hole_deficit(tracker.target) <= c_N:
+            return Stay(0)
+        return Stay(cap, deficit_above=c_N)
+
+    def decide(self, k: int, ledger, tracker) -> Departure | None:
+        self._begin_visit(tracker)
         if not tracker.all_arrived or len(self.tour) == 1:  # a single hole is never left
             return None
         hole = tracker.target

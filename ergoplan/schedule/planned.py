@@ -12,7 +12,8 @@ from dataclasses import fields
 
 import numpy as np
 
-from .base import Departure, first_hole_eq15, next_departure
+from ..sim.visits import FOREVER
+from .base import Departure, Stay, first_hole_eq15, next_departure
 from .plan import Decoded, Outcome, Planner, PlanSettings
 from .rollout import Continuations, LookAhead, LookAheadSettings
 from .tours import candidate_tours, nearest_neighbour_tour
@@ -93,6 +94,22 @@ class PlannedSchedule:
         if self.mode == "theorem1" and not tracker.theorem1_holds(k):
             return None
         return self._depart(k, ledger, tracker, next_departure(self.tour, tracker.target, tracker.cycle))
+
+    def stay(self, k: int, ledger, tracker) -> Stay:
+        """How long ``decide`` is sure to stay from step k (see ``Stay``): while the team is arriving,
+        then (look-ahead off) until the planned h′ and, in theorem1 mode, Theorem 1 are reached."""
+        if not tracker.all_arrived or len(self.tour) == 1:
+            return Stay(FOREVER)
+        if self.look_ahead.active:
+            return self.look_ahead.stay(k, ledger, tracker)
+        dec = self._decoded()
+        if dec is None or len(dec.holes) <= 1:
+            return Stay(FOREVER)
+        dwell = self.planned_dwell
+        steps = 0 if math.isnan(dwell) else tracker.steps_until_dwell(k, dwell)   # decide: not h′ < NaN
+        if self.mode == "theorem1":
+            steps = max(steps, tracker.steps_until_theorem1(k))
+        return Stay(steps)
 
     def _depart(self, k: int, ledger, tracker, leave: Departure) -> Departure:
         """Leave now as ``leave`` says: calibrate on the visit just made, then re-plan the rest from the

@@ -2,8 +2,9 @@
 on a clone of the mission (the same ledger arithmetic and motion), and the one of lowest Σ_k V_k taken.
 A continuation is a named policy — ``RulePolicy(β)`` Algorithm 1's rule, ``DwellPolicy(dwells)`` given
 team-mean dwells then the rule — optionally with the current visit left at a given dwell
-(``Candidate``); ``Continuations`` turns policies into deciders on a fixed cyclic order,
-``run_to_horizon`` simulates a clone, and ``LookAhead`` makes the choices of one run. Clones are
+(``Candidate``); ``Continuations`` turns policies into deciders on a fixed cyclic order (objects with
+the schedule's ``decide`` and ``stay``), ``run_to_horizon`` simulates a clone, and ``LookAhead`` makes
+the choices of one run. Clones are
 ``ergoplan.sim.mission.Mission`` objects handed over by the loop; this module never imports the loop."""
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ from dataclasses import dataclass
 from typing import ClassVar, Union
 
 from ..parallel import fork_workers, run_tasks
-from .base import Departure, next_departure
+from .base import Departure, Stay, next_departure
 from .greedy import GreedySchedule
 
 
@@ -100,9 +101,30 @@ class Candidate:
         return self.then.after_visit() if self.first is None else self.then
 
 
+class LeaveAt:
+    """The decider that leaves once the team-mean dwell reaches ``dwell`` (steps) and, with ``theorem1``,
+    Theorem 1 holds; for the next hole of the cyclic ``tour``."""
+
+    def __init__(self, tour: tuple, dwell: float, theorem1: bool):
+        self.tour, self.dwell, self.theorem1 = tour, dwell, theorem1
+
+    def decide(self, k: int, ledger, tracker) -> Departure | None:
+        if tracker.dwell_steps(k) >= self.dwell and (not self.theorem1 or tracker.theorem1_holds(k)):
+            return next_departure(self.tour, tracker.target, tracker.cycle)
+        return None
+
+    def stay(self, k: int, ledger, tracker) -> Stay:
+        """Both conditions only become true as steps pass: stay until the later of the two holds."""
+        steps = tracker.steps_until_dwell(k, self.dwell)
+        if self.theorem1:
+            steps = max(steps, tracker.steps_until_theorem1(k))
+        return Stay(steps)
+
+
 class Continuations:
-    """Deciders ``decide(k, ledger, tracker) -> Departure | None`` for the look-ahead's policies on the
-    cyclic order ``tour`` (1-based holes), in ``mode`` ("theorem1" keeps Theorem 1 on every dwell)."""
+    """Deciders (``decide(k, ledger, tracker) -> Departure | None`` and ``stay``, as a schedule's) for the
+    look-ahead's policies on the cyclic order ``tour`` (1-based holes), in ``mode`` ("theorem1" keeps
+    Theorem 1 on every dwell)."""
 
     def __init__(self, problem, grid, mode: str, tour):
         self.problem, self.grid, self.mode, self.tour = problem, grid, mode, tuple(tour)
@@ -114,22 +136,16 @@ class Continuations:
         return GreedySchedule(self.grid, self.problem.weights, g.beta if beta is None else beta, g.gamma,
                               g.max_dwell, tour=self.tour if tour is None else tour)
 
-    def leave_at(self, dwell: float):
+    def leave_at(self, dwell: float) -> LeaveAt:
         """Leave once the team-mean dwell reaches ``dwell`` (steps) and, in theorem1 mode, Theorem 1
         holds; for the next hole of the order."""
-        theorem1, tour = self.mode == "theorem1", self.tour
-
-        def decide(k, ledger, tracker) -> Departure | None:
-            if tracker.dwell_steps(k) >= dwell and (not theorem1 or tracker.theorem1_holds(k)):
-                return next_departure(tour, tracker.target, tracker.cycle)
-            return None
-        return decide
+        return LeaveAt(self.tour, dwell, self.mode == "theorem1")
 
     def decider(self, policy: Policy):
         """A fresh decider of ``policy`` (its own visit count and rule state)."""
         if isinstance(policy, RulePolicy):
-            return self.rule(policy.beta).decide
-        return _DwellDecider(self, policy.dwells).decide
+            return self.rule(policy.beta)
+        return _DwellDecider(self, policy.dwells)
 
 
 class _DwellDecider:
@@ -138,14 +154,20 @@ class _DwellDecider:
     def __init__(self, continuations: Continuations, dwells: tuple):
         self.continuations, self.dwells = continuations, dwells
         self.rule = continuations.rule()
-        self._visit, self._index, self._decide = None, -1, None
+        self._visit, self._index, self._decider = None, -1, None
 
-    def decide(self, k: int, ledger, tracker):
+    def _current(self, tracker):
         if tracker.start != self._visit:   # a new visit: its dwell, or the rule once they run out
             self._visit, self._index = tracker.start, self._index + 1
-            self._decide = (self.continuations.leave_at(self.dwells[self._index])
-                            if self._index < len(self.dwells) else self.rule.decide)
-        return self._decide(k, ledger, tracker)
+            self._decider = (self.continuations.leave_at(self.dwells[self._index])
+                             if self._index < len(self.dwells) else self.rule)
+        return self._decider
+
+    def decide(self, k: int, ledger, tracker):
+        return self._current(tracker).decide(k, ledger, tracker)
+
+    def stay(self, k: int, ledger, tracker) -> Stay:
+        return self._current(tracker).stay(k, ledger, tracker)
 
 
 def run_to_horizon(mission, first, rest, horizon: int) -> tuple[float, int]:
@@ -153,11 +175,8 @@ def run_to_horizon(mission, first, rest, horizon: int) -> tuple[float, int]:
     the visits after it by ``rest``. Returns (Σ_{k=0..K} V_k, steps simulated)."""
     start, k0 = mission.tracker.start, mission.k
     while mission.k < horizon:
-        if (mission.k - k0) % 256 == 0:
-            mission.check_interrupt()
-        tracker = mission.tracker
-        decide = first if tracker.start == start else rest
-        mission.advance(decide(mission.k, mission.ledger, tracker))
+        mission.check_interrupt()
+        mission.advance_decided(first if mission.tracker.start == start else rest, horizon)
     return mission.V_sum, mission.k - k0
 
 
@@ -199,7 +218,7 @@ class LookAhead:
         self.workers: int | None = None  # forked workers, decided at the first simulation
         self.incumbent: Policy = RulePolicy()   # the continuation the last choice was simulated with
         self._visit = -1                 # tracker.start of the visit the last choice is for
-        self._choice = None              # the chosen decider of that visit
+        self._choice = None              # the chosen decider of that visit (``decide`` and ``stay``)
         self.runs = self.steps = self.orders = 0
         self.seconds = 0.0
         self.verify_error = 0.0          # largest |re-simulated incumbent − its prediction|
@@ -231,8 +250,8 @@ class LookAhead:
         """Σ V_k of Algorithm 1's rule on ``tour`` from step 0 (a clone of the run, re-begun)."""
         m = self.mission.clone()
         m.first_visit(tour[0])
-        decide = continuations.rule(tour=tour).decide
-        return run_to_horizon(m, decide, decide, self.horizon)
+        rule = continuations.rule(tour=tour)
+        return run_to_horizon(m, rule, rule, self.horizon)
 
     def choose_order(self, continuations: Continuations, tours: list) -> tuple:
         """The best of the candidate ``tours`` (unique; the first wins ties) by Algorithm 1's rule."""
@@ -292,7 +311,14 @@ class LookAhead:
         if tracker.start != self._visit:
             self._visit = tracker.start
             self.choose(continuations, tracker.bound(k), planned_dwell, plan_dwells)
-        return self._choice(k, ledger, tracker)
+        return self._choice.decide(k, ledger, tracker)
+
+    def stay(self, k: int, ledger, tracker) -> Stay:
+        """How long ``departure`` is sure to stay from step k: nothing promised at a new visit (it
+        chooses first), else the chosen decider's promise."""
+        if tracker.start != self._visit:
+            return Stay(0)
+        return self._choice.stay(k, ledger, tracker)
 
     def stats(self) -> dict:
         return {

@@ -3,6 +3,9 @@
     k = 0:      deposit the starts; the schedule picks the first hole
     k → k+1:    the schedule says stay or leave (reading ρ_k), the motion gives positions[k+1],
                 the ledger deposits them and returns V_{k+1}
+
+Where the schedule promises to stay for a while (``stay``), the mission makes those steps in one
+compiled call (``Mission.advance_decided``): the same numbers as asking at every step.
 """
 from __future__ import annotations
 
@@ -113,21 +116,30 @@ def simulate(problem: Problem, *, schedule: str = "greedy", motion: str = "paper
             else:
                 target[0], phase[0] = tracker.target, tracker.all_arrived
             bar = progress_bar(K, progress)
-            for k in range(K):
+            shown = 0
+            while mission.k < K:
+                k = mission.k
                 mission.check_interrupt()   # Ctrl-C, taken between steps (never inside a kernel)
+                arrived = tracker.all_arrived
                 try:
-                    V[k + 1] = mission.advance(sched.decide(k, ledger, tracker) if sched is not None else None)
+                    if sched is None:
+                        V[k + 1] = mission.advance(None)
+                        positions[k + 1] = mission.pos
+                    else:   # one step, or the steps the schedule promises to stay (to k1)
+                        mission.advance_decided(sched, K, (V, positions))
                 except FloatingPointError as exc:
-                    raise SolverError(f"motion {motion!r} gave a non-finite position at step {k + 1} "
+                    raise SolverError(f"motion {motion!r} gave a non-finite position at step {mission.k + 1} "
                                       f"({exc}); nothing was written") from None
-                positions[k + 1] = mission.pos
+                k1 = mission.k
                 if split:
-                    agent_target[k + 1], agent_phase[k + 1] = tracker.target, tracker.in_hole
-                    phase[k + 1] = tracker.all_arrived
-                else:
-                    target[k + 1], phase[k + 1] = tracker.target, tracker.all_arrived
-                if bar is not None and (k + 1) % 100 == 0:
-                    bar.update(100)
+                    agent_target[k1], agent_phase[k1] = tracker.target, tracker.in_hole
+                    phase[k1] = tracker.all_arrived
+                else:   # only the last step of several can see an arrival
+                    target[k + 1:k1 + 1] = tracker.target
+                    phase[k + 1:k1], phase[k1] = arrived, tracker.all_arrived
+                if bar is not None and k1 - shown >= 100:
+                    bar.update(k1 - shown)
+                    shown = k1
     finally:
         if bar is not None:
             bar.close()

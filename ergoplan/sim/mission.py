@@ -3,7 +3,10 @@ from __future__ import annotations
 
 from ..density import Grid
 from ..problem import Problem
+from ..motion.paper import MAY_ARRIVE, STEP_BY_STEP
 from .visits import SplitTracker, VisitTracker
+
+MAX_RUN = 1000   # steps in one compiled call at most: a Ctrl-C is taken between calls
 
 
 class Mission:
@@ -20,15 +23,24 @@ class Mission:
     transit follows its shortest free path at v_max (``guide``; the motion still decides in-hole
     steps), and every step, whichever motion proposed it, is checked against the zones and a blocked
     one shortened to just before the boundary (``zones.constrain``). No step ends in or crosses a zone.
+
+    ``advance_decided(schedule)`` asks the schedule first: where it promises to stay for a number of
+    steps (``stay``, a ``schedule.base.Stay``) and the motion can make them in one compiled call (the
+    paper's laws, a whole team, no zones: ``PaperMotion.steps``), they are made so — the same arithmetic
+    in the same order as that many ``advance(None)`` — else one step is made by its ``decide``.
     """
 
-    __slots__ = ("ledger", "mover", "tracker", "pos", "k", "V", "V_sum", "scheduled", "interrupt", "zones", "guide")
+    __slots__ = ("ledger", "mover", "tracker", "pos", "k", "V", "V_sum", "scheduled", "interrupt", "zones", "guide",
+                 "compiled")
 
     def __init__(self, ledger, mover, tracker, pos, k, V, V_sum, scheduled, interrupt=None, zones=None, guide=None):
         self.ledger, self.mover, self.tracker, self.pos = ledger, mover, tracker, pos
         self.k, self.V, self.V_sum, self.scheduled = k, V, V_sum, scheduled
         self.interrupt = interrupt   # the run's Ctrl-C flag, for loops that simulate clones
         self.zones, self.guide = zones, guide   # maps.zones.Zones / TransitGuide, None without zones
+        # several steps in one compiled call: a whole team, no zones, a motion and a ledger that offer it
+        self.compiled = (isinstance(tracker, VisitTracker) and zones is None and hasattr(mover, "steps")
+                         and hasattr(ledger, "deposit_state"))
 
     def check_interrupt(self) -> None:
         if self.interrupt is not None and self.interrupt.requested:
@@ -85,6 +97,36 @@ class Mission:
         if self.scheduled:
             tracker.observe(self.k, self.pos)
         return self.V
+
+    def advance_decided(self, schedule, horizon: int, record=None) -> int:
+        """Advance by the schedule's decisions, never past step ``horizon``: the steps it promises to stay
+        (``schedule.stay``, where it has one) in one compiled call if ``compiled``, else one step by
+        ``schedule.decide``.
+        ``record`` = (V, positions) arrays indexed by step get the steps made. Returns how many."""
+        k0, tracker = self.k, self.tracker
+        n = 0
+        if self.compiled and hasattr(schedule, "stay"):
+            stay = schedule.stay(k0, self.ledger, tracker)
+            n = min(stay.steps, horizon - k0, MAX_RUN)
+        if n > 0:
+            out = None if record is None else (record[0][k0 + 1:k0 + 1 + n], record[1][k0 + 1:k0 + 1 + n])
+            self.pos, made, why, self.V_sum = self.mover.steps(self.ledger, self.pos, tracker.in_hole, tracker.target,
+                                                               n, stay.deficit_above, self.V_sum, out)
+            self.k += made
+            if made:
+                self.V = self.ledger.V
+            if why == MAY_ARRIVE:   # the tracker classifies the last step
+                tracker.observe(self.k, self.pos)
+                return made
+            if why != STEP_BY_STEP and made > 0:
+                return made
+            # a step the kernel leaves to ``advance`` (past the ledger's horizon, or one that does not
+            # deposit: it raises), still within the promise; or the deficit stop at once: the schedule decides
+        leave = None if n > 0 and why == STEP_BY_STEP else schedule.decide(self.k, self.ledger, tracker)
+        self.advance(leave)
+        if record is not None:
+            record[0][self.k], record[1][self.k] = self.V, self.pos
+        return self.k - k0
 
     def clone(self) -> "Mission":
         """An independent copy (the grid and the motion model are shared; a stateful motion cannot

@@ -12,9 +12,26 @@ its previous hole, h and h' are its own steps and a = ∫_{Ω2} ρ_k at the star
 """
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 
 import numpy as np
+
+
+FOREVER = 1 << 62   # a count of steps no run reaches: "until something else changes"
+
+
+def _first_step(holds, k: int, guess: float) -> int:
+    """Steps from k to the first step at which ``holds`` (false, then true for good) is true, searched
+    from ``guess`` (a step at or near it) by testing ``holds`` itself; ``FOREVER`` if that is beyond reach."""
+    if guess >= k + FOREVER:
+        return FOREVER
+    step = max(k, math.ceil(guess))
+    while step > k and holds(step - 1):
+        step -= 1
+    while not holds(step):
+        step += 1
+    return step - k
 
 
 def theorem1_bound(a: float, h: float) -> float:
@@ -122,6 +139,32 @@ class VisitTracker:
 
     def bound(self, k: int) -> float:
         return theorem1_bound(self.a, self.transit_steps(k))
+
+    # -- how long a rule stays: the steps until a monotone condition first holds ------------------------
+    # With the tracker unchanged (no agent arrives) the dwell h' only grows with k and h is fixed, so
+    # "h' ≥ d" and Theorem 1 are false, then true for good: the step they first hold is found from a
+    # guess by testing the conditions themselves (``dwell_steps``, ``theorem1_holds``), so it is exact.
+
+    def steps_until_dwell(self, k: int, dwell: float) -> int:
+        """Steps from k until h' ≥ ``dwell`` (steps) first holds (0: it holds at k), while no agent
+        arrives; ``FOREVER`` if it never can (no agent in the hole, or an infinite dwell)."""
+        inside = int(self.in_hole.sum())
+        if inside == 0 or not math.isfinite(dwell):
+            return 0 if self.dwell_steps(k) >= dwell else FOREVER
+        # Σ_{j inside} (k' − arrive^j + 1) ≥ N·dwell
+        guess = (self.n * dwell + float(self.arrive_j[self.in_hole].sum()) - inside) / inside
+        return _first_step(lambda step: self.dwell_steps(step) >= dwell, k, guess)
+
+    def steps_until_theorem1(self, k: int) -> int:
+        """Steps from k until Theorem 1 first holds (0: it holds at k), while no agent arrives;
+        ``FOREVER`` if it cannot (an agent still in transit, or an infinite bound)."""
+        if not self._all:
+            return FOREVER
+        bound = self.bound(k)
+        if not math.isfinite(bound):
+            return FOREVER
+        guess = bound + self._arrived_sum / self.n - 1.0   # (N(k'+1) − Σ arrive^j)/N > bound
+        return _first_step(self.theorem1_holds, k, guess)
 
     def theorem1_holds(self, k: int) -> bool:
         """Every agent arrived and h' > a/(1−a)·h at step k."""

@@ -1,0 +1,212 @@
+"""The compiled steps (``Mission.advance_decided`` → ``PaperMotion.steps``) against the step-by-step path
+(``Mission.advance(decide(...))`` every step, the path the compiled one replaces): the same V_k,
+positions, targets and visits to the last bit, for every whole-team decider that promises to stay.
+And the promises themselves: ``steps_until_dwell``/``steps_until_theorem1`` against stepping the
+tracker's own conditions one step at a time, and the kernel's "surely outside" against ``Grid.in_hole``."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from conftest import PROBLEMS
+from ergoplan.density import DensityLedger, Grid
+from ergoplan.motion.paper import PaperMotion, _surely_outside
+from ergoplan.problem import load_problem, parse_problem
+from ergoplan.schedule.greedy import GreedySchedule
+from ergoplan.schedule.planned import PlannedSchedule
+from ergoplan.schedule.rollout import Continuations, DwellPolicy
+from ergoplan.sim.mission import Mission
+from ergoplan.sim.visits import FOREVER, VisitTracker
+
+
+def _mission(problem, grid, sched, law="combined", max_steps=None, steps=None):
+    n = problem.agents.team or len(problem.agents.start)
+    K = steps or problem.run.steps
+    ledger = DensityLedger(grid, n, K if max_steps is None else max_steps)
+    return Mission.begin(problem, grid, ledger, sched, PaperMotion(grid, problem.agents.v_max, law), n)
+
+
+def _run(mission, decider, K: int, compiled: bool):
+    """(V, positions, target) of steps 0..K and the visits, stepping one step at a time or by promises."""
+    V = np.full(K + 1, np.nan)
+    pos = np.full((K + 1,) + mission.pos.shape, np.nan)
+    target = np.zeros(K + 1, dtype=np.int64)
+    V[0], pos[0], target[0] = mission.V, mission.pos, mission.tracker.target
+    calls = 0
+    mission.compiled = compiled and mission.compiled
+    while mission.k < K:
+        k = mission.k
+        if compiled:
+            mission.advance_decided(decider, K, (V, pos))
+        else:
+            V[k + 1] = mission.advance(decider.decide(k, mission.ledger, mission.tracker))
+            pos[k + 1] = mission.pos
+        target[k + 1:mission.k + 1] = mission.tracker.target
+        calls += 1
+    mission.tracker.close(K, complete=False)
+    visits = [(v.hole, v.start, v.arrive, v.depart, v.transit_steps, v.dwell_steps, v.capped)
+              for v in mission.tracker.visits]
+    return V, pos, target, visits, mission.V_sum, calls
+
+
+def _assert_same(problem, grid, make, K, **mission_kw):
+    """The two paths from two fresh missions with fresh deciders from ``make()``."""
+    results = []
+    for compiled in (False, True):
+        sched, decider = make()
+        mission = _mission(problem, grid, sched, steps=K, **mission_kw)
+        if hasattr(sched, "attach"):
+            sched.attach(mission)
+        results.append(_run(mission, decider, K, compiled))
+    (V0, P0, T0, vis0, S0, calls0), (V1, P1, T1, vis1, S1, calls1) = results
+    assert np.array_equal(V0, V1) and np.array_equal(P0, P1) and np.array_equal(T0, T1)
+    assert vis0 == vis1 and S0 == S1
+    assert len(vis0) >= 2                         # the run left a hole at least once
+    assert calls1 < calls0 / 5                    # the compiled path made many steps per call
+    return vis0
+
+
+@pytest.fixture(scope="module")
+def paper():
+    problem = load_problem(PROBLEMS / "paper_4holes.toml")
+    return problem, Grid.from_problem(problem)
+
+
+@pytest.mark.parametrize("law", ["combined", "nearest", "gradient"])
+def test_greedy_compiled_equals_step_by_step(paper, law):
+    problem, grid = paper
+
+    def make():
+        g = GreedySchedule.from_problem(problem, grid)
+        return g, g
+    results = []
+    for compiled in (False, True):
+        g, _ = make()
+        mission = _mission(problem, grid, g, law=law, steps=2500)
+        results.append(_run(mission, g, 2500, compiled))
+    assert all(np.array_equal(a, b) for a, b in zip(results[0][:3], results[1][:3]))
+    assert results[0][3] == results[1][3] and results[0][4] == results[1][4] and len(results[0][3]) >= 3
+
+
+def test_greedy_dwell_cap_and_the_horizon_of_the_ledger(tiny_problem):
+    """A dwell cap short enough to end visits (``capped``), and a ledger whose announced horizon is
+    passed (the compiled path leaves those steps to ``deposit``, which lifts the bound)."""
+    grid = Grid.from_problem(tiny_problem)
+
+    def make():
+        g = GreedySchedule(grid, tiny_problem.weights, beta=1e-6, gamma=0.3, max_dwell=40)
+        return g, g
+    visits = _assert_same(tiny_problem, grid, make, 400, max_steps=250)
+    assert any(v[-1] for v in visits)             # some visit left at the cap
+
+
+@pytest.mark.parametrize("mode", ["theorem1", "free"])
+def test_dwell_deciders_compiled_equal_step_by_step(paper, mode):
+    """``DwellPolicy`` (``LeaveAt`` per visit, then the rule); in free mode a dwell of 0 and dwells
+    reached before the last agent arrives."""
+    problem, grid = paper
+    first = [1, 3, 4, 2]
+
+    def make():
+        cont = Continuations(problem, grid, mode, first)
+        g = GreedySchedule.from_problem(problem, grid, tour=first)
+        return g, cont.decider(DwellPolicy((0.0, 40.0, 3.0, 120.0, 25.0, 0.0, 60.0)))
+    _assert_same(problem, grid, make, 3000)
+
+
+@pytest.mark.parametrize("mode", ["theorem1", "free"])
+def test_planned_without_look_ahead_compiled_equals_step_by_step(tiny_problem, mode):
+    grid = Grid.from_problem(tiny_problem)
+
+    def make():
+        s = PlannedSchedule.from_problem(tiny_problem, grid, 3, 400, mode=mode, rollout=False)
+        return s, s
+    _assert_same(tiny_problem, grid, make, 400)
+
+
+MAP_TOML = """
+name = "map-no-zones"
+[domain]
+lower = [0.0, 0.0]
+upper = [80.0, 80.0]
+resolution = 2.0
+[reference]
+file = "map.npy"
+[holes]
+mass = 0.8
+[agents]
+start = [[10.0, 70.0], [70.0, 10.0], [40.0, 40.0]]
+v_max = 3.0
+mass_cov = [[2.0, 0.0], [0.0, 2.0]]
+[run]
+steps = 600
+"""
+
+
+def test_map_holes_without_zones_compiled_equals_step_by_step(tmp_path):
+    """Holes that are sets of cells (``Grid.in_hole`` by cell), not ellipses."""
+    r, c = np.mgrid[0:40, 0:40]
+    raster = sum(np.exp(-0.5 * ((c - cx) ** 2 + (39 - r - cy) ** 2) / 9.0) for cx, cy in ((10, 10), (30, 28)))
+    np.save(tmp_path / "map.npy", raster)
+    problem = parse_problem(MAP_TOML, str(tmp_path / "p.toml"))
+    grid = Grid.from_problem(problem)
+    assert grid.hole_kind == "mask" and getattr(grid, "zones", None) is None
+
+    def make():
+        g = GreedySchedule.from_problem(problem, grid)
+        return g, g
+    _assert_same(problem, grid, make, 600)
+
+
+# ---------------------------------------------------------------------------------------------
+# the promises, against one step at a time
+# ---------------------------------------------------------------------------------------------
+def _first_by_stepping(holds, k: int, limit: int = 5000) -> int:
+    for n in range(limit):
+        if holds(k + n):
+            return n
+    return FOREVER
+
+
+@settings(max_examples=200, deadline=None)
+@given(n=st.integers(1, 5), start=st.integers(1, 50), data=st.data())
+def test_steps_until_dwell_and_theorem1_by_stepping(n, start, data):
+    """Random arrivals, a and dwells: the closed-form guess corrected by the conditions themselves
+    gives the first step at which ``dwell_steps(k) ≥ d`` and ``theorem1_holds(k)`` hold."""
+    grid = Grid.__new__(Grid)   # observe is not used (the visit starts after step 0): arrivals set by hand
+    t = VisitTracker(grid, n)
+    t.begin(start, 1, 0, data.draw(st.floats(0.0, 0.999)), np.zeros((n, 2)))
+    arrivals = data.draw(st.lists(st.one_of(st.none(), st.integers(start + 1, start + 60)), min_size=n, max_size=n))
+    for j, a in enumerate(arrivals):
+        if a is not None:
+            t.in_hole[j], t.arrive_j[j] = True, a
+    k = max([start + 1] + [a for a in arrivals if a is not None])
+    if t.in_hole.all():
+        t._h = t.transit_steps(k)
+        t._arrived_sum, t._team_arrive, t._all = int(t.arrive_j.sum()), int(t.arrive_j.max()), True
+    k += data.draw(st.integers(0, 30))
+    for dwell in (0.0, 1.0, data.draw(st.floats(0.0, 400.0)), math.inf):
+        expect = _first_by_stepping(lambda s: t.dwell_steps(s) >= dwell, k)
+        assert t.steps_until_dwell(k, dwell) == expect
+    assert t.steps_until_theorem1(k) == _first_by_stepping(t.theorem1_holds, k)
+
+
+@settings(max_examples=300, deadline=None)
+@given(hole=st.integers(1, 4), angle=st.floats(0.0, 2 * math.pi), scale=st.floats(0.9, 1.1))
+def test_surely_outside_never_contradicts_grid_in_hole(paper, hole, angle, scale):
+    """Points around the rim of a hole's ellipse: "surely outside" implies ``Grid.in_hole`` says outside."""
+    problem, grid = paper
+    mean, inv_cov = grid.means[hole - 1], grid.hole_inv_cov[hole - 1]
+    u = np.array([math.cos(angle), math.sin(angle)])
+    p = mean + scale * grid.radius * u / math.sqrt(u @ inv_cov @ u)   # on the rim for scale = 1
+    lx, ly, ux, uy, res, nx, ny = PaperMotion(grid, 1.0)._geometry
+    outside = _surely_outside(p[0], p[1], 0, mean, inv_cov, grid.radius, grid.hole_mask, np.uint64(hole - 1),
+                              lx, ly, ux, uy, res, nx, ny)
+    if outside:
+        assert not grid.in_hole(p[None, :], hole)[0]
+    if scale < 0.999999 or scale > 1.000001:     # away from the rim the answer is certain either way
+        assert outside == (scale > 1.0)
