@@ -17,6 +17,7 @@ from ergoplan.density import Grid
 from ergoplan.errors import ProblemError
 from ergoplan.problem import load_problem, parse_problem
 from ergoplan.sim import simulate
+from ergoplan.trace import max_step
 
 DATA = Path(__file__).resolve().parent / "data"
 
@@ -187,13 +188,15 @@ def test_small_map_runs_never_step_in_or_across_a_zone(schedule, motion, tmp_pat
                      steps=150 if motion == "mpc" else 300)
     zones = Grid.from_problem(problem).zones
     _assert_no_step_in_or_across(trace, zones)
-    assert np.hypot(*np.diff(trace.positions, axis=0).reshape(-1, 2).T).max() <= problem.agents.v_max * (1 + 1e-12)
+    assert max_step(trace.positions) <= problem.agents.v_max        # as summary.json measures it
 
 
 def test_sar_map_greedy_never_steps_in_or_across_a_zone():
     problem = load_problem(PROBLEMS / "sar_map.toml")
     trace = simulate(problem, schedule="greedy", steps=600)
     _assert_no_step_in_or_across(trace, Grid.from_problem(problem).zones)
+    # the free path's waypoints are v_max apart only up to rounding; no step may come out longer
+    assert max_step(trace.positions) <= problem.agents.v_max        # as summary.json measures it
     assert len(trace.visits) >= 4                      # the tour went round the walls
 
 

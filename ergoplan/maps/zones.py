@@ -354,8 +354,19 @@ class TransitGuide:
                 continue                              # unreachable or path used up: the motion's step, clipped
             if out is proposed:
                 out = np.array(proposed, dtype=float, copy=True)
-            out[j] = wps[i]
+            out[j] = self._within_v_max(pos[j], wps[i])
             self.legs[j] = (key, wps, i + 1)
+        return out
+
+
+    def _within_v_max(self, p: np.ndarray, q: np.ndarray) -> np.ndarray:
+        """The waypoint ``q`` from ``p``, shortened along the (free) segment by a relative 1e-15 until the step
+        is at most v_max: the waypoints are v_max apart along the path only up to rounding."""
+        d = np.asarray(q, dtype=float) - p
+        out = p + d
+        while max(math.hypot(*(out - p)), math.sqrt(float((out - p) @ (out - p)))) > self.v_max:  # both roundings
+            d = d * (1.0 - 1e-15)
+            out = p + d
         return out
 
 

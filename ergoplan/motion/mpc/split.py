@@ -39,7 +39,7 @@ class SplitMPCMotion:
         ms = np.concatenate([np.array(m.solve_ms) for m in movers if m.solve_ms] or [np.array([np.nan])])
         out["mpc_solve_ms_median"] = float(np.median(ms))
         out["mpc_solve_ms_p95"] = float(np.percentile(ms, 95))
-        for name in ("fallbacks", "builds", "solves", "resolves", "transit_steps", "clipped"):
+        for name in ("fallbacks", "builds", "solves", "resolves", "transit_steps", "clipped", "zone_clips"):
             out[f"mpc_{name}"] = int(sum(getattr(m, name) for m in movers))
         statuses: dict[str, int] = {}
         for m in movers:
