@@ -336,14 +336,13 @@ class TransitGuide:
         """``proposed`` with each agent in transit moved to its next free-path waypoint instead.
         ``target`` and ``visit`` (the visit's start step) are the team's, or (N,) per agent (split team)."""
         out = proposed
-        targets = np.broadcast_to(np.asarray(target, dtype=np.int64), (len(pos),))
-        visits = np.broadcast_to(np.asarray(visit, dtype=np.int64), (len(pos),))
+        whole = np.ndim(target) == 0   # the team's target and visit start, else one per agent
         for j in range(len(pos)):
-            t = int(targets[j])
+            t = int(target) if whole else int(target[j])
             if in_hole[j] or t < 1:
                 self.legs.pop(j, None)
                 continue
-            key = (t, int(visits[j]))
+            key = (t, int(visit) if whole else int(visit[j]))
             leg = self.legs.get(j)
             if leg is None or leg[0] != key:
                 wps = self.zones.transit_waypoints(pos[j], self.grid.hole_mask_2d(t), t, self.v_max)
@@ -362,12 +361,18 @@ class TransitGuide:
     def _within_v_max(self, p: np.ndarray, q: np.ndarray) -> np.ndarray:
         """The waypoint ``q`` from ``p``, shortened along the (free) segment by a relative 1e-15 until the step
         is at most v_max: the waypoints are v_max apart along the path only up to rounding."""
-        d = np.asarray(q, dtype=float) - p
-        out = p + d
-        while max(math.hypot(*(out - p)), math.sqrt(float((out - p) @ (out - p)))) > self.v_max:  # both roundings
-            d = d * (1.0 - 1e-15)
-            out = p + d
-        return out
+        px, py = float(p[0]), float(p[1])
+        dx, dy = float(q[0]) - px, float(q[1]) - py
+        ox, oy = px + dx, py + dy
+
+        def length(ox, oy):   # the larger of hypot's and the summary's norm's rounding
+            ex, ey = ox - px, oy - py
+            return max(math.hypot(ex, ey), math.sqrt(ex * ex + ey * ey))
+
+        while length(ox, oy) > self.v_max:
+            dx, dy = dx * (1.0 - 1e-15), dy * (1.0 - 1e-15)
+            ox, oy = px + dx, py + dy
+        return np.array((ox, oy))
 
 
 def transit_lengths(zones: Zones, hole_masks, starts):
