@@ -24,7 +24,33 @@ Python use::
     trace.summary()["V_integral"]
     ergoplan.run(problem, ergoplan.RunSpec("planned", "mpc", split=True, agents=5))
 """
-from .density import DensityLedger, Grid
+import hashlib as _hashlib
+import os as _os
+from pathlib import Path as _Path
+
+#: The modules with numba kernels (``@njit(cache=True)``), relative to the package.
+KERNEL_SOURCES = ("density/kernels.py", "motion/paper.py", "motion/mpc/cost.py")
+
+
+def _numba_cache_dir() -> str:
+    """Where numba caches the compiled kernels: a folder keyed by the hash of every kernel module's source.
+    numba keys a cached function on its own file only, so a kernel calling one from another module
+    (``motion.paper.paper_steps`` → ``density.kernels.deposit_step``) would keep running a stale copy after
+    that module changed; a folder per source hash cannot. In the package's ``__pycache__`` when writable,
+    else the user's cache folder."""
+    here = _Path(__file__).resolve().parent
+    digest = _hashlib.sha256()
+    for name in KERNEL_SOURCES:
+        digest.update((here / name).read_bytes())
+    base = here / "__pycache__"
+    if not _os.access(base if base.exists() else here, _os.W_OK):
+        base = _Path(_os.environ.get("XDG_CACHE_HOME") or _Path.home() / ".cache") / "ergoplan"
+    return str(base / f"numba-{digest.hexdigest()[:16]}")
+
+
+_os.environ.setdefault("NUMBA_CACHE_DIR", _numba_cache_dir())   # before numba is imported
+
+from .density import DensityLedger, Grid  # noqa: E402
 from .errors import ErgoplanError, FlagError, ProblemError, ResourceError, SolverError
 from .problem import Problem, load_problem, parse_problem
 from .options import RunSpec
