@@ -1,10 +1,10 @@
-# ergoplan — make install | make test | make report
+# ergoplan — make install | make test | make report | make fig4
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install test test-all report bench clean
+.PHONY: install test test-all report fig4 bench clean
 
 install: $(STAMP)
 
@@ -22,6 +22,9 @@ test-all: install
 
 report: install
 	$(BIN)/ergoplan report problems/paper_4holes.toml --out reports/paper_4holes.pdf
+
+# Fig. 4's team sizes under every schedule and the SMC peer (its planned runs' look-ahead: minutes each)
+fig4: install
 	$(BIN)/ergoplan sweep problems/paper_fig4.sweep.toml --workers 2 --out reports/fig4
 
 bench: install
