@@ -13,9 +13,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from conftest import PROBLEMS
+from test_maps_problem import _blobs, _write
 from ergoplan.density import DensityLedger, Grid
 from ergoplan.motion.paper import PaperMotion, _surely_outside
-from ergoplan.problem import load_problem, parse_problem
+from ergoplan.problem import load_problem
 from ergoplan.schedule.greedy import GreedySchedule
 from ergoplan.schedule.planned import PlannedSchedule
 from ergoplan.schedule.rollout import Continuations, DwellPolicy
@@ -128,31 +129,9 @@ def test_planned_without_look_ahead_compiled_equals_step_by_step(tiny_problem, m
     _assert_same(tiny_problem, grid, make, 400)
 
 
-MAP_TOML = """
-name = "map-no-zones"
-[domain]
-lower = [0.0, 0.0]
-upper = [80.0, 80.0]
-resolution = 2.0
-[reference]
-file = "map.npy"
-[holes]
-mass = 0.8
-[agents]
-start = [[10.0, 70.0], [70.0, 10.0], [40.0, 40.0]]
-v_max = 3.0
-mass_cov = [[2.0, 0.0], [0.0, 2.0]]
-[run]
-steps = 600
-"""
-
-
 def test_map_holes_without_zones_compiled_equals_step_by_step(tmp_path):
     """Holes that are sets of cells (``Grid.in_hole`` by cell), not ellipses."""
-    r, c = np.mgrid[0:40, 0:40]
-    raster = sum(np.exp(-0.5 * ((c - cx) ** 2 + (39 - r - cy) ** 2) / 9.0) for cx, cy in ((10, 10), (30, 28)))
-    np.save(tmp_path / "map.npy", raster)
-    problem = parse_problem(MAP_TOML, str(tmp_path / "p.toml"))
+    problem = load_problem(_write(tmp_path, _blobs(), nogo="", starts="[[10.0, 70.0], [70.0, 10.0], [40.0, 40.0]]"))
     grid = Grid.from_problem(problem)
     assert grid.hole_kind == "mask" and getattr(grid, "zones", None) is None
 
