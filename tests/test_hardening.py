@@ -330,6 +330,7 @@ def test_a_non_finite_motion_is_a_clear_error(tiny_problem, monkeypatch):
     from ergoplan.errors import SolverError
     from ergoplan.motion import paper
     monkeypatch.setattr(paper.PaperMotion, "step", lambda self, *a: np.full((2, 2), np.nan))
+    monkeypatch.delattr(paper.PaperMotion, "steps")   # one step at a time: the motion's step is the one called
     with pytest.raises(SolverError, match="non-finite position at step 1"):
         simulate(tiny_problem, agents=2, steps=5, progress=False)
 
