@@ -31,6 +31,8 @@ def compiled_kernels(tmp_path_factory):
                   ["--motion", "smc", "--steps", "3"], ["--split", "on", "--steps", "50"]):
         subprocess.run([sys.executable, "-m", "ergoplan", "run", str(PROBLEMS / "paper_4holes.toml"), *flags,
                         "--quiet", "--out", str(out / "run")], check=True, capture_output=True, timeout=600)
+    subprocess.run([sys.executable, "-m", "ergoplan", "report", str(PROBLEMS / "paper_4holes.toml"), "--steps", "30",
+                    "--workers", "2", "--out", str(out / "report.pdf")], check=True, capture_output=True, timeout=600)
 
 TINY_TOML = """
 name = "tiny"
