@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import os
 import re
+import signal
 from pathlib import Path
 
 import matplotlib
@@ -13,6 +14,11 @@ import pytest
 
 matplotlib.use("Agg")
 os.environ.setdefault("MPLBACKEND", "Agg")
+
+# A suite started as a background job of a non-interactive shell (`make test &`) inherits SIGINT ignored, and
+# ergoplan rightly leaves an ignored SIGINT alone (nohup): the Ctrl-C probes would test nothing. They send it.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 ROOT = Path(__file__).resolve().parent.parent
 PROBLEMS = ROOT / "problems"
