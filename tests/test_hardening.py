@@ -302,7 +302,7 @@ def test_same_problem_same_flags_bit_identical_traces(tmp_path):
 def test_sigint_exits_130_and_leaves_no_partial_output(tmp_path):
     out = tmp_path / "out"
     proc = subprocess.Popen([sys.executable, "-m", "ergoplan", "run", str(PROBLEMS / "paper_4holes.toml"),
-                             "--steps", "2000000", "--agents", "3", "--quiet", "--out", str(out)],
+                             "--steps", "2000000", "--agents", "1", "--quiet", "--out", str(out)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
     time.sleep(4.0)  # imports, compiled-kernel load, then well into the loop
     assert proc.poll() is None, proc.communicate()
