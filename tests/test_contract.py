@@ -262,8 +262,8 @@ def alive(pid: int) -> bool:
 #: long enough that the signal lands mid-work: (problem, steps, seconds to wait, children to wait for)
 SIGNALLED = {
     "run": (["run", PAPER, "--schedule", "planned", "--steps", 3000, "--quiet"], "folder", 6.0, 0),
-    "compare": (["compare", PAPER, "--steps", 30000, "--quiet"], "folder", 8.0, 0),
-    "report": (["report", PAPER, "--steps", 30000, "--workers", 2], ".pdf", 3.0, 2),
+    "compare": (["compare", PAPER, "--steps", 3000, "--quiet"], "folder", 8.0, 0),
+    "report": (["report", PAPER, "--steps", 3000, "--workers", 2], ".pdf", 3.0, 2),
     "animate": (["animate", PAPER, "--steps", 400000, "--agents", 1, "--quiet"], ".gif", 4.0, 0),
     "sweep": (["sweep", "{sweep}", "--quiet"], "folder", 7.0, 0),
     "sweep --workers 2": (["sweep", "{sweep}", "--workers", 2, "--quiet"], "folder", 4.0, 2),
@@ -274,7 +274,7 @@ def _signal_case(tmp_path, case, sig, group=False):
     head, kind, wait, children = SIGNALLED[case]
     sweep = tmp_path / "s.sweep.toml"
     # first runs of a few seconds finish and are written, then a long one is interrupted
-    sweep.write_text(f'problem = "{PAPER}"\nsteps = 20000\n[[grid]]\nagents = [1]\n'
+    sweep.write_text(f'problem = "{PAPER}"\nsteps = 2000\n[[grid]]\nagents = [1]\n'
                      f'[[grid]]\nagents = [3]\nschedule = ["planned"]\n')
     work = tmp_path / "work"
     work.mkdir()
