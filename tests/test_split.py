@@ -7,10 +7,10 @@ import json
 import numpy as np
 import pytest
 
-from conftest import ROOT, Oracle, assert_one_line_error, small_problem_text
+from conftest import ROOT, TINY_TOML as TINY, Oracle, assert_one_line_error, small_problem_text
 from ergoplan.cli import main
 from ergoplan.problem import parse_problem
-from ergoplan.schedule.split import AllocationQP, assign_first_holes, next_hole, rebalance
+from ergoplan.schedule.split import AllocationQP, PlannedSplitSchedule, assign_first_holes, next_hole, time_share
 from ergoplan.sim import simulate
 
 # two holes far apart, one agent starting in each: both are in their own hole from step 0
@@ -95,12 +95,24 @@ def test_one_agent_split_runs_to_completion(tiny_problem):
 
 @pytest.mark.parametrize("mode", ["theorem1", "free"])
 def test_planned_split_meets_theorem1_per_agent(tiny_problem, mode):
-    tr = simulate(tiny_problem, schedule="planned", mode=mode, split=True, agents=3, steps=800, progress=False)
+    # three agents over two holes (r ≈ 1.8 / 1.2: one stays in each, one floats)
+    tr = simulate(tiny_problem, schedule="planned", mode=mode, split=True, agents=3, steps=3000, progress=False)
     done = [v for v in tr.visits if v.complete]
-    assert len(done) >= 3
-    if mode == "theorem1":
-        assert all(v.theorem1_ok or v.capped for v in done)
+    assert len([v for v in done if v.start > 0]) >= 3          # moves after the first holes
+    assert all(v.theorem1_ok or v.capped for v in done)        # the carriers have dwelt for long
     assert tr.summary()["max_step"] <= 3.0 + 1e-12
+
+
+def test_theorem1_holds_a_lone_floater_that_free_mode_moves():
+    # one agent, a band so narrow that it would leave before its own bound: theorem1 mode waits
+    opts = {"hysteresis": 0.05}
+    held = simulate(parse_problem(TINY, "tiny.toml"), schedule="planned", mode="theorem1", split=True, agents=1,
+                    steps=800, progress=False, schedule_options=opts)
+    free = simulate(parse_problem(TINY, "tiny.toml"), schedule="planned", mode="free", split=True, agents=1,
+                    steps=800, progress=False, schedule_options=opts)
+    moved = [v for v in held.visits if v.complete and v.start > 0]
+    assert len(moved) >= 5 and all(v.theorem1_ok for v in moved)
+    assert any(not v.theorem1_ok for v in free.visits if v.complete and v.start > 0)
 
 
 def test_allocation_qp_by_hand():
@@ -109,13 +121,10 @@ def test_allocation_qp_by_hand():
     # hole 1 already holds its share at the window's end: the whole team goes to hole 2
     r = qp.solve(np.array([101.0, 0.0]), 50, 2 * 101)
     np.testing.assert_allclose(r, [0.0, 2.0], atol=1e-4)
-    np.testing.assert_array_equal(qp.counts(r), [0, 2])
     qp3 = AllocationQP(np.array([0.3, 0.3, 0.4]), np.ones(3), 4)
     r = qp3.solve(np.zeros(3), 200, 4 * 201)        # Σ r = N and 0 ≤ r ≤ N; r ∝ t without history
     assert r.sum() == pytest.approx(4, abs=1e-6) and np.all(r >= -1e-9)
     np.testing.assert_allclose(r, [1.2, 1.2, 1.6], atol=1e-4)
-    n = qp3.counts(r)
-    assert n.sum() == 4 and list(n) == [1, 1, 2]
 
 
 def test_first_holes_are_an_assignment():
@@ -194,14 +203,102 @@ def test_split_plan_is_feasible_and_meets_theorem1(problem_file, tmp_path, mode,
     assert 0 < plan["predicted_V_integral"] < 2 * 601
 
 
-def test_rebalance_moves_one_agent_at_a_time_while_it_helps():
-    # r = (0.6, 2.4) with all three agents in hole 1: two move (|have − r| sums 4.8 → 2.8 → 0.8), the
-    # third would raise it (0.8 → 1.2); the capped agent is the one kept
-    moves = rebalance(np.array([0.6, 2.4]), np.array([3, 0]), {1: [(0, False), (1, True), (2, False)]})
-    assert moves == [(0, 2, False), (2, 2, False)]
-    # a move that would not lower Σ|have − r| is not made: r = (1.6, 1.4) with (2, 1) (0.8 → 1.2)
-    assert rebalance(np.array([1.6, 1.4]), np.array([2, 1]), {1: [(0, False), (1, False)]}) == []
-    # but from (2, 1) with r = (1.45, 1.55) one agent moves (1.1 → 0.9)
-    assert rebalance(np.array([1.45, 1.55]), np.array([2, 1]), {1: [(0, False), (1, False)]}) == [(0, 2, False)]
-    # only movable agents move: hole 2 has the surplus but nobody there may leave
-    assert rebalance(np.array([2.0, 1.0]), np.array([1, 2]), {1: [(0, False)]}) == []
+# four holes on a line, 10 apart: hole 1 at 0, 2 at 10, 3 at 20, 4 at 30
+LINE = np.array([[0.0, 0.0], [10.0, 0.0], [20.0, 0.0], [30.0, 0.0]])
+
+
+def test_time_share_wraps_the_fractional_parts_by_hand():
+    # eight agents, r = (2.4, 1.6, 3.2, 0.8): 2 + 1 + 3 + 0 stay; the parts 0.4 + 0.6 and 0.2 + 0.8 make two
+    # floaters, and laid as 1, 2, 3, 4 each serves two neighbours (cycles 20 + 20; any other order is longer)
+    base, floaters = time_share(np.array([2.4, 1.6, 3.2, 0.8]), LINE)
+    assert list(base) == [2, 1, 3, 0] and floaters == [[1, 2], [3, 4]]
+    # holes 2 and 3 swapped in space (1 at 0, 3 at 10, 2 at 20, 4 at 30): laid 1, 3, 2, 4 the cycles are
+    # shorter (40 + 20) but a floater serves three holes; two holes each (40 + 40) is the plan
+    assert time_share(np.array([2.4, 1.6, 3.2, 0.8]), LINE[[0, 2, 1, 3]])[1] == [[1, 2], [3, 4]]
+    # fractional parts that pair two ways: the shorter cycles win ((1, 4) 10 apart, (2, 3) 10 apart)
+    near = np.array([[0.0, 0.0], [50.0, 0.0], [60.0, 0.0], [10.0, 0.0]])
+    assert time_share(np.array([1.5, 1.5, 1.5, 1.5]), near)[1] == [[1, 4], [2, 3]]
+    # one agent over four holes: one floater serving them all
+    base, floaters = time_share(np.array([0.3, 0.2, 0.4, 0.1]), LINE)
+    assert list(base) == [0, 0, 0, 0] and len(floaters) == 1 and sorted(floaters[0]) == [1, 2, 3, 4]
+    # a part within snap (0.05) of a whole agent is rounded to it: no floater for 0.001 of an agent
+    base, floaters = time_share(np.array([1.499, 1.001, 1.998, 0.502]), LINE)
+    assert list(base) == [1, 1, 2, 0] and floaters == [[1, 4]]
+    # integers: nobody floats
+    assert time_share(np.array([1.0, 2.0, 0.0, 1.0]), LINE)[1] == []
+    # a cut leaving a floater only a sliver (0.999 + 0.001) of a hole does not list that hole for it
+    base, floaters = time_share(np.array([0.4, 0.599, 0.201, 0.8]), LINE)
+    assert floaters == [[1, 2], [3, 4]]
+
+
+class _Agent:
+    def __init__(self, hole, arrive, ok=True):
+        self.target, self.team_arrive, self.all_arrived, self._ok = hole, arrive, True, ok
+
+    def theorem1_holds(self, k):
+        return self._ok
+
+
+class _Tracker:
+    def __init__(self, agents):
+        self.agents = agents
+        self.target = np.array([a.target for a in agents])
+        self.in_hole = np.ones(len(agents), dtype=bool)
+
+
+class _Ledger:
+    def __init__(self, masses, M):
+        self._m, self.M = np.asarray(masses, float), float(M)
+
+    def hole_masses(self):
+        return self._m
+
+
+class _Grid:
+    n_holes = 2
+    means = np.array([[0.0, 0.0], [10.0, 0.0]])
+    hole_target = np.array([0.25, 0.75])
+    radius = 1.0
+
+
+def _two_hole_schedule(mode="theorem1"):
+    import ergoplan.schedule.split as split
+
+    sched = object.__new__(PlannedSplitSchedule)   # the rule alone: a two-hole line, no grid to build
+    sched.grid, sched.N, sched.K, sched.mode, sched.max_dwell = _Grid(), 2, 1000, mode, 2000
+    sched.window, sched.window_fraction, sched.replan_every, sched.hysteresis = 400, 0.5, 10, 2.0
+    sched.qp = split.AllocationQP(_Grid.hole_target, np.ones(2), 2)
+    sched.base, sched.floaters, sched.at = np.array([0, 1]), [[1, 2]], [1]
+    sched.passes, sched._events, sched._last, sched.allocations = [1, 1], None, -1, []
+    return sched
+
+
+def test_a_floater_leaves_once_its_hole_is_a_band_over_its_share():
+    # M = 200 deposits at k = 100: the band is 2·√100 = 20 deposits. Hole 1 (share 0.25 → 50) holds 65:
+    # 15 over, the floater stays; at 75 (25 over) it leaves for hole 2, which holds less than its share
+    sched = _two_hole_schedule()
+    agents = [_Agent(1, 10), _Agent(2, 0)]
+    assert sched.decide(100, _Ledger([65 / 200, 120 / 200], 200), _Tracker(agents)) == {}
+    sched._events = None
+    moves = sched.decide(100, _Ledger([75 / 200, 120 / 200], 200), _Tracker(agents))
+    assert list(moves) == [0] and moves[0].hole == 2 and sched.at == [2]
+    # hole 2 not short of its share: the floater has nowhere to go
+    sched = _two_hole_schedule()
+    sched.decide(100, _Ledger([75 / 200, 150 / 200], 200), _Tracker(agents)) == {}
+
+
+def test_any_agent_that_may_leave_carries_the_floaters_move():
+    # the floater's own agent (arrived last, its Theorem 1 bound not yet met) stays; the agent there
+    # longest goes instead; with nobody free to leave, nobody moves (the move waits)
+    sched = _two_hole_schedule()
+    sched.at = [2]
+    agents = [_Agent(1, 0), _Agent(2, 0), _Agent(2, 90, ok=False)]
+    moves = sched.decide(100, _Ledger([20 / 200, 175 / 200], 200), _Tracker(agents))
+    assert list(moves) == [1] and moves[1].hole == 1
+    sched = _two_hole_schedule()
+    sched.at = [2]
+    agents = [_Agent(1, 0), _Agent(2, 90, ok=False)]
+    assert sched.decide(100, _Ledger([20 / 200, 175 / 200], 200), _Tracker(agents)) == {}
+    sched = _two_hole_schedule(mode="free")        # free mode: Theorem 1 does not hold anyone
+    sched.at = [2]
+    assert list(sched.decide(100, _Ledger([20 / 200, 175 / 200], 200), _Tracker(agents))) == [1]

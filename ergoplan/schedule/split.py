@@ -120,8 +120,7 @@ class AllocationQP:
     r_i is the number of agents (agent-equivalents, relaxed from integers) hole i should hold over the
     window, Z_i the deposits it holds now, t_i its share of ρ*, η_i the share of an in-hole deposit that
     lands in it, M_T = N(k+T+1) the deposit count at the window's end: the holes' masses at the end of the
-    window as close to their shares as the team can bring them. ``counts`` rounds r to integers summing to
-    N (largest remainders)."""
+    window as close to their shares as the team can bring them."""
 
     def __init__(self, targets: np.ndarray, eta: np.ndarray, n_agents: int):
         import osqp
@@ -156,73 +155,108 @@ class AllocationQP:
         r = res.x if res.x is not None and np.all(np.isfinite(res.x)) else np.full(len(self.t), self.N / len(self.t))
         return np.clip(r, 0.0, self.N)
 
-    def counts(self, r: np.ndarray) -> np.ndarray:
-        """(m,) integer agents per hole summing to N: floor(r) plus the largest remainders."""
-        n = np.floor(r + 1e-9).astype(np.int64)
-        short = self.N - int(n.sum())
-        if short > 0:
-            n[np.argsort(-(r - n), kind="stable")[:short]] += 1
-        while n.sum() > self.N:   # rounding noise pushed one over
-            n[np.argmax(n - r)] -= 1
-        return n
+
+def time_share(r: np.ndarray, means: np.ndarray, snap: float = 0.05) -> tuple[np.ndarray, list[list[int]]]:
+    """The relaxed allocation ``r`` (m,) (agents per hole, Σ r = N) rounded in time: floor(r_i) agents stay
+    in hole i for the whole mission (``base``), and the fractional parts are wrapped onto floaters —
+    McNaughton's wrap-around: lay the parts end to end and cut at every whole agent, so each floater
+    serves the holes of one unit of agent-time and every fractional hole is served. The parts are laid in
+    the order (first fractional hole fixed; a nearest-neighbour chain beyond 8 of them) that lists the
+    fewest holes on the floaters (each one more is switches more), then has their shortest cycles (``means`` (m, 2), distances between hole means). A part within ``snap`` of a whole
+    agent is rounded to it (r comes from the fill-efficiency prior; a floater for 0.01 of an agent would
+    be churn, not planning). Returns (base (m,) ints, floaters [[1-based holes]])."""
+    import itertools
+
+    r = np.clip(np.asarray(r, dtype=float), 0.0, None)
+    n = int(round(float(r.sum())))
+    base = np.floor(r).astype(np.int64)
+    frac = r - base
+    up = frac > 1.0 - snap
+    base[up] += 1
+    frac[up | (frac < snap)] = 0.0
+    floaters = n - int(base.sum())
+    if floaters <= 0 or frac.sum() <= 0.0:   # all snapped: the largest remainders take what is left
+        while base.sum() < n:
+            base[int(np.argmax(r - base))] += 1
+        while base.sum() > n:
+            base[int(np.argmax(base - r))] -= 1
+        return base, []
+    frac *= floaters / frac.sum()            # the snapped bits spread over the parts kept
+    holes = [i for i in range(len(r)) if frac[i] > 0.0]
+    d = np.linalg.norm(means[:, None, :] - means[None, :, :], axis=2)
+
+    def cost(order) -> tuple[int, float]:   # a hole more on a floater's list is switches more: fewest first
+        lists = _wrap(frac, order, snap)
+        return (sum(len(fl) for fl in lists),
+                sum(sum(d[fl[i] - 1, fl[(i + 1) % len(fl)] - 1] for i in range(len(fl))) for fl in lists))
+
+    if len(holes) > 8:
+        order, rest = [holes[0]], set(holes[1:])
+        while rest:
+            order.append(min(rest, key=lambda i: (d[order[-1], i], i)))
+            rest.remove(order[-1])
+    else:
+        order = min(([holes[0], *p] for p in itertools.permutations(holes[1:])), key=lambda o: (cost(o), o))
+    return base, _wrap(frac, order, snap)
 
 
-def rebalance(r: np.ndarray, have: np.ndarray, movable: dict[int, list]) -> list[tuple[int, int, bool]]:
-    """The planned split's moves, one agent at a time: from the hole of largest surplus have_i − r_i (among
-    holes with a movable agent) to the hole of largest shortfall r_i − have_i, while the move lowers
-    Σ_i |have_i − r_i| (surplus + shortfall > 1). ``r`` (m,) relaxed agents per hole, ``have`` (m,) agents
-    there or on the way, ``movable`` 1-based hole → [(agent, capped)] (consumed; an agent not capped leaves
-    first, then the lower index). Returns [(agent, 1-based hole, capped)]."""
-    have = np.asarray(have, dtype=float).copy()
-    moves = []
-    while movable:
-        a = max(movable, key=lambda h: (have[h - 1] - r[h - 1], -h))
-        short = r - have
-        short[a - 1] = -np.inf
-        b = int(np.argmax(short)) + 1
-        if (have[a - 1] - r[a - 1]) + (r[b - 1] - have[b - 1]) <= 1.0:
-            break
-        group = movable[a]
-        j, capped = min(group, key=lambda jc: (jc[1], jc[0]))
-        group.remove((j, capped))
-        if not group:
-            del movable[a]
-        moves.append((j, b, capped))
-        have[a - 1] -= 1
-        have[b - 1] += 1
-    return moves
+def _wrap(frac: np.ndarray, order, snap: float) -> list[list[int]]:
+    """McNaughton's wrap of the parts ``frac`` laid in ``order`` (0-based): [[1-based holes] per unit]; a
+    cut leaving a floater less than ``snap`` of a hole does not list that hole for it."""
+    lists: list[list[int]] = [[]]
+    filled = 0.0
+    for i in order:
+        part = float(frac[i])
+        while part > 1e-9:
+            if filled >= 1.0 - 1e-9:
+                lists.append([])
+                filled = 0.0
+            take = min(part, 1.0 - filled)
+            if take >= snap and (not lists[-1] or lists[-1][-1] != i + 1):
+                lists[-1].append(i + 1)
+            filled += take
+            part -= take
+    return [fl for fl in lists if fl]
 
 
 class PlannedSplitSchedule:
-    """The planned split: at every event (an agent's arrival or departure) and every ``replan_every``
-    steps, the allocation QP (``AllocationQP``) is re-solved from the measured ledger over a window of
-    T = max(``window``, ``window_fraction``·k) steps (or what is left of the horizon) — the window grows
-    with the mission, so a late imbalance of a few deposits does not move whole agents — and agents are
-    re-assigned one at a time: an agent of the hole of largest surplus (agents there − r_i) goes to the
-    hole of largest shortfall (r_i − agents there or on the way) while that move lowers Σ_i |agents_i − r_i|,
-    i.e. while surplus + shortfall > 1 (what rounding r to integers would move, without rounding's flips
-    between two holes near a half). An agent may leave only once it has arrived, its hole holds at least
-    its share of ρ* (signed deficit ≤ 0, ``at_share``; without it eight agents over four holes churn), and
-    in ``theorem1`` mode its own Theorem 1 bound holds (or at ``max_dwell``, ``capped``). Agents in
-    transit keep their target. The first holes are the rounded allocation matched to the starts by distance
-    (linear_sum_assignment)."""
+    """The planned split: the allocation of agent-time to holes, in three parts.
+
+    1. The allocation QP (``AllocationQP``, OSQP) gives the relaxed allocation r: agents per hole, Σ r = N.
+       Solved over the whole mission for the team's structure, and re-solved from the measured ledger at
+       every event (an agent's arrival or departure) and every ``replan_every`` steps over a window of
+       T = max(``window``, ``window_fraction``·k) steps.
+    2. r is rounded in time (``time_share``): floor(r_i) agents stay in hole i, the fractional parts are
+       wrapped onto floaters (in the order giving the fewest holes per floater, then the shortest cycles). With r = (2.4, 1.6,
+       3.2, 0.8), eight agents are 2 + 1 + 3 + 0 that stay and two floaters, one time-sharing holes 1 and
+       2 (0.4 + 0.6), one holes 3 and 4 (0.2 + 0.8).
+    3. A floater leaves its hole A once A holds ``hysteresis``·√k deposits more than its share of ρ*
+       (Z_A − t_A·M, the measured ledger; the band grows as √k because a late imbalance of a few
+       deposits weighs 1/M and a transit costs the same at any k) for the hole of its list the re-solved
+       QP wants most (largest r_B − agents there or on the way) that holds less than its share. Any agent
+       in A that may leave carries the move (the one there longest) — it has arrived, and in ``theorem1``
+       mode its own Theorem 1 bound holds (or ``max_dwell``, ``capped``) — so a floater's move never
+       waits for its own long dwell: the agents that stay have dwelt for long. Agents in transit keep
+       their target. The first holes are the base slots and each floater's first hole, matched to the
+       starts by distance (linear_sum_assignment)."""
 
     name = "planned"
     split = True
 
     def __init__(self, grid, n_agents: int, steps: int, v_max: float, mass_cov, mode: str = "theorem1", *,
                  window: int = 400, window_fraction: float = 0.5, replan_every: int = 10,
-                 at_share: bool = True, max_dwell: int = 2000):
+                 hysteresis: float = 2.0, max_dwell: int = 2000):
         from ..options import MODES, check_choice
         from .plan.calibration import fill_efficiency_prior
 
         check_choice("--mode", mode, MODES)
         self.grid, self.N, self.K, self.mode = grid, int(n_agents), int(steps), mode
         self.v_max, self.window, self.replan_every, self.max_dwell = float(v_max), int(window), int(replan_every), int(max_dwell)
-        self.window_fraction, self.at_share = float(window_fraction), bool(at_share)
+        self.window_fraction, self.hysteresis = float(window_fraction), float(hysteresis)
         self.qp = AllocationQP(grid.hole_target, fill_efficiency_prior(grid, mass_cov), n_agents)
-        d = np.linalg.norm(grid.means[:, None, :] - grid.means[None, :, :], axis=2)
-        self.transit = d / self.v_max
+        self.base = np.zeros(grid.n_holes, dtype=np.int64)
+        self.floaters: list[list[int]] = []
+        self.at: list[int] = []  # each floater's hole (its last move's destination)
         self.passes: list[int] = []
         self._events = None      # (targets, in_hole) at the last solve
         self._last = -1
@@ -236,54 +270,85 @@ class PlannedSplitSchedule:
     def attach(self, mission) -> None:
         pass
 
-    def allocation(self, ledger, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """(r, counts) of the allocation QP at step k on the measured ledger."""
-        T = max(1, min(max(self.window, int(self.window_fraction * k)), self.K - k))   # steps
+    def allocation(self, ledger, k: int, T: int | None = None) -> np.ndarray:
+        """r (m,): the allocation QP at step k on the measured ledger, over ``T`` steps (default the
+        window T = max(window, window_fraction·k), at most what is left of the horizon)."""
+        if T is None:
+            T = min(max(self.window, int(self.window_fraction * k)), self.K - k)
+        T = max(1, int(T))
         Z = ledger.hole_masses() * ledger.M            # deposits each hole holds
-        r = self.qp.solve(Z, T, self.N * (k + T + 1))
-        return r, self.qp.counts(r)
+        return self.qp.solve(Z, T, self.N * (k + T + 1))
 
     def first_hole(self, ledger, positions: np.ndarray) -> np.ndarray:
         from scipy.optimize import linear_sum_assignment
 
-        _, n = self.allocation(ledger, 0)
-        slots = np.repeat(np.arange(1, self.grid.n_holes + 1), n)
+        r = self.allocation(ledger, 0, T=self.K)
+        self.base, self.floaters = time_share(r, self.grid.means)
+        self.at = [fl[0] for fl in self.floaters]
+        slots = np.concatenate([np.repeat(np.arange(1, self.grid.n_holes + 1), self.base),
+                                np.array(self.at, dtype=np.int64)]).astype(np.int64)
         cost = np.linalg.norm(positions[:, None, :] - self.grid.means[slots - 1][None, :, :], axis=2)
         rows, cols = linear_sum_assignment(cost)
         holes = np.empty(self.N, dtype=np.int64)
         holes[rows] = slots[cols]
         self.passes = [1] * self.N
+        self.allocations.append({"k": 0, "r": [float(x) for x in r], "base": [int(x) for x in self.base],
+                                 "floaters": [list(fl) for fl in self.floaters]})
         return holes
 
     def decide(self, k: int, ledger, tracker) -> dict[int, Departure]:
         targets, in_hole = tracker.target, tracker.in_hole
         event = (tuple(targets), tuple(in_hole))
-        if event == self._events and k - self._last < self.replan_every:
+        if not self.floaters or k == 0 or (event == self._events and k - self._last < self.replan_every):
             return {}
         self._events, self._last = event, k
-        r, n = self.allocation(ledger, k)
+        r = self.allocation(ledger, k)
         m = self.grid.n_holes
-        have = np.bincount(targets, minlength=m + 1)[1:]
-        movable: dict[int, list] = {}   # hole → [(agent, whether only the dwell cap lets it leave)]
-        for j, t in enumerate(tracker.agents):
-            if not t.all_arrived:
+        have = np.bincount(targets, minlength=m + 1)[1:].astype(float)
+        surplus = ledger.hole_masses() * ledger.M - self.grid.hole_target * ledger.M   # deposits
+        band = self.hysteresis * math.sqrt(k)
+        leaves: dict[int, Departure] = {}
+        for f, holes in enumerate(self.floaters):
+            A = self.at[f]
+            if len(holes) < 2 or surplus[A - 1] < band:
                 continue
-            if self.at_share and ledger.hole_deficit(t.target) > 0.0:
-                continue   # its hole still holds less than its share of ρ*
-            free = self.mode == "free" or t.theorem1_holds(k)
-            if free or k - t.team_arrive + 1 >= self.max_dwell:
-                movable.setdefault(t.target, []).append((j, not free))
-        leaves = {}
-        for j, hole, capped in rebalance(r, have, movable):
-            leaves[j] = Departure(hole, self.passes[j] // m, capped=capped)
+            wanting = [h for h in holes if h != A and surplus[h - 1] < 0.0]
+            if not wanting:
+                continue
+            B = max(wanting, key=lambda h: (r[h - 1] - have[h - 1], -h))
+            carrier = self._carrier(k, tracker, A, leaves)
+            if carrier is None:
+                continue
+            j, capped = carrier
+            leaves[j] = Departure(B, self.passes[j] // m, capped=capped)
             self.passes[j] += 1
+            self.at[f] = B
+            have[A - 1] -= 1
+            have[B - 1] += 1
         if leaves:
-            self.allocations.append({"k": k, "r": [float(x) for x in r], "counts": [int(x) for x in n]})
+            self.allocations.append({"k": k, "r": [float(x) for x in r],
+                                     "moves": [[j, d.hole] for j, d in leaves.items()]})
         return leaves
 
+    def _carrier(self, k: int, tracker, hole: int, taken) -> tuple[int, bool] | None:
+        """(agent, capped) to carry a floater's move out of ``hole``: of the agents there that may leave
+        (arrived; Theorem 1's bound holds in theorem1 mode, or the dwell cap), the one there longest."""
+        best = None
+        for j, t in enumerate(tracker.agents):
+            if j in taken or t.target != hole or not t.all_arrived:
+                continue
+            free = self.mode == "free" or t.theorem1_holds(k)
+            capped = not free and k - t.team_arrive + 1 >= self.max_dwell
+            if free or capped:
+                key = (capped, t.team_arrive, j)
+                if best is None or key < best[0]:
+                    best = (key, (j, capped))
+        return None if best is None else best[1]
+
     def stats(self) -> dict:
-        return {"plan_split_window": self.window, "plan_split_solves": self.qp.solves,
-                "plan_split_reassignments": len(self.allocations), "plan_mode": self.mode}
+        return {"plan_split_base": [int(x) for x in self.base], "plan_split_floaters": self.floaters,
+                "plan_split_solves": self.qp.solves, "plan_split_moves": sum(self.passes) - self.N,
+                "plan_mode": self.mode}
 
 
 # ---------------------------------------------------------------------------------------------
