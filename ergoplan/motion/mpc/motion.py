@@ -77,6 +77,9 @@ class MPCMotion:
         reach = int(math.ceil(self.v_max / grid.resolution)) + 1
         off = np.arange(-(reach // stride) * stride, reach + 1, stride)
         self._disc = np.stack(np.meshgrid(off, off, indexing="ij"), axis=-1).reshape(-1, 2)
+        #: N(d; 0, 2Σ^R) = n2_0·exp(−½dᵀ n2_inv d): the overlap of two deposits d apart
+        self._n2_inv = np.linalg.inv(2.0 * self.mass_cov)
+        self._n2_0 = 1.0 / (2.0 * math.pi * math.sqrt(np.linalg.det(2.0 * self.mass_cov)))
         self.guesses = [0, 0, 0]     # chosen initial guesses: shifted, best step, seed
         self.builds = self.solves = self.resolves = self.fallbacks = self.transit_steps = 0
         self.clipped = 0
@@ -247,39 +250,43 @@ class MPCMotion:
         first = self._straight(x0, mean)
         inside = np.flatnonzero(in_hole)
         if len(inside):
-            n2_inv = np.linalg.inv(2.0 * self.mass_cov)
-            n2_0 = 1.0 / (2.0 * math.pi * math.sqrt(np.linalg.det(2.0 * self.mass_cov)))
+            n2_inv, n2_0 = self._n2_inv, self._n2_0
             here = self.models(ledger, x0[inside], np.broadcast_to(counts, (len(inside), len(counts))), weights)
+            cells, pts, ok = self._disc_cells(x0[inside])
+            # one kernel call for every agent's disc, each cell once (the agents' discs overlap)
+            unique, where = np.unique(cells[ok], return_inverse=True)
+            vals = self.models.at_cells(ledger, unique, counts, weights)[where]
+            ends = np.cumsum(ok.sum(axis=1))
             chosen = []
             for r, j in enumerate(inside):
-                cells, pts = self._disc_cells(x0[j])
-                vals = self.models.at_cells(ledger, cells, counts, weights)
-                pts = np.concatenate([x0[j][None], pts])
-                c = np.concatenate([[here[r, 0]], vals[:, 0]])
-                W = np.concatenate([[here[r, 6]], vals[:, 1]])
+                mine = vals[ends[r] - ok[r].sum():ends[r]]
+                P = np.concatenate([x0[j][None], pts[r][ok[r]]])
+                c = np.concatenate([[here[r, 0]], mine[:, 0]])
+                W = np.concatenate([[here[r, 6]], mine[:, 1]])
                 score = c.copy()
                 for p, Wp in chosen:
-                    dd = pts - p
+                    dd = P - p
                     score += n2_0 * np.exp(-0.5 * np.einsum("pi,ij,pj->p", dd, n2_inv, dd)) * (W + Wp)
                 i = int(np.argmin(score))
-                first[j] = pts[i]
-                chosen.append((pts[i], W[i]))
+                first[j] = P[i]
+                chosen.append((P[i], W[i]))
         x = np.empty((H, self.N, 2))
         x[0] = first
         for t in range(1, H):
             x[t] = np.where(in_hole[:, None], first, self._straight(x[t - 1], mean))
         return x - np.concatenate([x0[None], x[:-1]]), x
 
-    def _disc_cells(self, centre: np.ndarray):
-        """Flat indices and centres of the lattice cells whose centre is within v_max of ``centre``."""
+    def _disc_cells(self, centres: np.ndarray):
+        """Per centre (n, 2): flat indices (n, D) and centres (n, D, 2) of the best-step lattice's cells,
+        and (n, D) whether each is on the grid with its centre within v_max of the agent's."""
         g = self.grid
-        cell = np.floor((centre - g.lower) / g.resolution).astype(np.int64)
-        ix = cell[0] + self._disc[:, 0]
-        iy = cell[1] + self._disc[:, 1]
-        pts = g.lower + (np.stack([ix, iy], axis=1) + 0.5) * g.resolution
+        cell = np.floor((centres - g.lower) / g.resolution).astype(np.int64)
+        ix = cell[:, 0, None] + self._disc[None, :, 0]
+        iy = cell[:, 1, None] + self._disc[None, :, 1]
+        pts = g.lower + (np.stack([ix, iy], axis=-1) + 0.5) * g.resolution
         ok = ((ix >= 0) & (ix < g.shape[0]) & (iy >= 0) & (iy < g.shape[1])
-              & (np.linalg.norm(pts - centre, axis=1) <= self.v_max))
-        return ix[ok] * g.shape[1] + iy[ok], pts[ok]
+              & (np.linalg.norm(pts - centres[:, None], axis=-1) <= self.v_max))
+        return ix * g.shape[1] + iy, pts, ok
 
     def _counts(self, ledger, target: int) -> tuple[np.ndarray, np.ndarray]:
         """Counts (H·N, 3) and weights (3,) at which the horizon's deposits are valued (stage-major).
@@ -327,8 +334,7 @@ class MPCMotion:
         cells, pts = self._seed_points(target)
         maps = self.models.at_cells(ledger, cells, counts, weights)
         per_step, W = maps[:, 0].copy(), maps[:, 1]
-        n2_inv = np.linalg.inv(2.0 * self.mass_cov)
-        n2_0 = 1.0 / (2.0 * math.pi * math.sqrt(np.linalg.det(2.0 * self.mass_cov)))
+        n2_inv, n2_0 = self._n2_inv, self._n2_0
         x = np.zeros((H, self.N, 2))
         for j in range(self.N):
             n = np.ceil(np.linalg.norm(pts - x0[j], axis=1) / self.v_max - 1e-9)
