@@ -38,15 +38,35 @@ def _local_models(S, rs, Ms, weights, f_max, pts, lx, ly, res, nx, ny, wx, wy, i
                   out):
     """Kernel of LocalModels: per point, sums over the cells within the deposit window of the exact
     one-deposit change (averaged over the counts ``Ms[n, :]`` with ``weights``) and of w·N(x_c − x; Σ^R/2)
-    (times dA, w at the first count), with gradients and Hessians in x."""
+    (times dA, w at the first count), with gradients and Hessians in x.
+
+    Points that repeat (a guess holding its position over the horizon, valued at other counts) share
+    their window's Gaussians, evaluated once; each row's sums are its own, in the same order."""
+    n_pts = pts.shape[0]
+    # each row's first equal point (equal value and sign bits, so the same dx, dy below)
+    rep = np.empty(n_pts, np.int64)
+    for n in range(n_pts):
+        rep[n] = n
+        for m in range(n):
+            if (rep[m] == m and pts[m, 0] == pts[n, 0] and pts[m, 1] == pts[n, 1]
+                    and math.copysign(1.0, pts[m, 0]) == math.copysign(1.0, pts[n, 0])
+                    and math.copysign(1.0, pts[m, 1]) == math.copysign(1.0, pts[n, 1])):
+                rep[n] = m
+                break
     area = res * res
     inv_area = 1.0 / area
-    for n in range(pts.shape[0]):
-        px, py = pts[n, 0], pts[n, 1]
+    a, b, d = inv_c[0, 0], inv_c[0, 1], inv_c[1, 1]
+    aw, bw, dw = inv_w[0, 0], inv_w[0, 1], inv_w[1, 1]
+    n_counts = Ms.shape[1]
+    g_c = np.empty((2 * wx + 1, 2 * wy + 1))        # the window's N(x_c − x; Σ^R)·dA at the point
+    g_w = np.empty((2 * wx + 1, 2 * wy + 1))        # exp(−½ dᵀ(Σ^R/2)⁻¹d), where a row needed it
+    has_w = np.empty((2 * wx + 1, 2 * wy + 1), np.bool_)
+    for u in range(n_pts):
+        if rep[u] != u:
+            continue
+        px, py = pts[u, 0], pts[u, 1]
         cx = int(math.floor((px - lx) / res))
         cy = int(math.floor((py - ly) / res))
-        for o in range(12):
-            out[n, o] = 0.0
         for ix in range(cx - wx, cx + wx + 1):
             if ix < 0 or ix >= nx:
                 continue
@@ -55,46 +75,116 @@ def _local_models(S, rs, Ms, weights, f_max, pts, lx, ly, res, nx, ny, wx, wy, i
                 if iy < 0 or iy >= ny:
                     continue
                 dy = ly + (iy + 0.5) * res - py
-                c = ix * ny + iy
-                # block 0: the exact change of one deposit, Σ_c (|e + n| − |e|)·dA, n = N(x_c − x; Σ^R)
-                a, b, d = inv_c[0, 0], inv_c[0, 1], inv_c[1, 1]
                 ax = a * dx + b * dy
                 ay = b * dx + d * dy
-                n_c = norm_c * math.exp(-0.5 * (ax * dx + ay * dy))
-                k = 0.0                                                 # Σ_i w_i sign(e_i + n)·n, times dA
-                for i in range(Ms.shape[1]):
-                    e = S[c] - Ms[n, i] * rs[c]
-                    out[n, 0] += weights[i] * (abs(e + n_c * inv_area) - abs(e)) * area
-                    k += weights[i] * (n_c if e + n_c * inv_area >= 0.0 else -n_c)
-                e = S[c] - Ms[n, 0] * rs[c]
-                deep = -e >= 0.25 * f_max
-                out[n, 1] += k * ax                                     # ∇_x N = N Σ⁻¹(x_c − x)
-                out[n, 2] += k * ay
-                out[n, 3] += k * (ax * ax - a)                          # N(Σ⁻¹d dᵀΣ⁻¹ − Σ⁻¹)
-                out[n, 4] += k * (ax * ay - b)
-                out[n, 5] += k * (ay * ay - d)
-                if not deep:
+                g_c[ix - cx + wx, iy - cy + wy] = norm_c * math.exp(-0.5 * (ax * dx + ay * dy))
+                has_w[ix - cx + wx, iy - cy + wy] = False
+        for n in range(u, n_pts):
+            if rep[n] != u:
+                continue
+            M0 = Ms[n, 0]
+            s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = s8 = s9 = s10 = s11 = 0.0
+            for ix in range(cx - wx, cx + wx + 1):
+                if ix < 0 or ix >= nx:
                     continue
-                # block 1: W = Σ_c w_c N(x_c − x; Σ^R/2)·dA, w = 1/(2|e|) on deep deficits
-                a, b, d = inv_w[0, 0], inv_w[0, 1], inv_w[1, 1]
-                ax = a * dx + b * dy
-                ay = b * dx + d * dy
-                k = 0.5 / (-e) * norm_w * math.exp(-0.5 * (ax * dx + ay * dy))
-                out[n, 6] += k
-                out[n, 7] += k * ax
-                out[n, 8] += k * ay
-                out[n, 9] += k * (ax * ax - a)
-                out[n, 10] += k * (ax * ay - b)
-                out[n, 11] += k * (ay * ay - d)
+                dx = lx + (ix + 0.5) * res - px
+                for iy in range(cy - wy, cy + wy + 1):
+                    if iy < 0 or iy >= ny:
+                        continue
+                    dy = ly + (iy + 0.5) * res - py
+                    c = ix * ny + iy
+                    Sc, rc = S[c], rs[c]
+                    # block 0: the exact change of one deposit, Σ_c (|e + n| − |e|)·dA, n = N(x_c − x; Σ^R)
+                    ax = a * dx + b * dy
+                    ay = b * dx + d * dy
+                    n_c = g_c[ix - cx + wx, iy - cy + wy]
+                    k = 0.0                                             # Σ_i w_i sign(e_i + n)·n, times dA
+                    for i in range(n_counts):
+                        e = Sc - Ms[n, i] * rc
+                        s0 += weights[i] * (abs(e + n_c * inv_area) - abs(e)) * area
+                        k += weights[i] * (n_c if e + n_c * inv_area >= 0.0 else -n_c)
+                    e = Sc - M0 * rc
+                    deep = -e >= 0.25 * f_max
+                    s1 += k * ax                                        # ∇_x N = N Σ⁻¹(x_c − x)
+                    s2 += k * ay
+                    s3 += k * (ax * ax - a)                             # N(Σ⁻¹d dᵀΣ⁻¹ − Σ⁻¹)
+                    s4 += k * (ax * ay - b)
+                    s5 += k * (ay * ay - d)
+                    if not deep:
+                        continue
+                    # block 1: W = Σ_c w_c N(x_c − x; Σ^R/2)·dA, w = 1/(2|e|) on deep deficits
+                    ax = aw * dx + bw * dy
+                    ay = bw * dx + dw * dy
+                    if not has_w[ix - cx + wx, iy - cy + wy]:
+                        g_w[ix - cx + wx, iy - cy + wy] = math.exp(-0.5 * (ax * dx + ay * dy))
+                        has_w[ix - cx + wx, iy - cy + wy] = True
+                    k = 0.5 / (-e) * norm_w * g_w[ix - cx + wx, iy - cy + wy]
+                    s6 += k
+                    s7 += k * ax
+                    s8 += k * ay
+                    s9 += k * (ax * ax - aw)
+                    s10 += k * (ax * ay - bw)
+                    s11 += k * (ay * ay - dw)
+            out[n, 0], out[n, 1], out[n, 2], out[n, 3], out[n, 4], out[n, 5] = s0, s1, s2, s3, s4, s5
+            out[n, 6], out[n, 7], out[n, 8], out[n, 9], out[n, 10], out[n, 11] = s6, s7, s8, s9, s10, s11
     return out
 
 
 @njit(cache=True, nogil=True)
 def _cell_values(S, rs, Ms, weights, f_max, cells, ny, nx, wx, wy, kernel_c, kernel_w, area, out):
     """c̃ and W (no derivatives) at the centres of ``cells`` (flat indices) with the window kernels;
-    c̃ averaged over the counts ``Ms`` with ``weights``, W at the first count."""
+    c̃ averaged over the counts ``Ms`` with ``weights``, W at the first count.
+
+    Four cells whose windows lie on the grid are summed side by side (four independent chains of
+    additions, each in its own cell's order); the rest one at a time."""
     inv_area = 1.0 / area
-    for n in range(cells.shape[0]):
+    n_cells = cells.shape[0]
+    n_counts = Ms.shape[0]
+    deep_e = -0.25 * f_max
+    n = 0
+    while n < n_cells:
+        if n + 4 <= n_cells:
+            full = True
+            for q in range(4):
+                cx, cy = cells[n + q] // ny, cells[n + q] % ny
+                if cx - wx < 0 or cx + wx >= nx or cy - wy < 0 or cy + wy >= ny:
+                    full = False
+            if full:
+                c0, c1, c2, c3 = (cells[n] - wx * ny - wy, cells[n + 1] - wx * ny - wy,
+                                  cells[n + 2] - wx * ny - wy, cells[n + 3] - wx * ny - wy)
+                cs0 = cs1 = cs2 = cs3 = 0.0
+                ws0 = ws1 = ws2 = ws3 = 0.0
+                for i in range(2 * wx + 1):
+                    for j in range(2 * wy + 1):
+                        o = i * ny + j
+                        dep = kernel_c[i, j] * inv_area
+                        kw = kernel_w[i, j]
+                        S0, S1, S2, S3 = S[c0 + o], S[c1 + o], S[c2 + o], S[c3 + o]
+                        r0, r1, r2, r3 = rs[c0 + o], rs[c1 + o], rs[c2 + o], rs[c3 + o]
+                        for m in range(n_counts):
+                            M, wm = Ms[m], weights[m]
+                            e0 = S0 - M * r0
+                            e1 = S1 - M * r1
+                            e2 = S2 - M * r2
+                            e3 = S3 - M * r3
+                            cs0 += wm * (abs(e0 + dep) - abs(e0)) * area
+                            cs1 += wm * (abs(e1 + dep) - abs(e1)) * area
+                            cs2 += wm * (abs(e2 + dep) - abs(e2)) * area
+                            cs3 += wm * (abs(e3 + dep) - abs(e3)) * area
+                        # W's terms are positive: adding 0.0 where a cell is not deep leaves the sum as is
+                        M = Ms[0]
+                        e0 = S0 - M * r0
+                        e1 = S1 - M * r1
+                        e2 = S2 - M * r2
+                        e3 = S3 - M * r3
+                        ws0 += 0.5 / (-e0) * kw if e0 <= deep_e else 0.0
+                        ws1 += 0.5 / (-e1) * kw if e1 <= deep_e else 0.0
+                        ws2 += 0.5 / (-e2) * kw if e2 <= deep_e else 0.0
+                        ws3 += 0.5 / (-e3) * kw if e3 <= deep_e else 0.0
+                out[n, 0], out[n + 1, 0], out[n + 2, 0], out[n + 3, 0] = cs0, cs1, cs2, cs3
+                out[n, 1], out[n + 1, 1], out[n + 2, 1], out[n + 3, 1] = ws0, ws1, ws2, ws3
+                n += 4
+                continue
         cx, cy = cells[n] // ny, cells[n] % ny
         c_sum, w_sum = 0.0, 0.0
         for i in range(-wx, wx + 1):
@@ -107,7 +197,7 @@ def _cell_values(S, rs, Ms, weights, f_max, cells, ny, nx, wx, wy, kernel_c, ker
                     continue
                 c = ix * ny + iy
                 dep = kernel_c[i + wx, j + wy] * inv_area
-                for m in range(Ms.shape[0]):
+                for m in range(n_counts):
                     e = S[c] - Ms[m] * rs[c]
                     c_sum += weights[m] * (abs(e + dep) - abs(e)) * area
                 e = S[c] - Ms[0] * rs[c]
@@ -115,6 +205,7 @@ def _cell_values(S, rs, Ms, weights, f_max, cells, ny, nx, wx, wy, kernel_c, ker
                     w_sum += 0.5 / (-e) * kernel_w[i + wx, j + wy]
         out[n, 0] = c_sum
         out[n, 1] = w_sum
+        n += 1
     return out
 
 
