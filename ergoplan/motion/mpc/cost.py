@@ -133,59 +133,78 @@ def _local_models(S, rs, Ms, weights, f_max, pts, lx, ly, res, nx, ny, wx, wy, i
 @njit(cache=True, nogil=True)
 def _cell_values(S, rs, Ms, weights, f_max, cells, ny, nx, wx, wy, kernel_c, kernel_w, area, out):
     """c̃ and W (no derivatives) at the centres of ``cells`` (flat indices) with the window kernels;
-    c̃ averaged over the counts ``Ms`` with ``weights``, W at the first count.
-
-    Four cells whose windows lie on the grid are summed side by side (four independent chains of
-    additions, each in its own cell's order); the rest one at a time."""
+    c̃ averaged over the counts ``Ms`` with ``weights``, W at the first count."""
     inv_area = 1.0 / area
     n_cells = cells.shape[0]
     n_counts = Ms.shape[0]
-    deep_e = -0.25 * f_max
+    if n_cells == 0:
+        return out
+    # the box of cells the windows cover, clipped to the grid, with e = S − M·ρ*, |e| per count and
+    # the deep deficits' 1/(2|e|) (0 elsewhere) tabulated once: the windows overlap
+    x0, x1, y0, y1 = nx, -1, ny, -1
+    for n in range(n_cells):
+        cx, cy = cells[n] // ny, cells[n] % ny
+        x0, x1 = min(x0, cx - wx), max(x1, cx + wx)
+        y0, y1 = min(y0, cy - wy), max(y1, cy + wy)
+    x0, x1, y0, y1 = max(x0, 0), min(x1, nx - 1), max(y0, 0), min(y1, ny - 1)
+    bx, by = x1 - x0 + 1, y1 - y0 + 1
+    E = np.empty((n_counts, bx * by))
+    A = np.empty((n_counts, bx * by))
+    D = np.zeros(bx * by)
+    for ix in range(x0, x1 + 1):
+        for iy in range(y0, y1 + 1):
+            c = ix * ny + iy
+            b = (ix - x0) * by + (iy - y0)
+            for m in range(n_counts):
+                e = S[c] - Ms[m] * rs[c]
+                E[m, b] = e
+                A[m, b] = abs(e)
+            e = S[c] - Ms[0] * rs[c]
+            if -e >= 0.25 * f_max:
+                D[b] = 0.5 / (-e)
     n = 0
     while n < n_cells:
-        if n + 4 <= n_cells:
-            full = True
-            for q in range(4):
-                cx, cy = cells[n + q] // ny, cells[n + q] % ny
-                if cx - wx < 0 or cx + wx >= nx or cy - wy < 0 or cy + wy >= ny:
-                    full = False
-            if full:
-                c0, c1, c2, c3 = (cells[n] - wx * ny - wy, cells[n + 1] - wx * ny - wy,
-                                  cells[n + 2] - wx * ny - wy, cells[n + 3] - wx * ny - wy)
-                cs0 = cs1 = cs2 = cs3 = 0.0
-                ws0 = ws1 = ws2 = ws3 = 0.0
-                for i in range(2 * wx + 1):
-                    for j in range(2 * wy + 1):
-                        o = i * ny + j
-                        dep = kernel_c[i, j] * inv_area
-                        kw = kernel_w[i, j]
-                        S0, S1, S2, S3 = S[c0 + o], S[c1 + o], S[c2 + o], S[c3 + o]
-                        r0, r1, r2, r3 = rs[c0 + o], rs[c1 + o], rs[c2 + o], rs[c3 + o]
-                        for m in range(n_counts):
-                            M, wm = Ms[m], weights[m]
-                            e0 = S0 - M * r0
-                            e1 = S1 - M * r1
-                            e2 = S2 - M * r2
-                            e3 = S3 - M * r3
-                            cs0 += wm * (abs(e0 + dep) - abs(e0)) * area
-                            cs1 += wm * (abs(e1 + dep) - abs(e1)) * area
-                            cs2 += wm * (abs(e2 + dep) - abs(e2)) * area
-                            cs3 += wm * (abs(e3 + dep) - abs(e3)) * area
-                        # W's terms are positive: adding 0.0 where a cell is not deep leaves the sum as is
-                        M = Ms[0]
-                        e0 = S0 - M * r0
-                        e1 = S1 - M * r1
-                        e2 = S2 - M * r2
-                        e3 = S3 - M * r3
-                        ws0 += 0.5 / (-e0) * kw if e0 <= deep_e else 0.0
-                        ws1 += 0.5 / (-e1) * kw if e1 <= deep_e else 0.0
-                        ws2 += 0.5 / (-e2) * kw if e2 <= deep_e else 0.0
-                        ws3 += 0.5 / (-e3) * kw if e3 <= deep_e else 0.0
-                out[n, 0], out[n + 1, 0], out[n + 2, 0], out[n + 3, 0] = cs0, cs1, cs2, cs3
-                out[n, 1], out[n + 1, 1], out[n + 2, 1], out[n + 3, 1] = ws0, ws1, ws2, ws3
-                n += 4
-                continue
         cx, cy = cells[n] // ny, cells[n] % ny
+        full = (n + 4 <= n_cells)
+        if full:
+            for q in range(4):
+                qx, qy = cells[n + q] // ny, cells[n + q] % ny
+                if qx - wx < 0 or qx + wx >= nx or qy - wy < 0 or qy + wy >= ny:
+                    full = False
+        if full:
+            # four cells side by side: four independent chains of additions, each in its cell's order
+            b0, b1, b2, b3 = 0, 0, 0, 0
+            cs0 = cs1 = cs2 = cs3 = 0.0
+            ws0 = ws1 = ws2 = ws3 = 0.0
+            qx, qy = cells[n] // ny - wx - x0, cells[n] % ny - wy - y0
+            b0 = qx * by + qy
+            qx, qy = cells[n + 1] // ny - wx - x0, cells[n + 1] % ny - wy - y0
+            b1 = qx * by + qy
+            qx, qy = cells[n + 2] // ny - wx - x0, cells[n + 2] % ny - wy - y0
+            b2 = qx * by + qy
+            qx, qy = cells[n + 3] // ny - wx - x0, cells[n + 3] % ny - wy - y0
+            b3 = qx * by + qy
+            for i in range(2 * wx + 1):
+                for j in range(2 * wy + 1):
+                    o = i * by + j
+                    dep = kernel_c[i, j] * inv_area
+                    for m in range(n_counts):
+                        wm = weights[m]
+                        e0, e1, e2, e3 = E[m, b0 + o], E[m, b1 + o], E[m, b2 + o], E[m, b3 + o]
+                        cs0 += wm * (abs(e0 + dep) - A[m, b0 + o]) * area
+                        cs1 += wm * (abs(e1 + dep) - A[m, b1 + o]) * area
+                        cs2 += wm * (abs(e2 + dep) - A[m, b2 + o]) * area
+                        cs3 += wm * (abs(e3 + dep) - A[m, b3 + o]) * area
+                    # W's terms are positive: adding 0·k where a cell is not deep leaves the sum as is
+                    kw = kernel_w[i, j]
+                    ws0 += D[b0 + o] * kw
+                    ws1 += D[b1 + o] * kw
+                    ws2 += D[b2 + o] * kw
+                    ws3 += D[b3 + o] * kw
+            out[n, 0], out[n + 1, 0], out[n + 2, 0], out[n + 3, 0] = cs0, cs1, cs2, cs3
+            out[n, 1], out[n + 1, 1], out[n + 2, 1], out[n + 3, 1] = ws0, ws1, ws2, ws3
+            n += 4
+            continue
         c_sum, w_sum = 0.0, 0.0
         for i in range(-wx, wx + 1):
             ix = cx + i
@@ -195,14 +214,12 @@ def _cell_values(S, rs, Ms, weights, f_max, cells, ny, nx, wx, wy, kernel_c, ker
                 iy = cy + j
                 if iy < 0 or iy >= ny:
                     continue
-                c = ix * ny + iy
+                b = (ix - x0) * by + (iy - y0)
                 dep = kernel_c[i + wx, j + wy] * inv_area
                 for m in range(n_counts):
-                    e = S[c] - Ms[m] * rs[c]
-                    c_sum += weights[m] * (abs(e + dep) - abs(e)) * area
-                e = S[c] - Ms[0] * rs[c]
-                if -e >= 0.25 * f_max:
-                    w_sum += 0.5 / (-e) * kernel_w[i + wx, j + wy]
+                    c_sum += weights[m] * (abs(E[m, b] + dep) - A[m, b]) * area
+                if D[b] != 0.0:
+                    w_sum += D[b] * kernel_w[i + wx, j + wy]
         out[n, 0] = c_sum
         out[n, 1] = w_sum
         n += 1
@@ -256,6 +273,11 @@ class LocalModels:
 
     @staticmethod
     def _counts(ledger, counts, weights, n):
+        if (type(counts) is np.ndarray and counts.dtype == np.float64 and counts.shape[:1] == (n,)
+                and counts.ndim == 2 and counts.flags.c_contiguous and type(weights) is np.ndarray
+                and weights.dtype == np.float64 and weights.shape == counts.shape[1:]
+                and weights.flags.c_contiguous):
+            return counts, weights                        # already as the kernels take them
         if counts is None:
             counts = ledger.M + ledger.n_agents
         counts = np.asarray(counts, dtype=float)
