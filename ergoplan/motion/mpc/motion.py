@@ -117,14 +117,18 @@ class MPCMotion:
         p, w0, lx0, lg0 = self._initial_guess(nlp, ledger, x0, mean, radius, in_hole, target)
         t0 = time.perf_counter()
         w, lam_x, lam_g, ok, status = nlp.solve(p, w0, lx0, lg0)
-        if ok and np.all(np.isfinite(w)) and nlp.violation(w, x0, p) > _VIOLATION_TOL:
+        good = ok and bool(np.all(np.isfinite(w)))
+        violation = nlp.violation(w, x0, p) if good else math.inf
+        if good and violation > _VIOLATION_TOL:
             # not converged far enough for the applied step (a cold start, typically): carry on once
             self.resolves += 1
             w, lam_x, lam_g, ok, status = nlp.solve(p, w, lam_x, lam_g)
+            good = ok and bool(np.all(np.isfinite(w)))
+            violation = nlp.violation(w, x0, p) if good else math.inf
         self.solve_ms.append(1e3 * (time.perf_counter() - t0))
         self.solves += 1
         self.statuses[status] = self.statuses.get(status, 0) + 1
-        if ok and np.all(np.isfinite(w)) and nlp.violation(w, x0, p) <= _VIOLATION_TOL:
+        if good and violation <= _VIOLATION_TOL:
             self._warm, self._warm_target = (w, lam_x, lam_g), target
             u, _ = nlp.decode(w)
             return self._guard(x0, x0 + u[0])
@@ -271,9 +275,11 @@ class MPCMotion:
                 first[j] = P[i]
                 chosen.append((P[i], W[i]))
         x = np.empty((H, self.N, 2))
-        x[0] = first
-        for t in range(1, H):
-            x[t] = np.where(in_hole[:, None], first, self._straight(x[t - 1], mean))
+        x[:] = first
+        transit = ~np.asarray(in_hole, dtype=bool)
+        if transit.any():                      # agents in transit keep heading at the hole
+            for t in range(1, H):
+                x[t, transit] = self._straight(x[t - 1, transit], mean)
         return x - np.concatenate([x0[None], x[:-1]]), x
 
     def _disc_cells(self, centres: np.ndarray):

@@ -163,6 +163,8 @@ class TeamNLP:
             lbg[:, 4 * N:], ubg[:, 4 * N:] = cfg.separation ** 2, np.inf
         self.lbg = np.concatenate([lbg.reshape(-1), np.zeros(self.n_zone_g)])
         self.ubg = np.concatenate([ubg.reshape(-1), np.full(self.n_zone_g, np.inf)])
+        # converted once, not on every solve
+        self._bounds = {k: ca.DM(getattr(self, k)) for k in ("lbx", "ubx", "lbg", "ubg")}
 
     # -- parameters, decoding and warm starts (pure) ------------------------------------------------
     def parameters(self, x0: np.ndarray, models: np.ndarray, centres: np.ndarray, mean, radius,
@@ -225,8 +227,7 @@ class TeamNLP:
     # -- solving ------------------------------------------------------------------------------------
     def solve(self, p: np.ndarray, w0: np.ndarray, lam_x0: np.ndarray, lam_g0: np.ndarray):
         """One solve: (w, lam_x, lam_g, ok, status)."""
-        args = dict(x0=w0, p=p, lbx=self.lbx, ubx=self.ubx, lbg=self.lbg, ubg=self.ubg,
-                    lam_x0=lam_x0, lam_g0=lam_g0)
+        args = dict(x0=w0, p=p, lam_x0=lam_x0, lam_g0=lam_g0, **self._bounds)
         if self.sqp is not None:
             sol = self.sqp(**args)
             try:
