@@ -223,7 +223,7 @@ class MPCMotion:
         if seed:
             self._since_seed = 0
             add(nlp.encode(*self._seed(ledger, x0, in_hole, target, counts[0], weights)), *zeros)
-        scores = [float(nlp.objective(c[1], c[0])) for c in candidates]
+        scores = [nlp.score(c[1], c[0]) for c in candidates]
         best = int(np.argmin(scores))
         self.guesses[best if self._warm is not None and self._warm_target == target else best + 1] += 1
         return candidates[best]

@@ -163,8 +163,9 @@ class TeamNLP:
             lbg[:, 4 * N:], ubg[:, 4 * N:] = cfg.separation ** 2, np.inf
         self.lbg = np.concatenate([lbg.reshape(-1), np.zeros(self.n_zone_g)])
         self.ubg = np.concatenate([ubg.reshape(-1), np.full(self.n_zone_g, np.inf)])
-        # converted once, not on every solve
-        self._bounds = {k: ca.DM(getattr(self, k)) for k in ("lbx", "ubx", "lbg", "ubg")}
+        self._objective = _InPlace(self.objective)
+        self._ipopt = _InPlace(self.ipopt)
+        self._sqp = None if self.sqp is None else _InPlace(self.sqp)
 
     # -- parameters, decoding and warm starts (pure) ------------------------------------------------
     def parameters(self, x0: np.ndarray, models: np.ndarray, centres: np.ndarray, mean, radius,
@@ -225,22 +226,50 @@ class TeamNLP:
         return float(max(worst) / self.v_max)
 
     # -- solving ------------------------------------------------------------------------------------
+    def score(self, w: np.ndarray, p: np.ndarray) -> float:
+        """The objective J(w; p), as ``objective`` gives it."""
+        return float(self._objective(w, p)[0][0])
+
     def solve(self, p: np.ndarray, w0: np.ndarray, lam_x0: np.ndarray, lam_g0: np.ndarray):
         """One solve: (w, lam_x, lam_g, ok, status)."""
-        args = dict(x0=w0, p=p, lam_x0=lam_x0, lam_g0=lam_g0, **self._bounds)
-        if self.sqp is not None:
-            sol = self.sqp(**args)
+        args = (w0, p, self.lbx, self.ubx, self.lbg, self.ubg, lam_x0, lam_g0)
+        if self._sqp is not None:
+            x, _, _, lam_x, lam_g, _ = self._sqp(*args)
             try:
-                status = "sqp:" + str(self.sqp.stats().get("return_status", ""))
+                status = "sqp:" + str(self._sqp.stats().get("return_status", ""))
             except RuntimeError:   # casadi 3.8: stats() fails when sqpmethod stopped without a status
                 status = "sqp:no_status"
             if status in ("sqp:Solve_Succeeded", "sqp:Maximum_Iterations_Exceeded"):
-                return (np.array(sol["x"]).ravel(), np.array(sol["lam_x"]).ravel(),
-                        np.array(sol["lam_g"]).ravel(), True, status)
-        sol = self.ipopt(**args)
-        status = self.ipopt.stats().get("return_status", "")
-        return (np.array(sol["x"]).ravel(), np.array(sol["lam_x"]).ravel(), np.array(sol["lam_g"]).ravel(),
-                status in _IPOPT_OK, status)
+                return x, lam_x, lam_g, True, status
+        x, _, _, lam_x, lam_g, _ = self._ipopt(*args)
+        status = self._ipopt.stats().get("return_status", "")
+        return x, lam_x, lam_g, status in _IPOPT_OK, status
+
+
+class _InPlace:
+    """A CasADi Function evaluated on numpy arrays in place (``Function.buffer``): the same evaluation as
+    a call, without converting every input and output to and from DM (which costs more than a small
+    function's evaluation). Inputs and outputs are dense vectors; each call returns new output arrays."""
+
+    def __init__(self, f: ca.Function):
+        self._buf, self._eval = f.buffer()
+        self._n_in = [f.nnz_in(i) for i in range(f.n_in())]
+        self._n_out = [f.nnz_out(i) for i in range(f.n_out())]
+
+    def __call__(self, *args: np.ndarray) -> list[np.ndarray]:
+        held = [np.ascontiguousarray(a, dtype=float).reshape(-1) for a in args]   # alive through the call
+        for i, (a, n) in enumerate(zip(held, self._n_in)):
+            if a.size != n:
+                raise ValueError(f"input {i} has {a.size} entries, expected {n}")
+            self._buf.set_arg(i, memoryview(a))
+        out = [np.empty(n) for n in self._n_out]
+        for i, o in enumerate(out):
+            self._buf.set_res(i, memoryview(o))
+        self._eval()
+        return out
+
+    def stats(self) -> dict:
+        return self._buf.stats()
 
 
 
