@@ -37,7 +37,7 @@ class MPCMotion:
 
     def __init__(self, problem, grid, n_agents: int, law: str = "combined", *, solver: str = "sqp",
                  max_iter: int | None = None, trust_radius: float | None = None, seed_every: int = 10,
-                 shortcut: bool = True, lookahead: bool = True):
+                 shortcut: bool = True, lookahead: bool = True, nlps: dict | None = None):
         s = problem.mpc
         self.grid = grid
         self.N = int(n_agents)
@@ -65,6 +65,7 @@ class MPCMotion:
         covs = np.linalg.inv(grid.hole_inv_cov)
         self._enclosing = np.array([grid.radius * math.sqrt(np.linalg.eigvalsh(c).max()) for c in covs])
         self._nlp: TeamNLP | None = None
+        self._nlps = nlps          # built TeamNLPs by team size, shared with motions of the same settings
         self._warm = None          # (w, lam_x, lam_g) of the last accepted solve
         self._warm_target = 0
         self._target = 0
@@ -153,9 +154,14 @@ class MPCMotion:
     # -- pieces ---------------------------------------------------------------------------------------
     def _solver(self) -> TeamNLP:
         if self._nlp is None:
-            g = self.grid
-            self._nlp = TeamNLP(self.cfg, self.N, self.v_max, g.resolution, g.lower, g.upper, self.mass_cov)
-            self.builds += 1
+            if self._nlps is not None and self.N in self._nlps:
+                self._nlp = self._nlps[self.N].fork()
+            else:
+                g = self.grid
+                self._nlp = TeamNLP(self.cfg, self.N, self.v_max, g.resolution, g.lower, g.upper, self.mass_cov)
+                self.builds += 1
+                if self._nlps is not None:
+                    self._nlps[self.N] = self._nlp
         return self._nlp
 
     def _far_transit(self, x0: np.ndarray, mean: np.ndarray) -> bool:

@@ -21,6 +21,7 @@ still shortens).
 """
 from __future__ import annotations
 
+import copy
 import math
 
 import casadi as ca
@@ -163,9 +164,20 @@ class TeamNLP:
             lbg[:, 4 * N:], ubg[:, 4 * N:] = cfg.separation ** 2, np.inf
         self.lbg = np.concatenate([lbg.reshape(-1), np.zeros(self.n_zone_g)])
         self.ubg = np.concatenate([ubg.reshape(-1), np.full(self.n_zone_g, np.inf)])
+        self._memories()
+
+    def _memories(self) -> None:
+        """Fresh solver memories: a solve's result depends on the memory's earlier solves (the QP
+        solver's state), so every user of the NLP solves in its own."""
         self._objective = _InPlace(self.objective)
         self._ipopt = _InPlace(self.ipopt)
         self._sqp = None if self.sqp is None else _InPlace(self.sqp)
+
+    def fork(self) -> "TeamNLP":
+        """The same NLP and solvers (not rebuilt) with memories of its own."""
+        new = copy.copy(self)
+        new._memories()
+        return new
 
     # -- parameters, decoding and warm starts (pure) ------------------------------------------------
     def parameters(self, x0: np.ndarray, models: np.ndarray, centres: np.ndarray, mean, radius,

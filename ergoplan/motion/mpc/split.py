@@ -1,6 +1,8 @@
 """The MPC for a split team: agents in different holes do not interact (their deposits and costs are far
 apart), so each group of agents sharing a target hole is steered by its own team MPC (``MPCMotion`` for
-that group's size, built once per (hole, size) and kept with its warm starts)."""
+that group's size, made once per (hole, size) and kept with its warm starts). The NLP depends on the
+group's size only: the groups of one size share one build, each solving it in its own solver memory
+(``TeamNLP.fork``), so that each group's solves go exactly as with a build of its own."""
 from __future__ import annotations
 
 import numpy as np
@@ -17,6 +19,7 @@ class SplitMPCMotion:
     def __init__(self, problem, grid, n_agents: int, law: str = "combined", **options):
         self.problem, self.grid, self.N, self.law, self.options = problem, grid, int(n_agents), law, options
         self.groups: dict[tuple[int, int], MPCMotion] = {}
+        self.nlps: dict[int, object] = {}   # TeamNLP per group size: each group solves it in its own memory
 
     def step(self, ledger, positions: np.ndarray, in_hole: np.ndarray, target) -> np.ndarray:
         target = np.broadcast_to(np.asarray(target), (len(positions),))
@@ -26,12 +29,14 @@ class SplitMPCMotion:
             key = (int(hole), len(idx))
             mover = self.groups.get(key)
             if mover is None:
-                mover = self.groups[key] = MPCMotion(self.problem, self.grid, len(idx), self.law, **self.options)
+                mover = self.groups[key] = MPCMotion(self.problem, self.grid, len(idx), self.law, nlps=self.nlps,
+                                                      **self.options)
             out[idx] = mover.step(ledger, np.ascontiguousarray(positions[idx]), in_hole[idx], int(hole))
         return out
 
     def stats(self) -> dict:
-        """The groups' MPC figures summed (counts) or pooled (solve times); ``mpc_groups`` MPCs were built."""
+        """The groups' MPC figures summed (counts) or pooled (solve times); ``mpc_groups`` MPCs were made,
+        ``mpc_builds`` NLPs built (one per group size)."""
         movers = list(self.groups.values())
         if not movers:
             return {"mpc_groups": 0}
