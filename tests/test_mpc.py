@@ -120,6 +120,33 @@ def test_local_models_average_over_lookahead_counts(tiny_problem, rng):
     np.testing.assert_allclose(at, direct[:, [0, 6]], rtol=1e-9, atol=1e-12)
 
 
+def test_repeated_points_and_cells_give_each_rows_own_sums(tiny_problem, rng):
+    """A point repeated at other counts (a guess holding its position) and a batch of cells: every row is
+    exactly what the point or cell alone gives, and the cells with on-grid windows match the pointwise
+    sums at their centres to rounding."""
+    grid = Grid.from_problem(tiny_problem)
+    models = LocalModels(grid, np.array(tiny_problem.agents.mass_cov))
+    ledger = _mixed_ledger(grid, rng, grid.means[0], n_steps=80)
+    weights = np.array([0.25, 0.5, 0.25])
+    p = grid.means[0] + rng.uniform(-3.0, 3.0, 2)
+    q = grid.means[0] + rng.uniform(-3.0, 3.0, 2)
+    points = np.array([p, q, p, p, q])
+    counts = ledger.M + np.array([[2.0, 40.0, 80.0], [4.0, 40.0, 80.0], [6.0, 50.0, 90.0],
+                                  [8.0, 60.0, 100.0], [10.0, 70.0, 110.0]])
+    got = models(ledger, points, counts, weights)
+    for r in range(len(points)):
+        np.testing.assert_array_equal(got[r], models(ledger, points[r:r + 1], counts[r:r + 1], weights)[0])
+    cells = (np.floor((grid.means[0] - grid.lower) / grid.resolution).astype(int)
+             + rng.integers(-4, 5, (11, 2)))
+    flat = cells[:, 0] * grid.shape[1] + cells[:, 1]
+    batch = models.at_cells(ledger, flat, counts[0], weights)
+    for r in range(len(flat)):
+        np.testing.assert_array_equal(batch[r], models.at_cells(ledger, flat[r:r + 1], counts[0], weights)[0])
+    centres = grid.lower + (cells + 0.5) * grid.resolution
+    direct = models(ledger, centres, np.tile(counts[0], (len(flat), 1)), weights)
+    np.testing.assert_allclose(batch, direct[:, [0, 6]], rtol=1e-9, atol=1e-12)
+
+
 def test_cost_window_is_the_first_order_map(tiny_problem, rng):
     """The convolution map: sign(φ) ∗ N(0, Σ^R) with shallow deficits as +1, summed over the grid by hand;
     its W equals the pointwise models' W."""
@@ -209,6 +236,45 @@ def test_objective_counts_the_horizons_own_deposits(tiny_problem):
         J[name] = float(nlp.objective(nlp.encode(u, x), p))
     assert J["spread"] < -5.0                           # six deposits into deep deficit, ≈ −1 each
     assert J["piled"] > J["spread"] + 0.05
+
+
+def test_a_forked_nlp_solves_as_a_build_of_its_own(tiny_problem):
+    """Solves depend on the solver memory's earlier solves; a fork of a used NLP (its own memories) gives,
+    solve for solve, what a fresh build gives, and its first solve what CasADi's own call gives."""
+    problem = _with_mpc(tiny_problem, horizon=3)
+    grid = Grid.from_problem(problem)
+    ledger = DensityLedger(grid, 2)
+    for _ in range(40):
+        ledger.deposit(grid.means[0] + np.array([[1.0, 0.5], [-1.0, -0.5]]))
+    x0 = grid.means[0] + np.array([[2.0, 1.0], [-2.0, 0.0]])
+    in_hole = np.array([True, True])
+
+    def chain(mover, nlp, n=3):
+        p, w, lx, lg = mover._initial_guess(nlp, ledger, x0, grid.means[0], mover._enclosing[0], in_hole, 1)
+        out = []
+        for _ in range(n):
+            w, lx, lg, ok, status = nlp.solve(p, w, lx, lg)
+            out.append((w, lx, lg, status))
+        return p, out
+
+    used = MPCMotion(problem, grid, 2)
+    chain(used, used._solver(), 4)                      # history in the first build's memory
+    fork = used._solver().fork()
+    fresh_mover = MPCMotion(problem, grid, 2)
+    fresh = fresh_mover._solver()
+    p, want = chain(fresh_mover, fresh)
+    _, got = chain(MPCMotion(problem, grid, 2), fork)
+    for (w1, lx1, lg1, s1), (w2, lx2, lg2, s2) in zip(got, want):
+        assert s1 == s2
+        for a, b in ((w1, w2), (lx1, lx2), (lg1, lg2)):
+            np.testing.assert_array_equal(a, b)
+    first = MPCMotion(problem, grid, 2)
+    nlp = first._solver()
+    p, w, lx, lg = first._initial_guess(nlp, ledger, x0, grid.means[0], first._enclosing[0], in_hole, 1)
+    sol = nlp.sqp(x0=w, p=p, lbx=nlp.lbx, ubx=nlp.ubx, lbg=nlp.lbg, ubg=nlp.ubg, lam_x0=lx, lam_g0=lg)
+    np.testing.assert_array_equal(want[0][0], np.array(sol["x"]).ravel())
+    np.testing.assert_array_equal(want[0][2], np.array(sol["lam_g"]).ravel())
+    assert nlp.score(w, p) == float(nlp.objective(w, p))
 
 
 def test_lookahead_counts_follow_the_holes_measured_absence(tiny_problem, monkeypatch):
