@@ -55,6 +55,7 @@ def _local_models(S, rs, Ms, weights, f_max, pts, lx, ly, res, nx, ny, wx, wy, i
                 break
     area = res * res
     inv_area = 1.0 / area
+    scaled = area != 1.0          # else x·dA is x exactly: the multiplication is skipped
     a, b, d = inv_c[0, 0], inv_c[0, 1], inv_c[1, 1]
     aw, bw, dw = inv_w[0, 0], inv_w[0, 1], inv_w[1, 1]
     n_counts = Ms.shape[1]
@@ -98,11 +99,13 @@ def _local_models(S, rs, Ms, weights, f_max, pts, lx, ly, res, nx, ny, wx, wy, i
                     ax = a * dx + b * dy
                     ay = b * dx + d * dy
                     n_c = g_c[ix - cx + wx, iy - cy + wy]
+                    dep = n_c * inv_area
                     k = 0.0                                             # Σ_i w_i sign(e_i + n)·n, times dA
                     for i in range(n_counts):
                         e = Sc - Ms[n, i] * rc
-                        s0 += weights[i] * (abs(e + n_c * inv_area) - abs(e)) * area
-                        k += weights[i] * (n_c if e + n_c * inv_area >= 0.0 else -n_c)
+                        t = weights[i] * (abs(e + dep) - abs(e))
+                        s0 += t * area if scaled else t
+                        k += weights[i] * (n_c if e + dep >= 0.0 else -n_c)
                     e = Sc - M0 * rc
                     deep = -e >= 0.25 * f_max
                     s1 += k * ax                                        # ∇_x N = N Σ⁻¹(x_c − x)
@@ -135,6 +138,7 @@ def _cell_values(S, rs, Ms, weights, f_max, cells, ny, nx, wx, wy, kernel_c, ker
     """c̃ and W (no derivatives) at the centres of ``cells`` (flat indices) with the window kernels;
     c̃ averaged over the counts ``Ms`` with ``weights``, W at the first count."""
     inv_area = 1.0 / area
+    scaled = area != 1.0          # else x·dA and x/dA are x exactly: the multiplications are skipped
     n_cells = cells.shape[0]
     n_counts = Ms.shape[0]
     if n_cells == 0:
@@ -191,10 +195,14 @@ def _cell_values(S, rs, Ms, weights, f_max, cells, ny, nx, wx, wy, kernel_c, ker
                     for m in range(n_counts):
                         wm = weights[m]
                         e0, e1, e2, e3 = E[m, b0 + o], E[m, b1 + o], E[m, b2 + o], E[m, b3 + o]
-                        cs0 += wm * (abs(e0 + dep) - A[m, b0 + o]) * area
-                        cs1 += wm * (abs(e1 + dep) - A[m, b1 + o]) * area
-                        cs2 += wm * (abs(e2 + dep) - A[m, b2 + o]) * area
-                        cs3 += wm * (abs(e3 + dep) - A[m, b3 + o]) * area
+                        t0 = wm * (abs(e0 + dep) - A[m, b0 + o])
+                        cs0 += t0 * area if scaled else t0
+                        t1 = wm * (abs(e1 + dep) - A[m, b1 + o])
+                        cs1 += t1 * area if scaled else t1
+                        t2 = wm * (abs(e2 + dep) - A[m, b2 + o])
+                        cs2 += t2 * area if scaled else t2
+                        t3 = wm * (abs(e3 + dep) - A[m, b3 + o])
+                        cs3 += t3 * area if scaled else t3
                     # W's terms are positive: adding 0·k where a cell is not deep leaves the sum as is
                     kw = kernel_w[i, j]
                     ws0 += D[b0 + o] * kw
@@ -217,7 +225,8 @@ def _cell_values(S, rs, Ms, weights, f_max, cells, ny, nx, wx, wy, kernel_c, ker
                 b = (ix - x0) * by + (iy - y0)
                 dep = kernel_c[i + wx, j + wy] * inv_area
                 for m in range(n_counts):
-                    c_sum += weights[m] * (abs(E[m, b] + dep) - A[m, b]) * area
+                    t = weights[m] * (abs(E[m, b] + dep) - A[m, b])
+                    c_sum += t * area if scaled else t
                 if D[b] != 0.0:
                     w_sum += D[b] * kernel_w[i + wx, j + wy]
         out[n, 0] = c_sum
