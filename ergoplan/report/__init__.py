@@ -61,7 +61,8 @@ def build_report(problem_path: str | Path, out_pdf: str | Path, steps: int | Non
     (default: none; the CLI passes one writing to stderr when it is a terminal). ``ensemble``: also run the comparison's methods on that many
     start sets drawn from ``seed`` (default run.seed) and add the ensemble page (``report.ensemble``).
     ``split``: Fig. 4's team sizes also as split teams (``runs.SPLIT_SERIES``): Σ V against N whole vs split,
-    the schedule per agent, and the claim for split teams; the budget for all runs grows by one per-run budget.
+    the schedule per agent, and the claim for split teams; the budget for all runs grows by four per-run budgets (its eight split + MPC
+    runs on two workers).
     """
     t0 = time.perf_counter()
     out_pdf = Path(out_pdf)
@@ -84,8 +85,8 @@ def build_report(problem_path: str | Path, out_pdf: str | Path, steps: int | Non
             log(f"report: {len(plan.specs)} runs of K = {K} on {workers or os.cpu_count()} workers")
         t_runs = time.perf_counter()
         per_run, all_runs = default_budgets(K)
-        if split:
-            all_runs += per_run
+        if split:   # eight split + MPC runs, minutes each: four run budgets on two workers
+            all_runs += 4 * per_run
         results = run_all(problem, plan.specs, tmp_runs, workers=workers, log=log,
                           run_budget=per_run if run_budget is None else run_budget,
                           total_budget=all_runs if total_budget is None else total_budget)
