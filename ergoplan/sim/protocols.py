@@ -5,6 +5,10 @@ looks ahead is handed the mission at step 0 (``attach``) to simulate clones of i
 next positions, never more than v_max from the last; one that keeps state between steps (warm starts)
 says so (``stateful``) and is then never cloned. Both may report method figures for summary.json
 (``stats``).
+
+Optional, looked up with ``hasattr``: a schedule's ``stay(k, ledger, tracker)`` — how many steps it will
+surely stay from step k — and a motion's ``steps(…)`` — that many whole-team steps in one compiled call —
+let ``Mission.advance_decided`` skip the per-step loop (paper laws, no zones).
 """
 from __future__ import annotations
 
