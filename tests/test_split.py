@@ -302,3 +302,15 @@ def test_any_agent_that_may_leave_carries_the_floaters_move():
     sched = _two_hole_schedule(mode="free")        # free mode: Theorem 1 does not hold anyone
     sched.at = [2]
     assert list(sched.decide(100, _Ledger([20 / 200, 175 / 200], 200), _Tracker(agents))) == [1]
+
+
+def test_split_mpc_groups_in_threads_move_as_in_series(two):
+    # two agents, each in its own hole from step 0: two groups every step, stepped side by side in two
+    # threads or one after the other — the same positions to the last bit, and the threads end with the run
+    import threading
+
+    runs = [simulate(two, schedule="greedy", motion="mpc", split=True, agents=2, steps=12, progress=False,
+                     motion_options={"threads": n}) for n in (1, 2)]
+    assert np.array_equal(runs[0].positions, runs[1].positions)
+    assert runs[0].extra["mpc_solves"] == runs[1].extra["mpc_solves"] > 12   # some steps solved both groups
+    assert not [t for t in threading.enumerate() if t.name.startswith("ergoplan-mpc")]
