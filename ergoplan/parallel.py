@@ -45,6 +45,16 @@ def fork_workers(requested: int | None = None) -> int:
     return int(requested)
 
 
+def thread_workers(requested: int | None = None) -> int:
+    """How many threads a run may use for work that releases the GIL (CasADi solves, numba kernels):
+    ``requested`` (None: every core this process may run on), but 1 in a daemonic process (the report's
+    and sweep's workers: the cores are already taken)."""
+    if requested is None:
+        requested = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    import multiprocessing as mp
+    return 1 if requested <= 1 or mp.current_process().daemon else int(requested)
+
+
 def run_tasks(tasks: list, workers: int = 1, interrupt=None) -> list:
     """Call each of ``tasks`` (callables without arguments, deterministic) and return their results in
     order. With ``workers`` > 1 they run in that many forked processes, which inherit the tasks and the

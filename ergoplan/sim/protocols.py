@@ -6,9 +6,11 @@ next positions, never more than v_max from the last; one that keeps state betwee
 says so (``stateful``) and is then never cloned. Both may report method figures for summary.json
 (``stats``).
 
-Optional, looked up with ``hasattr``: a schedule's ``stay(k, ledger, tracker)`` — how many steps it will
-surely stay from step k — and a motion's ``steps(…)`` — that many whole-team steps in one compiled call —
-let ``Mission.advance_decided`` skip the per-step loop (paper laws, no zones).
+Optional, looked up with ``hasattr``/``getattr``: a schedule's ``stay(k, ledger, tracker)`` — how many
+steps it will surely stay from step k — and a motion's ``steps(…)`` — that many whole-team steps in one
+compiled call — let ``Mission.advance_decided`` skip the per-step loop (paper laws, no zones); a
+motion's ``close()`` is called once when the run ends, also by an error or an interrupt (threads it
+started).
 """
 from __future__ import annotations
 
