@@ -31,13 +31,18 @@ def _worker_init(parent: int) -> None:
     child_signals(parent)
 
 
+def _cores() -> int:
+    """The cores this process may run on."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
 def fork_workers(requested: int | None = None) -> int:
     """How many forked worker processes ``run_tasks`` may use here: ``requested`` (None: every core this
     process may run on), but 1 where forking is unsafe or unwelcome — no fork on this platform, a
     daemonic process (the report's and sweep's workers: the cores are already taken), or another
     thread alive (a fork copies only the calling thread, and any lock another one held)."""
     if requested is None:
-        requested = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        requested = _cores()
     import multiprocessing as mp
     if (requested <= 1 or "fork" not in mp.get_all_start_methods() or mp.current_process().daemon
             or threading.current_thread() is not threading.main_thread() or threading.active_count() > 1):
@@ -50,7 +55,7 @@ def thread_workers(requested: int | None = None) -> int:
     ``requested`` (None: every core this process may run on), but 1 in a daemonic process (the report's
     and sweep's workers: the cores are already taken)."""
     if requested is None:
-        requested = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        requested = _cores()
     import multiprocessing as mp
     return 1 if requested <= 1 or mp.current_process().daemon else int(requested)
 

@@ -162,9 +162,10 @@ def time_share(r: np.ndarray, means: np.ndarray, snap: float = 0.05) -> tuple[np
     McNaughton's wrap-around: lay the parts end to end and cut at every whole agent, so each floater
     serves the holes of one unit of agent-time and every fractional hole is served. The parts are laid in
     the order (first fractional hole fixed; a nearest-neighbour chain beyond 8 of them) that lists the
-    fewest holes on the floaters (each one more is switches more), then has their shortest cycles (``means`` (m, 2), distances between hole means). A part within ``snap`` of a whole
-    agent is rounded to it (r comes from the fill-efficiency prior; a floater for 0.01 of an agent would
-    be churn, not planning). Returns (base (m,) ints, floaters [[1-based holes]])."""
+    fewest holes on the floaters (each one more is switches more), then has their shortest cycles
+    (``means`` (m, 2), distances between hole means). A part within ``snap`` of a whole agent is rounded
+    to it (r comes from the fill-efficiency prior; a floater for 0.01 of an agent would be churn, not
+    planning). Returns (base (m,) ints, floaters [[1-based holes]])."""
     import itertools
 
     r = np.clip(np.asarray(r, dtype=float), 0.0, None)
@@ -227,9 +228,9 @@ class PlannedSplitSchedule:
        every event (an agent's arrival or departure) and every ``replan_every`` steps over a window of
        T = max(``window``, ``window_fraction``·k) steps.
     2. r is rounded in time (``time_share``): floor(r_i) agents stay in hole i, the fractional parts are
-       wrapped onto floaters (in the order giving the fewest holes per floater, then the shortest cycles). With r = (2.4, 1.6,
-       3.2, 0.8), eight agents are 2 + 1 + 3 + 0 that stay and two floaters, one time-sharing holes 1 and
-       2 (0.4 + 0.6), one holes 3 and 4 (0.2 + 0.8).
+       wrapped onto floaters (in the order giving the fewest holes per floater, then the shortest
+       cycles). With r = (2.4, 1.6, 3.2, 0.8), eight agents are 2 + 1 + 3 + 0 that stay and two
+       floaters, one time-sharing holes 1 and 2 (0.4 + 0.6), one holes 3 and 4 (0.2 + 0.8).
     3. A floater leaves its hole A once A holds ``hysteresis``·√k deposits more than its share of ρ*
        (Z_A − t_A·M, the measured ledger; the band grows as √k because a late imbalance of a few
        deposits weighs 1/M and a transit costs the same at any k) for the hole of its list the re-solved
@@ -270,19 +271,18 @@ class PlannedSplitSchedule:
     def attach(self, mission) -> None:
         pass
 
-    def allocation(self, ledger, k: int, T: int | None = None) -> np.ndarray:
-        """r (m,): the allocation QP at step k on the measured ledger, over ``T`` steps (default the
-        window T = max(window, window_fraction·k), at most what is left of the horizon)."""
+    def allocation(self, Z: np.ndarray, k: int, T: int | None = None) -> np.ndarray:
+        """r (m,): the allocation QP at step k for the deposits ``Z`` each hole holds, over ``T`` steps
+        (default the window T = max(window, window_fraction·k), at most what is left of the horizon)."""
         if T is None:
             T = min(max(self.window, int(self.window_fraction * k)), self.K - k)
         T = max(1, int(T))
-        Z = ledger.hole_masses() * ledger.M            # deposits each hole holds
         return self.qp.solve(Z, T, self.N * (k + T + 1))
 
     def first_hole(self, ledger, positions: np.ndarray) -> np.ndarray:
         from scipy.optimize import linear_sum_assignment
 
-        r = self.allocation(ledger, 0, T=self.K)
+        r = self.allocation(ledger.hole_masses() * ledger.M, 0, T=self.K)
         self.base, self.floaters = time_share(r, self.grid.means)
         self.at = [fl[0] for fl in self.floaters]
         slots = np.concatenate([np.repeat(np.arange(1, self.grid.n_holes + 1), self.base),
@@ -302,10 +302,11 @@ class PlannedSplitSchedule:
         if not self.floaters or k == 0 or (event == self._events and k - self._last < self.replan_every):
             return {}
         self._events, self._last = event, k
-        r = self.allocation(ledger, k)
+        Z = ledger.hole_masses() * ledger.M            # deposits each hole holds
+        r = self.allocation(Z, k)
         m = self.grid.n_holes
         have = np.bincount(targets, minlength=m + 1)[1:].astype(float)
-        surplus = ledger.hole_masses() * ledger.M - self.grid.hole_target * ledger.M   # deposits
+        surplus = Z - self.grid.hole_target * ledger.M   # deposits over each hole's share of ρ*
         band = self.hysteresis * math.sqrt(k)
         leaves: dict[int, Departure] = {}
         for f, holes in enumerate(self.floaters):
@@ -368,11 +369,6 @@ class _ModelLedger:
 
     def omega2_mass(self) -> float:
         return float(self.Z.sum() / self.M)
-
-    def hole_deficit(self, hole: int) -> float:
-        """The 1-based hole's signed deficit t_i − Z_i/M (mass)."""
-        return float(self.target[hole - 1] - self.Z[hole - 1] / self.M)
-
 
 class _ModelAgent:
     """One agent's visit on the model, with the tracker's interface the schedule reads."""
