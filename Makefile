@@ -1,10 +1,10 @@
-# ergoplan — make install | make test | make report | make report-split | make fig4
+# ergoplan — make install | make test | make report | make fig4
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install test test-all report report-split fig4 bench clean
+.PHONY: install test test-all report fig4 bench clean
 
 install: $(STAMP)
 
@@ -20,13 +20,9 @@ test: install
 test-all: install
 	$(BIN)/python -m pytest -q -m ''
 
+# the paper's figures, planned vs greedy, and Fig. 4's split-team rows (greedy split, planned split + MPC)
 report: install
-	$(BIN)/ergoplan report problems/paper_4holes.toml --out reports/paper_4holes.pdf
-
-# the same report with Fig. 4's split rows (greedy split, greedy and planned split + MPC, N = 1/3/5/8): its
-# eight split + MPC runs take minutes each, so it is longer than `make report`
-report-split: install
-	$(BIN)/ergoplan report problems/paper_4holes.toml --split on --out reports/paper_4holes_split.pdf
+	$(BIN)/ergoplan report problems/paper_4holes.toml --split on --out reports/paper_4holes.pdf
 
 # Fig. 4's team sizes under every schedule and the SMC peer (its planned runs' look-ahead: minutes each)
 fig4: install

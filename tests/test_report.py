@@ -445,7 +445,7 @@ def test_paper_report_full(tmp_path):
 
 
 def test_split_series_and_their_claim_by_hand():
-    """``--split on``: Fig. 4's team sizes as split teams in four series (the whole team's greedy runs are
+    """``--split on``: Fig. 4's team sizes as split teams in three series (the whole team's greedy runs are
     Fig. 4's own), and the split claim's verdict from hand-made sums."""
     from ergoplan.report.claims import claim_split_more_agents
     from ergoplan.report.runs import SPLIT_SERIES

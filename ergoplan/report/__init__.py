@@ -61,9 +61,8 @@ def build_report(problem_path: str | Path, out_pdf: str | Path, steps: int | Non
     (default: none; the CLI passes one writing to stderr when it is a terminal). ``ensemble``: also run the comparison's methods on that many
     start sets drawn from ``seed`` (default run.seed) and add the ensemble page (``report.ensemble``).
     ``split``: Fig. 4's team sizes also as split teams (``runs.SPLIT_SERIES``): Σ V against N whole vs split,
-    the schedule per agent, and the claim for split teams; the budget for all runs grows by four per-run budgets (its eight split + MPC
-    runs on two workers).
-    """
+    the schedule per agent, and the claim for split teams; the budget for all runs grows by four per-run
+    budgets (its four split + MPC runs)."""
     t0 = time.perf_counter()
     out_pdf = Path(out_pdf)
     runs_dir = Path(runs_dir) if runs_dir is not None else default_runs_dir(out_pdf)
@@ -85,7 +84,7 @@ def build_report(problem_path: str | Path, out_pdf: str | Path, steps: int | Non
             log(f"report: {len(plan.specs)} runs of K = {K} on {workers or os.cpu_count()} workers")
         t_runs = time.perf_counter()
         per_run, all_runs = default_budgets(K)
-        if split:   # eight split + MPC runs, minutes each: four run budgets on two workers
+        if split:   # four split + MPC runs, minutes each: four run budgets more
             all_runs += 4 * per_run
         results = run_all(problem, plan.specs, tmp_runs, workers=workers, log=log,
                           run_budget=per_run if run_budget is None else run_budget,

@@ -94,10 +94,11 @@ METHODS = {spec.method: spec for spec in (
     RunSpec(motion="smc"))}
 
 
-#: The split-team series of Fig. 4 (``split``): label → (schedule, motion, mode, split).
+#: The split-team series of Fig. 4 (``split``): label → (schedule, motion, mode, split). Greedy split with the
+#: paper's law against Fig. 4's own whole-team greedy runs, and planned split + MPC. (Greedy split + MPC,
+#: another ~450 s of runs, is left to ``ergoplan run``: with it ``make report`` would take 12 minutes.)
 SPLIT_SERIES = (("greedy, whole team (paper law)", ("greedy", "paper", None, False)),
                 ("greedy split (paper law)", ("greedy", "paper", None, True)),
-                ("greedy split + MPC", ("greedy", "mpc", None, True)),
                 ("planned theorem1 split + MPC", ("planned", "mpc", "theorem1", True)))
 
 
