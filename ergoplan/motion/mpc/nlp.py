@@ -49,11 +49,20 @@ class TeamNLP:
     (H·N·K rows, stage-major, agent, slot) and on x_{t−1} for t ≥ 1 ((H−1)·N·K rows).
     Parameters: x_0 (2N), per horizon point the 14-number model (stage-major, agent-minor), hole mean (2),
     the radius of the circle enclosing the hole (1), then the zone planes (H, N, K, 3) as (n_x, n_y, c).
+
+    ``agent_holes`` (default off: the layout above, the NLP the MPC has always solved): each agent has
+    a hole of its own, so agents bound for different holes can be steered in one NLP (the centralised
+    alternative to ``split.SplitMPCMotion``'s one NLP per group; ``examples/bench_split_central.py``
+    measures both). The hole part of p is then the holes' means (2N, agent-major: agent j's mean at
+    2j, 2j+1), then their enclosing radii (N), then the planes as above; each agent's transit term
+    reads its own hole. Everything else — the models, the separation pairs between all agents, the
+    overlap terms between all horizon points, the constraints and the decision vector — is as above.
     """
 
     def __init__(self, cfg: MPCConfig, n_agents: int, v_max: float, resolution: float,
-                 lower: np.ndarray, upper: np.ndarray, mass_cov: np.ndarray):
+                 lower: np.ndarray, upper: np.ndarray, mass_cov: np.ndarray, *, agent_holes: bool = False):
         self.cfg, self.N, self.H = cfg, int(n_agents), cfg.horizon
+        self.agent_holes = bool(agent_holes)
         self.v_max, self.res = float(v_max), float(resolution)
         self.lower, self.upper = np.asarray(lower, float), np.asarray(upper, float)
         self.pairs = [(i, j) for i in range(self.N) for j in range(i + 1, self.N)]
@@ -63,7 +72,8 @@ class TeamNLP:
         self.n_zone_g = self.K * self.N * (2 * self.H - 1)
         self.n_w, self.n_g = self.block * self.H, self.gblock * self.H + self.n_zone_g
         self._p_hole = 2 * self.N + _MODEL * self.N * self.H          # mean (2), radius (1), then the planes
-        self.n_p = self._p_hole + 3 + 3 * self.H * self.N * self.K
+        self._p_planes = self._p_hole + (3 * self.N if self.agent_holes else 3)   # per agent: 2N means, N radii
+        self.n_p = self._p_planes + 3 * self.H * self.N * self.K
         self._build(np.asarray(mass_cov, float))
 
     # -- assembly (symbolic, once) ------------------------------------------------------------------
@@ -73,8 +83,12 @@ class TeamNLP:
         p = ca.SX.sym("p", self.n_p)
         x0 = ca.reshape(p[:2 * N], 2, N)
         models = ca.reshape(p[2 * N:2 * N + _MODEL * N * H], _MODEL, N * H)
-        mean = p[self._p_hole:self._p_hole + 2]
-        radius = p[self._p_hole + 2]
+        if self.agent_holes:
+            means = ca.reshape(p[self._p_hole:self._p_hole + 2 * N], 2, N)
+            radii = p[self._p_hole + 2 * N:self._p_planes]
+        else:
+            mean = p[self._p_hole:self._p_hole + 2]
+            radius = p[self._p_hole + 2]
         cov2_inv = np.linalg.inv(2.0 * mass_cov)
         n2_0 = 1.0 / (2.0 * math.pi * math.sqrt(np.linalg.det(2.0 * mass_cov)))     # N(0; 0, 2Σ^R)
 
@@ -117,11 +131,13 @@ class TeamNLP:
                 J += n2_0 * ca.exp(-0.5 * q) * (Ws[a] + Ws[b])
         eps = self.res
         for j in range(N):                                                       # transit: 2·dist/v_max
+            if self.agent_holes:
+                mean, radius = means[:, j], radii[j]
             d = prev[:, j] - mean
             beyond = ca.sqrt(ca.dot(d, d) + eps ** 2) - radius
             J += 2.0 / self.v_max * 0.5 * (beyond + ca.sqrt(beyond ** 2 + eps ** 2))
         if self.K:                                                               # zone half-planes
-            planes = ca.reshape(p[self._p_hole + 3:], 3, H * N * self.K)
+            planes = ca.reshape(p[self._p_planes:], 3, H * N * self.K)
 
             def side(t, j, slot, x):     # n·x − c of stage t's plane ``slot`` of agent j
                 c = planes[:, (t * N + j) * self.K + slot]
@@ -187,16 +203,22 @@ class TeamNLP:
     def parameters(self, x0: np.ndarray, models: np.ndarray, centres: np.ndarray, mean, radius,
                    planes: np.ndarray | None = None) -> np.ndarray:
         """p from x_0 (N, 2), the (H·N, 12) models taken at ``centres`` (H, N, 2), the hole, and with zone
-        slots the planes (H, N, K, 3) of ``zone_planes``."""
+        slots the planes (H, N, K, 3) of ``zone_planes``. With ``agent_holes`` the hole is per agent:
+        ``mean`` (N, 2) and ``radius`` (N,)."""
         m = np.concatenate([models, np.asarray(centres, float).reshape(-1, 2)], axis=1)
-        parts = [np.asarray(x0, float).ravel(), m.ravel(), np.asarray(mean, float), [radius]]
+        if self.agent_holes:
+            mean = np.broadcast_to(np.asarray(mean, float), (self.N, 2)).ravel()
+            radius = np.broadcast_to(np.asarray(radius, float), (self.N,))
+        else:
+            radius = [radius]
+        parts = [np.asarray(x0, float).ravel(), m.ravel(), np.asarray(mean, float), radius]
         if self.K:
             parts.append(np.asarray(planes, float).reshape(-1))
         return np.concatenate(parts)
 
     def planes(self, p: np.ndarray) -> np.ndarray:
         """The zone planes (H, N, K, 3) held in ``p``."""
-        return np.asarray(p, float)[self._p_hole + 3:].reshape(self.H, self.N, self.K, 3)
+        return np.asarray(p, float)[self._p_planes:].reshape(self.H, self.N, self.K, 3)
 
     def encode(self, u: np.ndarray, x: np.ndarray) -> np.ndarray:
         """w from u, x of shape (H, N, 2)."""
@@ -224,6 +246,64 @@ class TeamNLP:
                     r = rows.reshape(-1, self.N * self.K)
                     shifted.append(np.concatenate([r[1:], r[-1:]]).ravel())
         return self.encode(u, x), np.concatenate([lx[1:], lx[-1:]]).ravel(), np.concatenate(shifted)
+
+    def gather(self, groups) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The problems of disjoint groups of agents as this NLP's one problem (``agent_holes``):
+        ``groups`` are (nlp, agents, p, w, lam_x, lam_g) — a group's TeamNLP (this one's settings, any
+        ``agent_holes``), the (n,) places of its agents among this NLP's N (together each place once),
+        and its parameters, primal and dual vectors. Returns (p, w, lam_x, lam_g): each agent's x_0,
+        models, hole and zone planes, its blocks of w and lam_x and its constraint rows' multipliers,
+        interleaved per stage in this NLP's agent order; the multipliers of separation pairs across
+        groups are 0 (at a group's own solution, inactive when the groups are far apart)."""
+        if not self.agent_holes:
+            raise ValueError("gather needs a TeamNLP built with agent_holes=True")
+        N, H, K = self.N, self.H, self.K
+        x0, models = np.empty((N, 2)), np.empty((H, N, _MODEL))
+        means, radii = np.empty((N, 2)), np.empty(N)
+        planes = np.empty((H, N, K, 3))
+        U, X, LU, LX = (np.empty((H, N, 2)) for _ in range(4))
+        dyn, speed, trust = np.empty((H, N, 2)), np.empty((H, N)), np.empty((H, N))
+        sep = np.zeros((H, len(self.pairs)))
+        pair_row = {pair: r for r, pair in enumerate(self.pairs)}
+        zone_on, zone_prev = np.empty((H, N, K)), np.empty((max(H - 1, 0), N, K))
+        seen = np.zeros(N, dtype=int)
+        for nlp, agents, p, w, lam_x, lam_g in groups:
+            if nlp.cfg != self.cfg or nlp.H != H:
+                raise ValueError("a group's NLP has other settings than this one")
+            a = np.asarray(agents, dtype=int).reshape(-1)
+            n = nlp.N
+            if len(a) != n:
+                raise ValueError(f"a group of {n} agents was given {len(a)} places")
+            seen[a] += 1
+            p = np.asarray(p, float)
+            x0[a] = p[:2 * n].reshape(n, 2)
+            models[:, a] = p[2 * n:nlp._p_hole].reshape(H, n, _MODEL)
+            if nlp.agent_holes:
+                means[a] = p[nlp._p_hole:nlp._p_hole + 2 * n].reshape(n, 2)
+                radii[a] = p[nlp._p_hole + 2 * n:nlp._p_planes]
+            else:
+                means[a] = p[nlp._p_hole:nlp._p_hole + 2]
+                radii[a] = p[nlp._p_hole + 2]
+            planes[:, a] = nlp.planes(p)
+            U[:, a], X[:, a] = nlp.decode(w)
+            LU[:, a], LX[:, a] = nlp.decode(lam_x)
+            lam_g = np.asarray(lam_g, float)
+            lg = lam_g[:nlp.gblock * H].reshape(H, nlp.gblock)
+            dyn[:, a] = lg[:, :2 * n].reshape(H, n, 2)
+            speed[:, a], trust[:, a] = lg[:, 2 * n:3 * n], lg[:, 3 * n:4 * n]
+            for r, (i, j) in enumerate(nlp.pairs if self.gblock > 4 * N else ()):
+                sep[:, pair_row[tuple(sorted((int(a[i]), int(a[j]))))]] = lg[:, 4 * n + r]
+            if K:
+                on = H * n * K
+                zone_on[:, a] = lam_g[nlp.gblock * H:nlp.gblock * H + on].reshape(H, n, K)
+                zone_prev[:, a] = lam_g[nlp.gblock * H + on:].reshape(H - 1, n, K)
+        if not np.all(seen == 1):
+            raise ValueError("the groups must hold each of this NLP's agents once")
+        p = np.concatenate([x0.ravel(), models.ravel(), means.ravel(), radii, planes.ravel()])
+        lam_g = [np.concatenate([dyn.reshape(H, -1), speed, trust, sep[:, :self.gblock - 4 * N]], axis=1).ravel()]
+        if K:
+            lam_g += [zone_on.ravel(), zone_prev.ravel()]
+        return p, self.encode(U, X), self.encode(LU, LX), np.concatenate(lam_g)
 
     def violation(self, w: np.ndarray, x0: np.ndarray, p: np.ndarray | None = None) -> float:
         """Largest violation, relative to v_max, of the motion constraints by the step that is applied —
