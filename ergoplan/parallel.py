@@ -82,13 +82,11 @@ def run_tasks(tasks: list, workers: int = 1, interrupt=None) -> list:
                         raise KeyboardInterrupt
                 return pending.get()
             except BaseException:
-                # kill the workers before the pool closes its pipes under them (a worker caught
-                # writing a result into a closed pipe would print); leaving the with-block reaps them
-                for proc in getattr(pool, "_pool", ()):
-                    try:
-                        proc.kill()
-                    except (OSError, AttributeError):
-                        pass
+                # terminate, never kill: a worker waiting for its next task holds the task queue's lock,
+                # and a killed one never gives it back, so the pool's own terminate (the with-block's
+                # exit) would wait for that lock for ever. terminate() sends the waiting workers their
+                # stop sentinel and ends the busy ones with SIGTERM (their default: they die at once)
+                pool.terminate()
                 raise
     finally:
         _FORKED = []

@@ -570,6 +570,35 @@ def test_run_tasks_keeps_order_and_is_serial_where_forking_is_unsafe():
     assert seen == [1]   # not from a thread other than the main one
 
 
+def test_run_tasks_interrupted_while_a_worker_waits_for_a_task_returns():
+    """An interrupt while one worker has finished and waits for a task (it holds the task queue's lock)
+    and the other still works: run_tasks raises KeyboardInterrupt at once. Killing the workers here used
+    to hang for ever (the pool's terminate waited for the lock the killed worker held), which is how a
+    SIGTERM to a planned run at the tail of a look-ahead batch went untaken."""
+    import subprocess
+    import sys
+    import textwrap
+
+    code = textwrap.dedent("""
+        import time
+        from ergoplan.parallel import run_tasks
+
+        class Late:  # the interrupt flag: set 1 s in, when the short task is long done
+            t0 = time.monotonic()
+
+            @property
+            def requested(self):
+                return time.monotonic() - self.t0 > 1.0
+
+        try:
+            run_tasks([lambda: time.sleep(0.1), lambda: time.sleep(60)], 2, interrupt=Late())
+        except KeyboardInterrupt:
+            print("interrupted")
+    """)
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=30)
+    assert (done.returncode, done.stdout.strip(), done.stderr) == (0, "interrupted", "")
+
+
 def test_rollout_off_follows_the_plan_and_a_stateful_motion_is_not_cloned(tiny_problem):
     from ergoplan.density import DensityLedger, Grid
     from ergoplan.motion.paper import PaperMotion
