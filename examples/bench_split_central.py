@@ -6,7 +6,7 @@ agent with its own hole (``TeamNLP(..., agent_holes=True)``).
                                                      [--problem problems/paper_4holes.toml] [--check-trace]
 
 For each team size it runs ``--split on --schedule planned --motion mpc`` through ``ergoplan.sim.run``
-with the groups stepped one after the other (``threads=1``), and records every group solve
+with the groups stepped one after the other in this process (``threads=1``, or ``workers=1``), and records every group solve
 (``TeamNLP.solve`` wrapped for the run): the group's agents, its inputs (p, w0, lam_x0, lam_g0), its
 outputs and its solve wall time. The run itself is untouched (``--check-trace`` runs it again without the
 recording and compares the traces bit for bit). Then, for every step at which two or more groups solved,
@@ -62,8 +62,8 @@ class SolveRecorder:
         split_step, group_step, solve = self._orig
 
         def split_step_rec(mover, ledger, positions, in_hole, target):
-            if mover.threads != 1:
-                raise RuntimeError("the recorder needs the groups stepped in one thread (threads=1)")
+            if getattr(mover, "threads", 1) != 1 or getattr(mover, "workers", 1) != 1:
+                raise RuntimeError("the recorder needs the groups stepped one after the other, in this process")
             local.k = ledger.k
             local.target = np.broadcast_to(np.asarray(target), (len(positions),)).copy()
             try:
@@ -139,12 +139,14 @@ def _solve_like_mpcmotion(nlp: TeamNLP, p, w, lam_x, lam_g, x0):
 
 def bench(problem, agents: int, steps: int, check_trace: bool, converged: int = 0) -> None:
     spec = RunSpec(schedule="planned", motion="mpc", agents=agents, steps=steps, split=True)
-    options = {"motion_options": {"threads": 1}}
+    import inspect                                  # the groups one after the other, in this process
+    serial = "workers" if "workers" in inspect.signature(SplitMPCMotion.__init__).parameters else "threads"
+    options = {"motion_options": {serial: 1}}
     with SolveRecorder() as rec:
         t0 = time.perf_counter()
         trace = run(problem, spec, **options)
         wall = time.perf_counter() - t0
-    print(f"N={agents} K={steps}: run (recorded, groups in one thread) wall {wall:.1f} s, "
+    print(f"N={agents} K={steps}: run (recorded, groups one after the other, {serial}=1) wall {wall:.1f} s, "
           f"V_integral {trace.summary()['V_integral']:.1f}, group solve calls {len(rec.solves)}", flush=True)
     if check_trace:
         plain = run(problem, spec, **options)
