@@ -37,10 +37,10 @@ def _cores() -> int:
 
 
 def fork_workers(requested: int | None = None) -> int:
-    """How many forked worker processes ``run_tasks`` may use here: ``requested`` (None: every core this
-    process may run on), but 1 where forking is unsafe or unwelcome — no fork on this platform, a
-    daemonic process (the report's and sweep's workers: the cores are already taken), or another
-    thread alive (a fork copies only the calling thread, and any lock another one held)."""
+    """How many forked worker processes ``run_tasks`` or the split MPC may use here: ``requested`` (None:
+    every core this process may run on), but 1 where forking is unsafe or unwelcome — no fork on this
+    platform, a daemonic process (the report's and sweep's workers: the cores are already taken), or
+    another thread alive (a fork copies only the calling thread, and any lock another one held)."""
     if requested is None:
         requested = _cores()
     import multiprocessing as mp
@@ -48,16 +48,6 @@ def fork_workers(requested: int | None = None) -> int:
             or threading.current_thread() is not threading.main_thread() or threading.active_count() > 1):
         return 1
     return int(requested)
-
-
-def thread_workers(requested: int | None = None) -> int:
-    """How many threads a run may use for work that releases the GIL (CasADi solves, numba kernels):
-    ``requested`` (None: every core this process may run on), but 1 in a daemonic process (the report's
-    and sweep's workers: the cores are already taken)."""
-    if requested is None:
-        requested = _cores()
-    import multiprocessing as mp
-    return 1 if requested <= 1 or mp.current_process().daemon else int(requested)
 
 
 def run_tasks(tasks: list, workers: int = 1, interrupt=None) -> list:

@@ -6,8 +6,8 @@ agent with its own hole (``TeamNLP(..., agent_holes=True)``).
                                                      [--problem problems/paper_4holes.toml] [--check-trace]
 
 For each team size it runs ``--split on --schedule planned --motion mpc`` through ``ergoplan.sim.run``
-with the groups stepped one after the other in this process (``threads=1``, or ``workers=1``), and records every group solve
-(``TeamNLP.solve`` wrapped for the run): the group's agents, its inputs (p, w0, lam_x0, lam_g0), its
+with the groups stepped one after the other in this process (``workers=1``), and records every group
+solve (``TeamNLP.solve`` wrapped for the run): the group's agents, its inputs (p, w0, lam_x0, lam_g0), its
 outputs and its solve wall time. The run itself is untouched (``--check-trace`` runs it again without the
 recording and compares the traces bit for bit). Then, for every step at which two or more groups solved,
 it gathers those groups' problems into one centralised problem for the union of their agents
@@ -18,7 +18,7 @@ violation). Both ways start from the same warm starts, the groups'.
 
 Prints per team size: the run's wall time; the NLP sizes (n_w, n_g) and fresh build times of the group
 sizes and the union sizes; over the steps with two or more solving groups, the solve time (total and
-per-step median) of the groups (summed: one thread) and of the centralised NLP; how far the centralised
+per-step median) of the groups (summed: one process) and of the centralised NLP; how far the centralised
 first step is from the groups' (max over agents of |Δu_1|, relative to v_max); and the objectives: the
 centralised NLP's J at its own answer against the sum of the groups' J at theirs (``score``), and, as a
 check of the gathering, the centralised J at the groups' answers against that sum. Timings on a shared
@@ -62,7 +62,7 @@ class SolveRecorder:
         split_step, group_step, solve = self._orig
 
         def split_step_rec(mover, ledger, positions, in_hole, target):
-            if getattr(mover, "threads", 1) != 1 or getattr(mover, "workers", 1) != 1:
+            if mover.workers != 1:
                 raise RuntimeError("the recorder needs the groups stepped one after the other, in this process")
             local.k = ledger.k
             local.target = np.broadcast_to(np.asarray(target), (len(positions),)).copy()
@@ -139,14 +139,12 @@ def _solve_like_mpcmotion(nlp: TeamNLP, p, w, lam_x, lam_g, x0):
 
 def bench(problem, agents: int, steps: int, check_trace: bool, converged: int = 0) -> None:
     spec = RunSpec(schedule="planned", motion="mpc", agents=agents, steps=steps, split=True)
-    import inspect                                  # the groups one after the other, in this process
-    serial = "workers" if "workers" in inspect.signature(SplitMPCMotion.__init__).parameters else "threads"
-    options = {"motion_options": {serial: 1}}
+    options = {"motion_options": {"workers": 1}}     # the groups one after the other, in this process
     with SolveRecorder() as rec:
         t0 = time.perf_counter()
         trace = run(problem, spec, **options)
         wall = time.perf_counter() - t0
-    print(f"N={agents} K={steps}: run (recorded, groups one after the other, {serial}=1) wall {wall:.1f} s, "
+    print(f"N={agents} K={steps}: run (recorded, groups one after the other, workers=1) wall {wall:.1f} s, "
           f"V_integral {trace.summary()['V_integral']:.1f}, group solve calls {len(rec.solves)}", flush=True)
     if check_trace:
         plain = run(problem, spec, **options)
@@ -232,7 +230,7 @@ def bench(problem, agents: int, steps: int, check_trace: bool, converged: int = 
           f"violation tolerance)")
     print(f"    centralised / groups: total {t_central.sum() / t_groups.sum():.2f}x, "
           f"median of per-step ratios {np.median(t_central / t_groups):.2f}x; "
-          f"(groups' per-step max, the bound for ideal threads: total {t_max.sum():.2f} s)")
+          f"(groups' per-step max, the bound for ideal workers: total {t_max.sum():.2f} s)")
     d = du[np.isfinite(du)]
     print(f"    first step, max over agents |Δu_1| / v_max, at the {both_taken} steps where both answers would be "
           f"taken: median {np.median(d):.2e}, p95 {np.percentile(d, 95):.2e}, max {d.max():.2e}; "

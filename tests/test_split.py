@@ -304,13 +304,18 @@ def test_any_agent_that_may_leave_carries_the_floaters_move():
     assert list(sched.decide(100, _Ledger([20 / 200, 175 / 200], 200), _Tracker(agents))) == [1]
 
 
-def test_split_mpc_groups_in_threads_move_as_in_series(two):
-    # two agents, each in its own hole from step 0: two groups every step, stepped side by side in two
-    # threads or one after the other — the same positions to the last bit, and the threads end with the run
-    import threading
+def test_split_mpc_groups_in_worker_processes_move_as_in_series(two):
+    # two agents, each in its own hole from step 0: two groups every step, one steered here and one in a
+    # forked worker, or both here — the same positions and MPC figures to the last bit, and the worker
+    # ends with the run
+    import multiprocessing as mp
 
     runs = [simulate(two, schedule="greedy", motion="mpc", split=True, agents=2, steps=12, progress=False,
-                     motion_options={"threads": n}) for n in (1, 2)]
+                     motion_options={"workers": n}) for n in (1, 2)]
     assert np.array_equal(runs[0].positions, runs[1].positions)
     assert runs[0].extra["mpc_solves"] == runs[1].extra["mpc_solves"] > 12   # some steps solved both groups
-    assert not [t for t in threading.enumerate() if t.name.startswith("ergoplan-mpc")]
+    for key in ("mpc_groups", "mpc_statuses", "mpc_fallbacks", "mpc_resolves", "mpc_transit_steps"):
+        assert runs[0].extra[key] == runs[1].extra[key], key
+    # both start in hole 1 (one build, size 2), then split (size 1): built again in the worker
+    assert (runs[0].extra["mpc_builds"], runs[1].extra["mpc_builds"]) == (2, 3)
+    assert not [p for p in mp.active_children() if p.name == "ergoplan-split-mpc"]

@@ -143,7 +143,7 @@ def simulate(problem: Problem, *, schedule: str = "greedy", motion: str = "paper
     finally:
         if bar is not None:
             bar.close()
-        close = getattr(mover, "close", None)   # a motion's threads, ended with the run
+        close = getattr(mover, "close", None)   # a motion's worker processes, ended with the run
         if close is not None:
             close()
     if sched is not None:

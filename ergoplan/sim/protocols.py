@@ -9,8 +9,8 @@ says so (``stateful``) and is then never cloned. Both may report method figures 
 Optional, looked up with ``hasattr``/``getattr``: a schedule's ``stay(k, ledger, tracker)`` — how many
 steps it will surely stay from step k — and a motion's ``steps(…)`` — that many whole-team steps in one
 compiled call — let ``Mission.advance_decided`` skip the per-step loop (paper laws, no zones); a
-motion's ``close()`` is called once when the run ends, also by an error or an interrupt (threads it
-started).
+motion's ``close()`` is called once when the run ends, also by an error or an interrupt (worker
+processes it started), before its ``stats()``.
 """
 from __future__ import annotations
 

@@ -10,7 +10,6 @@ steps the simulator's clip shortens (an agent in transit walks the free path ins
 from __future__ import annotations
 
 import math
-import threading
 import time
 
 import numpy as np
@@ -22,8 +21,6 @@ from .nlp import TeamNLP, ZonePieces, zone_planes
 
 #: constraint violation accepted from the solver, relative to v_max (then clipped onto the limits).
 _VIOLATION_TOL = 1e-3
-#: held while a TeamNLP is built or forked (the split team's groups step in threads)
-_BUILD_LOCK = threading.Lock()
 #: convex zone pieces constrained per agent and stage (the nearest ones within the trust radius)
 _ZONE_SLOTS = 2
 
@@ -157,15 +154,14 @@ class MPCMotion:
     # -- pieces ---------------------------------------------------------------------------------------
     def _solver(self) -> TeamNLP:
         if self._nlp is None:
-            with _BUILD_LOCK:   # split groups step in threads: one builds, the others of its size fork
-                if self._nlps is not None and self.N in self._nlps:
-                    self._nlp = self._nlps[self.N].fork()
-                else:
-                    g = self.grid
-                    self._nlp = TeamNLP(self.cfg, self.N, self.v_max, g.resolution, g.lower, g.upper, self.mass_cov)
-                    self.builds += 1
-                    if self._nlps is not None:
-                        self._nlps[self.N] = self._nlp
+            if self._nlps is not None and self.N in self._nlps:   # a split group: another of its size built it
+                self._nlp = self._nlps[self.N].fork()
+            else:
+                g = self.grid
+                self._nlp = TeamNLP(self.cfg, self.N, self.v_max, g.resolution, g.lower, g.upper, self.mass_cov)
+                self.builds += 1
+                if self._nlps is not None:
+                    self._nlps[self.N] = self._nlp
         return self._nlp
 
     def _far_transit(self, x0: np.ndarray, mean: np.ndarray) -> bool:

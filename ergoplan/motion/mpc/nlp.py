@@ -23,15 +23,11 @@ from __future__ import annotations
 
 import copy
 import math
-import threading
 
 import casadi as ca
 import numpy as np
 
 from .config import MPCConfig
-
-#: the split team's groups solve in threads (``split.SplitMPCMotion``); ipopt solves are taken one at a time
-_IPOPT_LOCK = threading.Lock()
 
 #: ipopt statuses taken as an answer (the point is then checked for feasibility).
 _IPOPT_OK = {"Solve_Succeeded", "Solved_To_Acceptable_Level", "Maximum_Iterations_Exceeded",
@@ -337,9 +333,8 @@ class TeamNLP:
                 status = "sqp:no_status"
             if status in ("sqp:Solve_Succeeded", "sqp:Maximum_Iterations_Exceeded"):
                 return x, lam_x, lam_g, True, status
-        with _IPOPT_LOCK:   # MUMPS, ipopt's linear solver, keeps global state: one ipopt solve at a time
-            x, _, _, lam_x, lam_g, _ = self._ipopt(*args)
-            status = self._ipopt.stats().get("return_status", "")
+        x, _, _, lam_x, lam_g, _ = self._ipopt(*args)
+        status = self._ipopt.stats().get("return_status", "")
         return x, lam_x, lam_g, status in _IPOPT_OK, status
 
 

@@ -4,15 +4,26 @@ that group's size, made once per (hole, size) and kept with its warm starts). Th
 group's size only: the groups of one size share one build, each solving it in its own solver memory
 (``TeamNLP.fork``), so that each group's solves go exactly as with a build of its own.
 
-The groups of a step are steered side by side in threads (``threads``, default ``parallel.thread_workers``:
-the cores, 1 inside a report's or sweep's worker): CasADi's solves and the numba cost kernels release the
-GIL, each group reads the ledger and writes only its own MPC's state, so the positions are the serial
-ones whatever the threads' order."""
+The groups of a step are steered side by side in forked worker processes (``workers``, default
+``parallel.fork_workers``: the cores, this process one of them; 1 — all here — inside a report's or
+sweep's worker, or wherever forking is unsafe). Each group lives in one process for the whole run (its
+warm starts and solver memory cannot move), placed when it first appears on the process with the
+fewest agents to steer that step. A worker reads the ledger's deposits from memory shared with this
+process (copied in before each step it is sent) and writes only its own groups' state, so the positions
+are the serial ones whatever the placement. (Two threads were tried first: the Python around the solves
+holds the GIL, and on a 3,000-step eight-agent run two processes took 11 % less time than two threads.)"""
 from __future__ import annotations
+
+import mmap
+import os
 
 import numpy as np
 
+from ...density.ledger import KernelView
 from .motion import MPCMotion
+
+#: the counters of one group's MPCMotion that ``stats`` sums over the groups
+_COUNTS = ("fallbacks", "builds", "solves", "resolves", "transit_steps", "clipped", "zone_clips")
 
 
 class SplitMPCMotion:
@@ -21,66 +32,199 @@ class SplitMPCMotion:
     name = "mpc"
     stateful = True
 
-    def __init__(self, problem, grid, n_agents: int, law: str = "combined", *, threads: int | None = None,
+    def __init__(self, problem, grid, n_agents: int, law: str = "combined", *, workers: int | None = None,
                  **options):
-        from ...parallel import thread_workers
+        from ...parallel import fork_workers
 
         self.problem, self.grid, self.N, self.law, self.options = problem, grid, int(n_agents), law, options
-        self.groups: dict[tuple[int, int], MPCMotion] = {}
+        self.groups: dict[tuple[int, int], MPCMotion] = {}   # the groups steered in this process
         self.nlps: dict[int, object] = {}   # TeamNLP per group size: each group solves it in its own memory
-        self.threads = min(thread_workers(threads), self.N)
-        self._pool = None
+        self.workers = min(fork_workers(workers), self.N)
+        self._home: dict[tuple[int, int], int] = {}   # group → its process (0: this one)
+        self._pool: _Workers | None = None
+        self._gathered: dict = {}                      # the workers' group figures, taken at close()
 
     def step(self, ledger, positions: np.ndarray, in_hole: np.ndarray, target) -> np.ndarray:
         target = np.broadcast_to(np.asarray(target), (len(positions),))
         jobs = []
         for hole in np.unique(target):
             idx = np.flatnonzero(target == hole)
-            key = (int(hole), len(idx))
-            mover = self.groups.get(key)
-            if mover is None:
-                mover = self.groups[key] = MPCMotion(self.problem, self.grid, len(idx), self.law, nlps=self.nlps,
-                                                      **self.options)
-            jobs.append((mover, idx, int(hole)))
-
-        def move(job):
-            mover, idx, hole = job
-            return mover.step(ledger, np.ascontiguousarray(positions[idx]), in_hole[idx], hole)
-
-        if self.threads > 1 and len(jobs) > 1:
-            if self._pool is None:
-                from concurrent.futures import ThreadPoolExecutor
-                self._pool = ThreadPoolExecutor(self.threads, thread_name_prefix="ergoplan-mpc")
-            moved = list(self._pool.map(move, jobs))
-        else:
-            moved = [move(job) for job in jobs]
+            jobs.append(((int(hole), len(idx)), idx))
+        if self.workers > 1 and len(jobs) > 1 and self._pool is None:
+            self._pool = _Workers(self, ledger, self.workers - 1)
+        load = [0] * (self.workers if self._pool is not None else 1)
+        for key, idx in sorted(jobs, key=lambda job: -len(job[1])):   # the larger groups placed first
+            home = self._home.get(key)
+            if home is None:
+                home = self._home[key] = int(np.argmin(load))
+            load[home] += len(idx)
         out = np.empty_like(positions)
-        for (_, idx, _), new in zip(jobs, moved):
-            out[idx] = new
+        sent = {}
+        for key, idx in jobs:
+            if self._home[key]:
+                sent.setdefault(self._home[key], []).append((key, idx))
+        if sent:
+            self._pool.send(ledger, {w: [(key, np.ascontiguousarray(positions[idx]), in_hole[idx])
+                                         for key, idx in mine] for w, mine in sent.items()})
+        for key, idx in jobs:
+            if not self._home[key]:
+                out[idx] = self.move(ledger, key, np.ascontiguousarray(positions[idx]), in_hole[idx])
+        for w, mine in sent.items():
+            for (_, idx), new in zip(mine, self._pool.receive(w)):
+                out[idx] = new
         return out
 
+    def move(self, ledger, key: tuple[int, int], positions: np.ndarray, in_hole: np.ndarray) -> np.ndarray:
+        """One step of the group ``key`` = (hole, size), made here (its MPC made at its first step)."""
+        mover = self.groups.get(key)
+        if mover is None:
+            mover = self.groups[key] = MPCMotion(self.problem, self.grid, key[1], self.law, nlps=self.nlps,
+                                                  **self.options)
+        return mover.step(ledger, positions, in_hole, key[0])
+
     def close(self) -> None:
-        """End the threads (the run is over)."""
+        """Take the workers' figures and end them (the run is over)."""
         if self._pool is not None:
-            self._pool.shutdown(wait=True)
-            self._pool = None
+            try:
+                self._gathered = self._pool.gather()
+            finally:
+                self._pool.close()
+                self._pool = None
 
     def stats(self) -> dict:
         """The groups' MPC figures summed (counts) or pooled (solve times); ``mpc_groups`` MPCs were made,
-        ``mpc_builds`` NLPs built (one per group size)."""
-        movers = list(self.groups.values())
-        if not movers:
+        ``mpc_builds`` NLPs built (one per group size and process)."""
+        figures = {key: _figures(m) for key, m in self.groups.items() if not self._home.get(key)}
+        figures.update(self._gathered)
+        if not figures:
             return {"mpc_groups": 0}
-        out = {"mpc_groups": len(movers)}
-        ms = np.concatenate([np.array(m.solve_ms) for m in movers if m.solve_ms] or [np.array([np.nan])])
+        parts = [figures[key] for key in sorted(figures)]
+        out = {"mpc_groups": len(parts)}
+        ms = np.concatenate([np.array(p["solve_ms"]) for p in parts if p["solve_ms"]] or [np.array([np.nan])])
         out["mpc_solve_ms_median"] = float(np.median(ms))
         out["mpc_solve_ms_p95"] = float(np.percentile(ms, 95))
-        for name in ("fallbacks", "builds", "solves", "resolves", "transit_steps", "clipped", "zone_clips"):
-            out[f"mpc_{name}"] = int(sum(getattr(m, name) for m in movers))
+        for name in _COUNTS:
+            out[f"mpc_{name}"] = int(sum(p[name] for p in parts))
         statuses: dict[str, int] = {}
-        for m in movers:
-            for k, v in m.statuses.items():
+        for p in parts:
+            for k, v in p["statuses"].items():
                 statuses[k] = statuses.get(k, 0) + v
         out["mpc_statuses"] = statuses
-        out["mpc_horizon"], out["mpc_solver"] = movers[0].cfg.horizon, movers[0].cfg.solver
+        out["mpc_horizon"], out["mpc_solver"] = parts[0]["horizon"], parts[0]["solver"]
         return out
+
+
+def _figures(m: MPCMotion) -> dict:
+    """One group's MPC figures, as plain values (they travel from a worker)."""
+    return {**{name: getattr(m, name) for name in _COUNTS}, "solve_ms": list(m.solve_ms),
+            "statuses": dict(m.statuses), "horizon": m.cfg.horizon, "solver": m.cfg.solver}
+
+
+# ---------------------------------------------------------------------------------------------
+class _LedgerView:
+    """What ``MPCMotion`` reads of the ledger, in a worker: k, M, n_agents, grid and ``kernel_view()``, the
+    deposits read from the memory shared with the parent."""
+
+    def __init__(self, ledger, S: np.ndarray):
+        self.grid, self.n_agents = ledger.grid, ledger.n_agents
+        self._S, self._rs = S.view(), ledger.kernel_view().rho_star
+        self._S.flags.writeable = False
+        self.k, self.M = ledger.k, ledger.M
+
+    def kernel_view(self) -> KernelView:
+        return KernelView(self._S, self._rs, self.M)
+
+
+class _Workers:
+    """``count`` forked processes, each steering the groups placed on it; one pipe each. The ledger's
+    deposits S go through one shared mapping, written by the parent before it sends a step."""
+
+    def __init__(self, motion: SplitMPCMotion, ledger, count: int):
+        import multiprocessing as mp
+
+        n = ledger.kernel_view().S.size
+        self._map = mmap.mmap(-1, 8 * n)                      # anonymous and shared: the children see it
+        self._S = np.frombuffer(self._map, dtype=np.float64, count=n)
+        ctx = mp.get_context("fork")
+        self.conns, self.procs = [None], [None]                  # worker w at index w (0 is this process)
+        for _ in range(count):
+            mine, theirs = ctx.Pipe()
+            proc = ctx.Process(target=_serve, args=(motion, ledger, self._S, theirs, os.getpid()),
+                               daemon=True, name="ergoplan-split-mpc")
+            proc.start()
+            theirs.close()
+            self.conns.append(mine)
+            self.procs.append(proc)
+
+    def send(self, ledger, work: dict) -> None:
+        """Hand each worker w its groups' (key, positions, in_hole) of this step."""
+        self._S[:] = ledger.kernel_view().S
+        for w, jobs in work.items():
+            self.conns[w].send(("step", ledger.k, ledger.M, jobs))
+
+    def receive(self, w: int) -> list:
+        return self._answer(w)
+
+    def gather(self) -> dict:
+        for conn in self.conns[1:]:
+            conn.send(("figures",))
+        out = {}
+        for w in range(1, len(self.conns)):
+            out.update(self._answer(w))
+        return out
+
+    def _answer(self, w: int):
+        try:
+            kind, value = self.conns[w].recv()
+        except EOFError:
+            raise RuntimeError(f"split MPC worker {w} died (exit code {self.procs[w].exitcode})") from None
+        if kind == "error":
+            raise value
+        return value
+
+    def close(self) -> None:
+        for conn, proc in zip(self.conns[1:], self.procs[1:]):
+            try:
+                conn.send(None)
+            except (OSError, ValueError):
+                pass
+            proc.join(timeout=5)
+            if proc.is_alive():
+                proc.kill()
+                proc.join()
+            conn.close()
+        self._S = None
+        self._map.close()
+
+
+def _serve(motion: SplitMPCMotion, ledger, S: np.ndarray, conn, parent: int) -> None:
+    """A worker's loop: step the groups it is sent (made at their first step), until told to stop."""
+    from ...io import child_signals
+
+    child_signals(parent)
+    view = _LedgerView(ledger, S)
+    mine: set = set()
+    while True:
+        try:
+            msg = conn.recv()
+        except EOFError:
+            break
+        if msg is None:
+            break
+        try:
+            if msg[0] == "step":
+                _, view.k, view.M, jobs = msg
+                answer = []
+                for key, positions, in_hole in jobs:
+                    mine.add(key)
+                    answer.append(motion.move(view, key, positions, in_hole))
+            else:
+                answer = {key: _figures(motion.groups[key]) for key in mine}
+            conn.send(("ok", answer))
+        except Exception as exc:                      # the parent raises it as the run's error
+            try:
+                conn.send(("error", exc))
+            except Exception:
+                conn.send(("error", RuntimeError(f"{type(exc).__name__}: {exc}")))
+    conn.close()
+    os._exit(0)
