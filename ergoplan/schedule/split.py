@@ -239,14 +239,19 @@ class PlannedSplitSchedule:
        mode its own Theorem 1 bound holds (or ``max_dwell``, ``capped``) — so a floater's move never
        waits for its own long dwell: the agents that stay have dwelt for long. Agents in transit keep
        their target. The first holes are the base slots and each floater's first hole, matched to the
-       starts by distance (linear_sum_assignment)."""
+       starts by distance (linear_sum_assignment).
+
+    ``hysteresis`` 0.5, measured with the MPC on the paper scenario (planned split + MPC, N = 5 / 8:
+    400.1 / 434.7 at 2.0, 402.8 / 407.5 at 1.0, 412.3 / 405.7 at 0.5): a narrow band costs a floater more
+    transits and pays where four holes float; the region-mass model, which fills a hole perfectly, prefers
+    2.0."""
 
     name = "planned"
     split = True
 
     def __init__(self, grid, n_agents: int, steps: int, v_max: float, mass_cov, mode: str = "theorem1", *,
                  window: int = 400, window_fraction: float = 0.5, replan_every: int = 10,
-                 hysteresis: float = 2.0, max_dwell: int = 2000):
+                 hysteresis: float = 0.5, max_dwell: int = 2000):
         from ..options import MODES, check_choice
         from .plan.calibration import fill_efficiency_prior
 
