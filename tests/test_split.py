@@ -304,18 +304,39 @@ def test_any_agent_that_may_leave_carries_the_floaters_move():
     assert list(sched.decide(100, _Ledger([20 / 200, 175 / 200], 200), _Tracker(agents))) == [1]
 
 
-def test_split_mpc_groups_in_worker_processes_move_as_in_series(two):
+def test_split_mpc_groups_in_worker_processes_move_as_in_series(tmp_path):
     # two agents, each in its own hole from step 0: two groups every step, one steered here and one in a
     # forked worker, or both here — the same positions and MPC figures to the last bit, and the worker
-    # ends with the run
-    import multiprocessing as mp
+    # ends with the run. In a fresh process: this one may have threads alive (then nothing is forked).
+    import subprocess
+    import sys
+    import textwrap
 
-    runs = [simulate(two, schedule="greedy", motion="mpc", split=True, agents=2, steps=12, progress=False,
-                     motion_options={"workers": n}) for n in (1, 2)]
-    assert np.array_equal(runs[0].positions, runs[1].positions)
-    assert runs[0].extra["mpc_solves"] == runs[1].extra["mpc_solves"] > 12   # some steps solved both groups
+    (tmp_path / "two.toml").write_text(TWO)
+    code = textwrap.dedent("""
+        import json, sys
+        import multiprocessing as mp
+        import numpy as np
+        from ergoplan.problem import load_problem
+        from ergoplan.sim import simulate
+
+        two = load_problem(sys.argv[1])
+        runs = [simulate(two, schedule="greedy", motion="mpc", split=True, agents=2, steps=12, progress=False,
+                         motion_options={"workers": n}) for n in (1, 2)]
+        left = [p.name for p in mp.active_children()]
+        np.savez(sys.argv[2], *[r.positions for r in runs])
+        print(json.dumps({"extra": [r.extra for r in runs], "left": left}, default=str))
+    """)
+    done = subprocess.run([sys.executable, "-c", code, str(tmp_path / "two.toml"), str(tmp_path / "pos.npz")],
+                          capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert done.returncode == 0, done.stderr
+    out = json.loads(done.stdout.strip().splitlines()[-1])
+    serial, forked = out["extra"]
+    with np.load(tmp_path / "pos.npz") as z:
+        assert np.array_equal(z["arr_0"], z["arr_1"])
+    assert serial["mpc_solves"] == forked["mpc_solves"] > 12   # some steps solved both groups
     for key in ("mpc_groups", "mpc_statuses", "mpc_fallbacks", "mpc_resolves", "mpc_transit_steps"):
-        assert runs[0].extra[key] == runs[1].extra[key], key
+        assert serial[key] == forked[key], key
     # both start in hole 1 (one build, size 2), then split (size 1): built again in the worker
-    assert (runs[0].extra["mpc_builds"], runs[1].extra["mpc_builds"]) == (2, 3)
-    assert not [p for p in mp.active_children() if p.name == "ergoplan-split-mpc"]
+    assert (serial["mpc_builds"], forked["mpc_builds"]) == (2, 3)
+    assert "ergoplan-split-mpc" not in out["left"]
