@@ -94,7 +94,7 @@ class SplitMPCMotion:
     def stats(self) -> dict:
         """The groups' MPC figures summed (counts) or pooled (solve times); ``mpc_groups`` MPCs were made,
         ``mpc_builds`` NLPs built (one per group size and process)."""
-        figures = {key: _figures(m) for key, m in self.groups.items() if not self._home.get(key)}
+        figures = {key: _figures(m) for key, m in self.groups.items()}   # the workers' groups are not here
         figures.update(self._gathered)
         if not figures:
             return {"mpc_groups": 0}
@@ -162,18 +162,16 @@ class _Workers:
         for w, jobs in work.items():
             self.conns[w].send(("step", ledger.k, ledger.M, jobs))
 
-    def receive(self, w: int) -> list:
-        return self._answer(w)
-
     def gather(self) -> dict:
         for conn in self.conns[1:]:
             conn.send(("figures",))
         out = {}
         for w in range(1, len(self.conns)):
-            out.update(self._answer(w))
+            out.update(self.receive(w))
         return out
 
-    def _answer(self, w: int):
+    def receive(self, w: int):
+        """Worker w's answer: its groups' new positions, or its figures; its error raised here."""
         try:
             kind, value = self.conns[w].recv()
         except EOFError:
