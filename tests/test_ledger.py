@@ -132,6 +132,35 @@ def test_copy_is_independent(grid):
     assert twin.recompute_V() == pytest.approx(twin.V, abs=1e-13)
 
 
+def test_shared_deposits_keep_their_values_and_a_forked_process_reads_later_deposits(grid):
+    # the oracle: an unshared ledger given the same deposits; the child reads S after the parent deposits
+    import multiprocessing as mp
+
+    ledger, plain = DensityLedger(grid, 1), DensityLedger(grid, 1)
+    for led in (ledger, plain):
+        led.deposit(np.array([[15.0, 20.0]]))
+    ledger.share_deposits()
+    assert np.array_equal(ledger.deposits, plain.deposits)
+    twin = ledger.copy()                              # a copy's S is private
+    ctx = mp.get_context("fork")
+    mine, theirs = ctx.Pipe()
+
+    def child(conn):
+        conn.recv()                                   # the parent has deposited again
+        conn.send(float(ledger.kernel_view().S.sum()))
+
+    proc = ctx.Process(target=child, args=(theirs,))
+    proc.start()
+    for led in (ledger, plain):
+        led.deposit(np.array([[45.0, 15.0]]))
+    mine.send("go")
+    seen = mine.recv()
+    proc.join(timeout=30)
+    assert seen == float(plain.kernel_view().S.sum()) == pytest.approx(2.0 / grid.cell_area, rel=1e-12)
+    assert np.array_equal(ledger.deposits, plain.deposits) and ledger.V == plain.V
+    assert twin.k == 0 and twin.deposits.sum() == pytest.approx(1.0 / grid.cell_area, rel=1e-12)
+
+
 def test_a_non_finite_position_is_refused_and_leaves_the_ledger_intact(grid):
     ledger = DensityLedger(grid, 1)
     ledger.deposit(np.array([[15.0, 20.0]]))

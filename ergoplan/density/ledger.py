@@ -5,6 +5,7 @@ Schedules and motions read it (or a ``copy()`` to look ahead); only the simulato
 """
 from __future__ import annotations
 
+import mmap
 from typing import NamedTuple
 
 import numpy as np
@@ -75,6 +76,7 @@ class DensityLedger:
         n = grid.n_cells
         self._rs = grid.rho_star.ravel()
         self._S = np.zeros(n)
+        self._shared = None          # the mapping S lives in after share_deposits()
         # untouched cells: S = 0 ≥ M ρ* only where ρ* = 0, and those never need the heap
         self._positive = self._rs <= 0.0
         self._heap = np.zeros(n, dtype=np.int64)
@@ -152,10 +154,22 @@ class DensityLedger:
         new.__dict__.update(self.__dict__)
         for name in ("_S", "_positive", "_heap", "_hpos", "_key", "_hsize", "_sums", "_hole_S"):
             setattr(new, name, getattr(self, name).copy())
+        new._shared = None                                   # a copy's S is its own
         # the kernel's scratch space: written before it is read, within one deposit
         new._work, new._popped = np.empty_like(self._work), np.empty_like(self._popped)
         new._views()
         return new
+
+    def share_deposits(self) -> None:
+        """Keep S in an anonymous shared mapping from now on (values unchanged), so that a process forked
+        after this call reads, through its ``kernel_view()``, the deposits this ledger makes later — while
+        this process is not depositing. (The split MPC's workers: no copy of S per step.)"""
+        if self._shared is None:
+            shared = mmap.mmap(-1, self._S.nbytes)
+            S = np.frombuffer(shared, dtype=np.float64, count=self._S.size)
+            S[:] = self._S
+            self._shared, self._S = shared, S
+            self._views()
 
     # -- reading ----------------------------------------------------------------------------------
     @property

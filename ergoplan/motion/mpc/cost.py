@@ -9,7 +9,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
-from scipy.signal import fftconvolve
 
 
 def deposit_peak(grid) -> float:
@@ -235,6 +234,47 @@ def _cell_values(S, rs, Ms, weights, f_max, cells, ny, nx, wx, wy, kernel_c, ker
     return out
 
 
+@njit(cache=True, nogil=True)
+def _disc_values(S, rs, Ms, weights, f_max, centres, disc, lx, ly, res, nx, ny, reach, wx, wy, kernel_c,
+                 kernel_w, area):
+    """Per centre r, the cells at ``disc`` offsets from its cell that are on the grid with their centre
+    within ``reach`` of it, in ``disc`` order: their count, centres (n, D, 2) and [c̃, W] (n, D, 2) by
+    ``_cell_values`` — each cell once, however many discs hold it (a cell's values do not depend on
+    which others are evaluated with it)."""
+    n, D = centres.shape[0], disc.shape[0]
+    count = np.zeros(n, np.int64)
+    pts = np.empty((n, D, 2))
+    flat = np.empty((n, D), np.int64)
+    for r in range(n):
+        cx = np.int64(math.floor((centres[r, 0] - lx) / res))
+        cy = np.int64(math.floor((centres[r, 1] - ly) / res))
+        for q in range(D):
+            ix, iy = cx + disc[q, 0], cy + disc[q, 1]
+            if ix < 0 or ix >= nx or iy < 0 or iy >= ny:
+                continue
+            px, py = lx + (ix + 0.5) * res, ly + (iy + 0.5) * res
+            dx, dy = px - centres[r, 0], py - centres[r, 1]
+            if math.sqrt(dx * dx + dy * dy) <= reach:
+                m = count[r]
+                pts[r, m, 0], pts[r, m, 1] = px, py
+                flat[r, m] = ix * ny + iy
+                count[r] = m + 1
+    held = np.empty(count.sum(), np.int64)
+    i = 0
+    for r in range(n):
+        held[i:i + count[r]] = flat[r, :count[r]]
+        i += count[r]
+    unique = np.unique(held)
+    vals = _cell_values(S, rs, Ms, weights, f_max, unique, ny, nx, wx, wy, kernel_c, kernel_w, area,
+                        np.empty((len(unique), 2)))
+    out = np.empty((n, D, 2))
+    for r in range(n):
+        where = np.searchsorted(unique, flat[r, :count[r]])
+        for m in range(count[r]):
+            out[r, m, 0], out[r, m, 1] = vals[where[m], 0], vals[where[m], 1]
+    return count, pts, out
+
+
 class LocalModels:
     """Value, gradient and Hessian of c̃ and W at points, as exact Gaussian sums over the ledger's cells
     within the deposit window (cells outside the grid contribute nothing)."""
@@ -280,6 +320,20 @@ class LocalModels:
         return _cell_values(view.S, view.rho_star, counts[0], weights, self.f_max, cells, g.shape[1],
                             g.shape[0], g.window[0], g.window[1], self.kernel_c, self.kernel_w, g.cell_area, out)
 
+    def on_discs(self, ledger, centres: np.ndarray, disc: np.ndarray, reach: float, counts, weights):
+        """[c̃, W] at the cell centres within ``reach`` (grid units) of each of ``centres`` (n, 2), among
+        the cells at the integer offsets ``disc`` (D, 2) from the centre's cell, in ``disc`` order: (count
+        (n,), cell centres (n, D, 2), values (n, D, 2)) — row r's first count[r] entries; ``counts`` (K,)
+        shared by all cells."""
+        g = self.grid
+        counts, weights = self._counts(ledger, counts, weights, 1)
+        view = ledger.kernel_view()
+        return _disc_values(view.S, view.rho_star, counts[0], weights, self.f_max,
+                            np.ascontiguousarray(centres, dtype=float), disc, float(g.lower[0]),
+                            float(g.lower[1]), float(g.resolution), int(g.shape[0]), int(g.shape[1]),
+                            float(reach), int(g.window[0]), int(g.window[1]), self.kernel_c, self.kernel_w,
+                            float(g.cell_area))
+
     @staticmethod
     def _counts(ledger, counts, weights, n):
         if (type(counts) is np.ndarray and counts.dtype == np.float64 and counts.shape[:1] == (n,)
@@ -317,6 +371,7 @@ def cost_window(ledger, hole: int, half_cells: tuple[int, int], models: LocalMod
     """The first-order map (sign φ ∗ N(0, Σ^R), shallow deficits counted +1: step 2 of ``docs/mpc.md``)
     and W on the cell centres around ``hole`` (1-based), by convolution, for deposits landing at
     ``count`` (default M + N). For the benchmark's deficit-seeking motion."""
+    from scipy.signal import fftconvolve          # here: importing scipy.signal costs ~2 s (the MPC's start)
     count = ledger.M + ledger.n_agents if count is None else float(count)
     g = ledger.grid
     nx, ny = g.shape

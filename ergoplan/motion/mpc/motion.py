@@ -262,18 +262,13 @@ class MPCMotion:
         if len(inside):
             n2_inv, n2_0 = self._n2_inv, self._n2_0
             here = self.models(ledger, x0[inside], np.broadcast_to(counts, (len(inside), len(counts))), weights)
-            cells, pts, ok = self._disc_cells(x0[inside])
-            # one kernel call for every agent's disc, each cell once (the agents' discs overlap)
-            unique, where = np.unique(cells[ok], return_inverse=True)
-            vals = self.models.at_cells(ledger, unique, counts, weights)[where]
-            ends = np.cumsum(ok.sum(axis=1))
+            count, pts, vals = self.models.on_discs(ledger, x0[inside], self._disc, self.v_max, counts, weights)
             chosen = []
             for r, j in enumerate(inside):
-                mine = vals[ends[r] - ok[r].sum():ends[r]]
-                P = np.concatenate([x0[j][None], pts[r][ok[r]]])
-                c = np.concatenate([[here[r, 0]], mine[:, 0]])
-                W = np.concatenate([[here[r, 6]], mine[:, 1]])
-                score = c.copy()
+                m = count[r]
+                P = np.concatenate([x0[j][None], pts[r, :m]])
+                score = np.concatenate([[here[r, 0]], vals[r, :m, 0]])
+                W = np.concatenate([[here[r, 6]], vals[r, :m, 1]])
                 for p, Wp in chosen:
                     dd = P - p
                     score += n2_0 * np.exp(-0.5 * np.einsum("pi,ij,pj->p", dd, n2_inv, dd)) * (W + Wp)
@@ -287,18 +282,6 @@ class MPCMotion:
             for t in range(1, H):
                 x[t, transit] = self._straight(x[t - 1, transit], mean)
         return x - np.concatenate([x0[None], x[:-1]]), x
-
-    def _disc_cells(self, centres: np.ndarray):
-        """Per centre (n, 2): flat indices (n, D) and centres (n, D, 2) of the best-step lattice's cells,
-        and (n, D) whether each is on the grid with its centre within v_max of the agent's."""
-        g = self.grid
-        cell = np.floor((centres - g.lower) / g.resolution).astype(np.int64)
-        ix = cell[:, 0, None] + self._disc[None, :, 0]
-        iy = cell[:, 1, None] + self._disc[None, :, 1]
-        pts = g.lower + (np.stack([ix, iy], axis=-1) + 0.5) * g.resolution
-        ok = ((ix >= 0) & (ix < g.shape[0]) & (iy >= 0) & (iy < g.shape[1])
-              & (np.linalg.norm(pts - centres[:, None], axis=-1) <= self.v_max))
-        return ix * g.shape[1] + iy, pts, ok
 
     def _counts(self, ledger, target: int) -> tuple[np.ndarray, np.ndarray]:
         """Counts (H·N, 3) and weights (3,) at which the horizon's deposits are valued (stage-major).

@@ -8,13 +8,13 @@ The groups of a step are steered side by side in forked worker processes (``work
 ``parallel.fork_workers``: the cores, this process one of them; 1 — all here — inside a report's or
 sweep's worker, or wherever forking is unsafe). Each group lives in one process for the whole run (its
 warm starts and solver memory cannot move), placed when it first appears on the process with the
-fewest agents to steer that step. A worker reads the ledger's deposits from memory shared with this
-process (copied in before each step it is sent) and writes only its own groups' state, so the positions
-are the serial ones whatever the placement. (Two threads were tried first: the Python around the solves
-holds the GIL, and on a 3,000-step eight-agent run two processes took 11 % less time than two threads.)"""
+fewest agents to steer that step. A worker reads the ledger's deposits where this process makes them
+(``DensityLedger.share_deposits``: S in shared memory, no copy per step) and writes only its own groups'
+state, so the positions are the serial ones whatever the placement. (Two threads were tried first: the
+Python around the solves holds the GIL, and on a 3,000-step eight-agent run two processes took 11 % less
+time than two threads.)"""
 from __future__ import annotations
 
-import mmap
 import os
 
 import numpy as np
@@ -50,7 +50,7 @@ class SplitMPCMotion:
         for hole in np.unique(target):
             idx = np.flatnonzero(target == hole)
             jobs.append(((int(hole), len(idx)), idx))
-        if self.workers > 1 and len(jobs) > 1 and self._pool is None:
+        if self.workers > 1 and len(jobs) > 1 and self._pool is None and hasattr(ledger, "share_deposits"):
             self._pool = _Workers(self, ledger, self.workers - 1)
         load = [0] * (self.workers if self._pool is not None else 1)
         for key, idx in sorted(jobs, key=lambda job: -len(job[1])):   # the larger groups placed first
@@ -122,13 +122,12 @@ def _figures(m: MPCMotion) -> dict:
 
 # ---------------------------------------------------------------------------------------------
 class _LedgerView:
-    """What ``MPCMotion`` reads of the ledger, in a worker: k, M, n_agents, grid and ``kernel_view()``, the
-    deposits read from the memory shared with the parent."""
+    """What ``MPCMotion`` reads of the ledger, in a worker: k, M (as sent), n_agents, grid and
+    ``kernel_view()``, whose S is the parent's, shared (``DensityLedger.share_deposits``)."""
 
-    def __init__(self, ledger, S: np.ndarray):
+    def __init__(self, ledger):
         self.grid, self.n_agents = ledger.grid, ledger.n_agents
-        self._S, self._rs = S.view(), ledger.kernel_view().rho_star
-        self._S.flags.writeable = False
+        self._S, self._rs = ledger.kernel_view().S, ledger.kernel_view().rho_star
         self.k, self.M = ledger.k, ledger.M
 
     def kernel_view(self) -> KernelView:
@@ -136,20 +135,18 @@ class _LedgerView:
 
 
 class _Workers:
-    """``count`` forked processes, each steering the groups placed on it; one pipe each. The ledger's
-    deposits S go through one shared mapping, written by the parent before it sends a step."""
+    """``count`` forked processes, each steering the groups placed on it; one pipe each. They read the
+    ledger's deposits S where the parent writes them: S is moved into shared memory before the fork."""
 
     def __init__(self, motion: SplitMPCMotion, ledger, count: int):
         import multiprocessing as mp
 
-        n = ledger.kernel_view().S.size
-        self._map = mmap.mmap(-1, 8 * n)                      # anonymous and shared: the children see it
-        self._S = np.frombuffer(self._map, dtype=np.float64, count=n)
+        ledger.share_deposits()
         ctx = mp.get_context("fork")
         self.conns, self.procs = [None], [None]                  # worker w at index w (0 is this process)
         for _ in range(count):
             mine, theirs = ctx.Pipe()
-            proc = ctx.Process(target=_serve, args=(motion, ledger, self._S, theirs, os.getpid()),
+            proc = ctx.Process(target=_serve, args=(motion, ledger, theirs, os.getpid()),
                                daemon=True, name="ergoplan-split-mpc")
             proc.start()
             theirs.close()
@@ -158,7 +155,6 @@ class _Workers:
 
     def send(self, ledger, work: dict) -> None:
         """Hand each worker w its groups' (key, positions, in_hole) of this step."""
-        self._S[:] = ledger.kernel_view().S
         for w, jobs in work.items():
             self.conns[w].send(("step", ledger.k, ledger.M, jobs))
 
@@ -191,16 +187,14 @@ class _Workers:
                 proc.kill()
                 proc.join()
             conn.close()
-        self._S = None
-        self._map.close()
 
 
-def _serve(motion: SplitMPCMotion, ledger, S: np.ndarray, conn, parent: int) -> None:
+def _serve(motion: SplitMPCMotion, ledger, conn, parent: int) -> None:
     """A worker's loop: step the groups it is sent (made at their first step), until told to stop."""
     from ...io import child_signals
 
     child_signals(parent)
-    view = _LedgerView(ledger, S)
+    view = _LedgerView(ledger)
     mine: set = set()
     while True:
         try:
