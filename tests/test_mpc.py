@@ -147,6 +147,31 @@ def test_repeated_points_and_cells_give_each_rows_own_sums(tiny_problem, rng):
     np.testing.assert_allclose(batch, direct[:, [0, 6]], rtol=1e-9, atol=1e-12)
 
 
+def test_disc_values_are_the_cells_within_reach_each_valued_alone(tiny_problem, rng):
+    # oracle: the cells at the offsets, kept by a direct distance test, in offset order, and each cell's
+    # values from at_cells alone — discs that overlap each other and the grid's edge
+    grid = Grid.from_problem(tiny_problem)
+    models = LocalModels(grid, np.array(tiny_problem.agents.mass_cov))
+    ledger = _mixed_ledger(grid, rng, grid.means[0], n_steps=80)
+    weights = np.array([0.25, 0.5, 0.25])
+    counts = ledger.M + np.array([2.0, 40.0, 80.0])
+    off = np.arange(-4, 5, 2)
+    disc = np.stack(np.meshgrid(off, off, indexing="ij"), axis=-1).reshape(-1, 2)
+    centres = np.array([grid.means[0] + [0.3, -0.2], grid.means[0] + [1.7, 0.9], grid.lower + [0.6, 1.2]])
+    count, pts, vals = models.on_discs(ledger, centres, disc, 3.5, counts, weights)
+    for r, x in enumerate(centres):
+        cell = np.floor((x - grid.lower) / grid.resolution).astype(int) + disc
+        on = np.all((cell >= 0) & (cell < np.array(grid.shape)), axis=1)
+        centre = grid.lower + (cell + 0.5) * grid.resolution
+        keep = on & (np.hypot(*(centre - x).T) <= 3.5)
+        assert count[r] == keep.sum() > 0
+        np.testing.assert_array_equal(pts[r, :count[r]], centre[keep])
+        flat = cell[keep, 0] * grid.shape[1] + cell[keep, 1]
+        for m, c in enumerate(flat):
+            np.testing.assert_array_equal(vals[r, m], models.at_cells(ledger, np.array([c]), counts, weights)[0])
+    assert count[2] < count[0]                       # the corner's disc is cut by the grid's edge
+
+
 def test_cost_window_is_the_first_order_map(tiny_problem, rng):
     """The convolution map: sign(φ) ∗ N(0, Σ^R) with shallow deficits as +1, summed over the grid by hand;
     its W equals the pointwise models' W."""
