@@ -39,8 +39,9 @@ def _local_models(S, rs, Ms, weights, f_max, pts, lx, ly, res, nx, ny, wx, wy, i
     one-deposit change (averaged over the counts ``Ms[n, :]`` with ``weights``) and of w·N(x_c − x; Σ^R/2)
     (times dA, w at the first count), with gradients and Hessians in x.
 
-    Points that repeat (a guess holding its position over the horizon, valued at other counts) share
-    their window's Gaussians, evaluated once; each row's sums are its own, in the same order."""
+    Each point's window is read once (its cells' S, ρ*, deposit and derivative factors) and the point's
+    rows sum over it: points that repeat (a guess holding its position over the horizon, valued at other
+    counts) share their window, evaluated once; each row's sums are its own, in the same order."""
     n_pts = pts.shape[0]
     # each row's first equal point (equal value and sign bits, so the same dx, dy below)
     rep = np.empty(n_pts, np.int64)
@@ -58,15 +59,28 @@ def _local_models(S, rs, Ms, weights, f_max, pts, lx, ly, res, nx, ny, wx, wy, i
     a, b, d = inv_c[0, 0], inv_c[0, 1], inv_c[1, 1]
     aw, bw, dw = inv_w[0, 0], inv_w[0, 1], inv_w[1, 1]
     n_counts = Ms.shape[1]
-    g_c = np.empty((2 * wx + 1, 2 * wy + 1))        # the window's N(x_c − x; Σ^R)·dA at the point
-    g_w = np.empty((2 * wx + 1, 2 * wy + 1))        # exp(−½ dᵀ(Σ^R/2)⁻¹d), where a row needed it
-    has_w = np.empty((2 * wx + 1, 2 * wy + 1), np.bool_)
+    size = (2 * wx + 1) * (2 * wy + 1)
+    # per point, its window's on-grid cells in order: S, ρ*, the deposit and its derivative factors
+    q_S = np.empty(size)
+    q_r = np.empty(size)
+    q_n = np.empty(size)
+    q_dep = np.empty(size)
+    q_x = np.empty(size)
+    q_y = np.empty(size)
+    q_xx = np.empty(size)
+    q_xy = np.empty(size)
+    q_yy = np.empty(size)
+    q_dx = np.empty(size)
+    q_dy = np.empty(size)
+    q_w = np.empty(size)
+    has_w = np.empty(size, np.bool_)
     for u in range(n_pts):
         if rep[u] != u:
             continue
         px, py = pts[u, 0], pts[u, 1]
         cx = int(math.floor((px - lx) / res))
         cy = int(math.floor((py - ly) / res))
+        nq = 0
         for ix in range(cx - wx, cx + wx + 1):
             if ix < 0 or ix >= nx:
                 continue
@@ -77,56 +91,53 @@ def _local_models(S, rs, Ms, weights, f_max, pts, lx, ly, res, nx, ny, wx, wy, i
                 dy = ly + (iy + 0.5) * res - py
                 ax = a * dx + b * dy
                 ay = b * dx + d * dy
-                g_c[ix - cx + wx, iy - cy + wy] = norm_c * math.exp(-0.5 * (ax * dx + ay * dy))
-                has_w[ix - cx + wx, iy - cy + wy] = False
+                n_c = norm_c * math.exp(-0.5 * (ax * dx + ay * dy))
+                c = ix * ny + iy
+                q_S[nq], q_r[nq], q_n[nq], q_dep[nq] = S[c], rs[c], n_c, n_c * inv_area
+                q_x[nq], q_y[nq] = ax, ay
+                q_xx[nq], q_xy[nq], q_yy[nq] = ax * ax - a, ax * ay - b, ay * ay - d
+                q_dx[nq], q_dy[nq] = dx, dy
+                has_w[nq] = False
+                nq += 1
         for n in range(u, n_pts):
             if rep[n] != u:
                 continue
             M0 = Ms[n, 0]
             s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = s8 = s9 = s10 = s11 = 0.0
-            for ix in range(cx - wx, cx + wx + 1):
-                if ix < 0 or ix >= nx:
-                    continue
-                dx = lx + (ix + 0.5) * res - px
-                for iy in range(cy - wy, cy + wy + 1):
-                    if iy < 0 or iy >= ny:
-                        continue
-                    dy = ly + (iy + 0.5) * res - py
-                    c = ix * ny + iy
-                    Sc, rc = S[c], rs[c]
+            for q in range(nq):
+                Sc, rc = q_S[q], q_r[q]
+                n_c = q_n[q]
+                dep = q_dep[q]
+                k = 0.0                                             # Σ_i w_i sign(e_i + n)·n, times dA
+                for i in range(n_counts):
                     # block 0: the exact change of one deposit, Σ_c (|e + n| − |e|)·dA, n = N(x_c − x; Σ^R)
-                    ax = a * dx + b * dy
-                    ay = b * dx + d * dy
-                    n_c = g_c[ix - cx + wx, iy - cy + wy]
-                    dep = n_c * inv_area
-                    k = 0.0                                             # Σ_i w_i sign(e_i + n)·n, times dA
-                    for i in range(n_counts):
-                        e = Sc - Ms[n, i] * rc
-                        t = weights[i] * (abs(e + dep) - abs(e))
-                        s0 += t * area if scaled else t
-                        k += weights[i] * (n_c if e + dep >= 0.0 else -n_c)
-                    e = Sc - M0 * rc
-                    deep = -e >= 0.25 * f_max
-                    s1 += k * ax                                        # ∇_x N = N Σ⁻¹(x_c − x)
-                    s2 += k * ay
-                    s3 += k * (ax * ax - a)                             # N(Σ⁻¹d dᵀΣ⁻¹ − Σ⁻¹)
-                    s4 += k * (ax * ay - b)
-                    s5 += k * (ay * ay - d)
-                    if not deep:
-                        continue
-                    # block 1: W = Σ_c w_c N(x_c − x; Σ^R/2)·dA, w = 1/(2|e|) on deep deficits
-                    ax = aw * dx + bw * dy
-                    ay = bw * dx + dw * dy
-                    if not has_w[ix - cx + wx, iy - cy + wy]:
-                        g_w[ix - cx + wx, iy - cy + wy] = math.exp(-0.5 * (ax * dx + ay * dy))
-                        has_w[ix - cx + wx, iy - cy + wy] = True
-                    k = 0.5 / (-e) * norm_w * g_w[ix - cx + wx, iy - cy + wy]
-                    s6 += k
-                    s7 += k * ax
-                    s8 += k * ay
-                    s9 += k * (ax * ax - aw)
-                    s10 += k * (ax * ay - bw)
-                    s11 += k * (ay * ay - dw)
+                    e = Sc - Ms[n, i] * rc
+                    t = weights[i] * (abs(e + dep) - abs(e))
+                    s0 += t * area if scaled else t
+                    k += weights[i] * (n_c if e + dep >= 0.0 else -n_c)
+                e = Sc - M0 * rc
+                deep = -e >= 0.25 * f_max
+                s1 += k * q_x[q]                                    # ∇_x N = N Σ⁻¹(x_c − x)
+                s2 += k * q_y[q]
+                s3 += k * q_xx[q]                                   # N(Σ⁻¹d dᵀΣ⁻¹ − Σ⁻¹)
+                s4 += k * q_xy[q]
+                s5 += k * q_yy[q]
+                if not deep:
+                    continue
+                # block 1: W = Σ_c w_c N(x_c − x; Σ^R/2)·dA, w = 1/(2|e|) on deep deficits
+                dx, dy = q_dx[q], q_dy[q]
+                ax = aw * dx + bw * dy
+                ay = bw * dx + dw * dy
+                if not has_w[q]:
+                    q_w[q] = math.exp(-0.5 * (ax * dx + ay * dy))
+                    has_w[q] = True
+                k = 0.5 / (-e) * norm_w * q_w[q]
+                s6 += k
+                s7 += k * ax
+                s8 += k * ay
+                s9 += k * (ax * ax - aw)
+                s10 += k * (ax * ay - bw)
+                s11 += k * (ay * ay - dw)
             out[n, 0], out[n, 1], out[n, 2], out[n, 3], out[n, 4], out[n, 5] = s0, s1, s2, s3, s4, s5
             out[n, 6], out[n, 7], out[n, 8], out[n, 9], out[n, 10], out[n, 11] = s6, s7, s8, s9, s10, s11
     return out
