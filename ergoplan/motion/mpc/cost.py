@@ -61,18 +61,9 @@ def _local_models(S, rs, Ms, weights, f_max, pts, lx, ly, res, nx, ny, wx, wy, i
     n_counts = Ms.shape[1]
     size = (2 * wx + 1) * (2 * wy + 1)
     # per point, its window's on-grid cells in order: S, ρ*, the deposit and its derivative factors
-    q_S = np.empty(size)
-    q_r = np.empty(size)
-    q_n = np.empty(size)
-    q_dep = np.empty(size)
-    q_x = np.empty(size)
-    q_y = np.empty(size)
-    q_xx = np.empty(size)
-    q_xy = np.empty(size)
-    q_yy = np.empty(size)
-    q_dx = np.empty(size)
-    q_dy = np.empty(size)
-    q_w = np.empty(size)
+    win = np.empty((12, size))
+    q_S, q_r, q_n, q_dep, q_x, q_y = win[0], win[1], win[2], win[3], win[4], win[5]
+    q_xx, q_xy, q_yy, q_dx, q_dy, q_w = win[6], win[7], win[8], win[9], win[10], win[11]
     has_w = np.empty(size, np.bool_)
     for u in range(n_pts):
         if rep[u] != u:
