@@ -127,7 +127,8 @@ class _LedgerView:
 
     def __init__(self, ledger):
         self.grid, self.n_agents = ledger.grid, ledger.n_agents
-        self._S, self._rs = ledger.kernel_view().S, ledger.kernel_view().rho_star
+        view = ledger.kernel_view()
+        self._S, self._rs = view.S, view.rho_star
         self.k, self.M = ledger.k, ledger.M
 
     def kernel_view(self) -> KernelView:
