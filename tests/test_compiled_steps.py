@@ -144,11 +144,24 @@ def test_map_holes_without_zones_compiled_equals_step_by_step(tmp_path):
 # ---------------------------------------------------------------------------------------------
 # the promises, against one step at a time
 # ---------------------------------------------------------------------------------------------
-def _first_by_stepping(holds, k: int, limit: int = 5000) -> int:
+def _first_by_stepping(holds, k: int, limit: int = 5000) -> int | None:
+    """The first n < ``limit`` with holds(k + n); None if there is none so soon."""
     for n in range(limit):
         if holds(k + n):
             return n
-    return FOREVER
+    return None
+
+
+def _assert_first(got: int, holds, k: int, limit: int = 5000) -> None:
+    """``got`` is the first n at which holds(k + n) (FOREVER: never): by stepping up to ``limit``, and
+    beyond it (a bound of a/(1−a)·h steps with a near 1) by testing the step given and the one before."""
+    expect = _first_by_stepping(holds, k, limit)
+    if expect is not None:
+        assert got == expect
+    elif got == FOREVER:
+        assert not holds(k + 10 ** 7)                 # a monotone condition: false this far on, false so far
+    else:
+        assert got >= limit and holds(k + got) and not holds(k + got - 1)
 
 
 @settings(max_examples=200, deadline=None)
@@ -169,10 +182,23 @@ def test_steps_until_dwell_and_theorem1_by_stepping(n, start, data):
         t._arrived_sum, t._team_arrive, t._all = int(t.arrive_j.sum()), int(t.arrive_j.max()), True
     k += data.draw(st.integers(0, 30))
     for dwell in (0.0, 1.0, data.draw(st.floats(0.0, 400.0)), math.inf):
-        expect = _first_by_stepping(lambda s: t.dwell_steps(s) >= dwell, k)
-        assert t.steps_until_dwell(k, dwell) == expect
-    assert t.steps_until_theorem1(k) == _first_by_stepping(t.theorem1_holds, k)
+        _assert_first(t.steps_until_dwell(k, dwell), lambda s: t.dwell_steps(s) >= dwell, k)
+    _assert_first(t.steps_until_theorem1(k), t.theorem1_holds, k)
 
+
+
+def test_steps_until_theorem1_past_the_stepping_limit():
+    # a = 0.999: the bound a/(1−a)·h is ~1,000 times the transit; the answer lies past 5,000 steps of
+    # stepping (found by hypothesis: the stepping oracle once took that for "never")
+    t = VisitTracker(Grid.__new__(Grid), 1)
+    t.begin(1, 1, 0, 0.999, np.zeros((1, 2)))
+    t.in_hole[0], t.arrive_j[0] = True, 8
+    t._h = t.transit_steps(8)
+    t._arrived_sum, t._team_arrive, t._all = 8, 8, True
+    got = t.steps_until_theorem1(8)
+    assert 5000 < got < FOREVER
+    assert t.theorem1_holds(8 + got) and not t.theorem1_holds(8 + got - 1)
+    assert abs(t.dwell_steps(8 + got) - 999 * t.transit_steps(8)) <= 1   # h′ ≈ 999·h at the first step
 
 @settings(max_examples=300, deadline=None)
 @given(hole=st.integers(1, 4), angle=st.floats(0.0, 2 * math.pi), scale=st.floats(0.9, 1.1))
