@@ -259,23 +259,24 @@ def alive(pid: int) -> bool:
     return state != "Z"
 
 
-#: long enough that the signal lands mid-work: (problem, steps, seconds to wait, children to wait for)
+#: long enough that the signal lands mid-work: (argv, output kind, seconds to wait, children to wait
+#: for); a sweep waits instead until its first run is written, so the signal lands in the second, longer one
 SIGNALLED = {
     "run": (["run", PAPER, "--schedule", "planned", "--steps", 3000, "--quiet"], "folder", 6.0, 0),
     "compare": (["compare", PAPER, "--steps", 3000, "--quiet"], "folder", 8.0, 0),
     "report": (["report", PAPER, "--steps", 3000, "--workers", 2], ".pdf", 3.0, 2),
     "animate": (["animate", PAPER, "--steps", 400000, "--agents", 1, "--quiet"], ".gif", 4.0, 0),
-    "sweep": (["sweep", "{sweep}", "--quiet"], "folder", 7.0, 0),
-    "sweep --workers 2": (["sweep", "{sweep}", "--workers", 2, "--quiet"], "folder", 4.0, 2),
+    "sweep": (["sweep", "{sweep}", "--quiet"], "folder", "first run", 0),
+    "sweep --workers 2": (["sweep", "{sweep}", "--workers", 2, "--quiet"], "folder", "first run", 2),
 }
 
 
 def _signal_case(tmp_path, case, sig, group=False):
     head, kind, wait, children = SIGNALLED[case]
     sweep = tmp_path / "s.sweep.toml"
-    # first runs of a few seconds finish and are written, then a long one is interrupted
-    sweep.write_text(f'problem = "{PAPER}"\nsteps = 2000\n[[grid]]\nagents = [1]\n'
-                     f'[[grid]]\nagents = [3]\nschedule = ["planned"]\n')
+    # a run of a few seconds finishes and is written, then a longer one (~20 s of MPC) is interrupted
+    sweep.write_text(f'problem = "{PAPER}"\nsteps = 6000\n[[grid]]\nagents = [3]\n'
+                     f'[[grid]]\nagents = [1]\nschedule = ["planned"]\nmotion = ["mpc"]\n')
     work = tmp_path / "work"
     work.mkdir()
     out = work / ("out" if kind == "folder" else "out" + kind)
@@ -284,7 +285,13 @@ def _signal_case(tmp_path, case, sig, group=False):
                             stderr=subprocess.PIPE, text=True, cwd=ROOT, start_new_session=True)
     try:
         t0 = time.monotonic()
-        while time.monotonic() - t0 < wait or len(descendants(proc.pid)) < children:
+
+        def waiting() -> bool:
+            if wait == "first run":   # a summary in the staged runs folder (io.staged_folder)
+                return not list(work.glob("out/.runs.*.part/*/summary.json"))
+            return time.monotonic() - t0 < wait
+
+        while waiting() or len(descendants(proc.pid)) < children:
             assert proc.poll() is None, proc.communicate()
             assert time.monotonic() - t0 < 60, "the workers never started"
             time.sleep(0.2)
