@@ -440,8 +440,9 @@ class _Interrupt:
 def interrupts_deferred():
     """While the loop runs, SIGINT (and SIGTERM, under interrupt_policy) only set a flag that the
     loop reads between steps: a KeyboardInterrupt raised inside a compiled kernel would surface as a
-    SystemError. A signal the caller ignores, or a SIGTERM left at its default (a worker process), is
-    left as it is."""
+    SystemError. A flag still set when the block ends normally raises KeyboardInterrupt there, so a
+    signal during the last steps is not lost. A signal the caller ignores, or a SIGTERM left at its
+    default (a worker process), is left as it is."""
     flag = _Interrupt()
     if threading.current_thread() is not threading.main_thread():
         yield flag
@@ -462,6 +463,8 @@ def interrupts_deferred():
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
+    if flag.requested:   # a signal after the loop's last look at the flag (in its last steps): taken now
+        raise KeyboardInterrupt
 
 
 def progress_bar(total: int, progress: bool | None, unit: str = "step", **options):

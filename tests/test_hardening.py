@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import signal
 import string
 import subprocess
@@ -311,6 +312,26 @@ def test_sigint_exits_130_and_leaves_no_partial_output(tmp_path):
     assert proc.returncode == 130, err
     assert len(err.strip().splitlines()) == 1 and "interrupted" in err
     assert not out.exists() or not any(out.iterdir())
+
+
+def test_a_signal_during_the_last_step_is_not_lost(tiny_problem, monkeypatch):
+    """SIGINT while the last step runs (the loop reads its flag only between steps): the run still
+    ends in KeyboardInterrupt, not in a finished trace — which is how a sweep once exited 0 after a
+    SIGTERM that landed in a run's last batch of steps."""
+    from ergoplan.motion import paper
+    step, calls = paper.PaperMotion.step, []
+
+    def last_step_signalled(self, *a):
+        calls.append(1)
+        if len(calls) == 5:
+            os.kill(os.getpid(), signal.SIGINT)
+        return step(self, *a)
+
+    monkeypatch.setattr(paper.PaperMotion, "step", last_step_signalled)
+    monkeypatch.delattr(paper.PaperMotion, "steps")   # one step at a time, so the fifth call is the last
+    with pytest.raises(KeyboardInterrupt):
+        simulate(tiny_problem, agents=2, steps=5, progress=False)
+    assert len(calls) == 5
 
 
 def test_interrupted_writes_leave_nothing(tmp_path, monkeypatch):
