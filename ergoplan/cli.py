@@ -76,7 +76,8 @@ def _run_flags(p: argparse.ArgumentParser) -> None:
     _add_choice(p, "--law", LAWS, "combined", "in-hole law of the paper (default combined, eqs. 13-14)")
     _add_choice(p, "--look-ahead", ("on", "off"), "on",
                 "planned schedule with the paper's laws: choose the order and each departure by simulating "
-                "candidates (default on; off follows the plan's dwell times)")
+                "candidates (with --split on: whether each planned move is made now or held); default on, "
+                "off follows the plan")
     _split_flag(p)
     _team_flags(p)
     p.add_argument("--max-cells", type=_positive_int, default=None, metavar="C",
@@ -136,7 +137,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "planned-free-mpc, smc (one greedy method is the baseline)")
     _add_choice(p, "--look-ahead", ("on", "off"), None,
                 "with --ensemble: the planned schedule with the paper's laws chooses each departure by "
-                "simulating candidates (default on; off follows the plan's dwell times, far faster)")
+                "simulating candidates (default on; off follows the plan, far faster)")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--workers", type=_positive_int, metavar="N",
                    help="with --ensemble: run on a local Dask cluster of N worker processes (default: serially)")

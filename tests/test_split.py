@@ -11,6 +11,7 @@ from conftest import ROOT, TINY_TOML as TINY, Oracle, assert_one_line_error, sma
 from ergoplan.cli import main
 from ergoplan.problem import parse_problem
 from ergoplan.schedule.split import AllocationQP, PlannedSplitSchedule, assign_first_holes, next_hole, time_share
+from ergoplan.schedule.split_rollout import SplitLookAhead, SplitLookAheadSettings
 from ergoplan.sim import simulate
 
 # two holes far apart, one agent starting in each: both are in their own hole from step 0
@@ -270,6 +271,7 @@ def _two_hole_schedule(mode="theorem1"):
     sched.qp = split.AllocationQP(_Grid.hole_target, np.ones(2), 2)
     sched.base, sched.floaters, sched.at = np.array([0, 1]), [[1, 2]], [1]
     sched.passes, sched._events, sched._last, sched.allocations = [1, 1], None, -1, []
+    sched.look_ahead = SplitLookAhead(SplitLookAheadSettings(rollout=False), sched.K)   # never attached
     return sched
 
 
@@ -340,3 +342,57 @@ def test_split_mpc_groups_in_worker_processes_move_as_in_series(tmp_path):
     # both start in hole 1 (one build, size 2), then split (size 1): built again in the worker
     assert (serial["mpc_builds"], forked["mpc_builds"]) == (2, 3)
     assert "ergoplan-split-mpc" not in out["left"]
+
+
+# ---------------------------------------------------------------------------------------------
+# the planned split's look-ahead (schedule.split_rollout)
+# ---------------------------------------------------------------------------------------------
+LOOK = {"rollout_window": 600, "rollout_holds": (30, 120)}
+
+
+@pytest.fixture(scope="module")
+def looked(two):
+    return simulate(two, schedule="planned", split=True, agents=3, steps=2500, progress=False,
+                    schedule_options={**LOOK, "rollout_workers": 1})
+
+
+def test_split_look_ahead_is_the_same_serial_and_forked(two, looked):
+    forked = simulate(two, schedule="planned", split=True, agents=3, steps=2500, progress=False,
+                      schedule_options={**LOOK, "rollout_workers": 2})
+    s, f = looked.summary(), forked.summary()
+    assert s["plan_split_rollout"] and s["plan_split_rollout_decisions"] >= 3 and s["plan_split_rollout_held"] >= 1
+    assert f["plan_split_rollout_workers"] == 2 and s["plan_split_rollout_workers"] == 1
+    assert s["plan_split_rollout_choices"] == f["plan_split_rollout_choices"]
+    np.testing.assert_array_equal(looked.positions, forked.positions)
+
+
+def test_split_look_ahead_values_are_independent_runs_and_the_lowest_is_taken(two, looked, monkeypatch):
+    """The first decision's candidates, re-run from step 0 as whole runs without the look-ahead: "now" is
+    the plain plan, "hold d" the plain plan with no one leaving for d steps from the decision's step —
+    each run's Σ_{0..end} V_k is the value the look-ahead simulated on its clone, and it took the lowest."""
+    first = looked.summary()["plan_split_rollout_choices"][0]
+    k0, end, values = first["k"], first["window_end"], first["values"]
+    assert first["hold"] == min(map(int, values), key=lambda d: (values[str(d)], d != 0))
+    plain = PlannedSplitSchedule.plan
+
+    def run(hold: int) -> float:
+        def held(self, k, ledger, tracker):
+            return {} if k0 <= k < k0 + hold else plain(self, k, ledger, tracker)
+
+        monkeypatch.setattr(PlannedSplitSchedule, "decide", held)
+        tr = simulate(two, schedule="planned", split=True, agents=3, steps=end, progress=False, look_ahead=False)
+        return float(tr.V.sum())
+
+    for d, value in values.items():
+        assert run(int(d)) == pytest.approx(value, rel=1e-12, abs=0), d
+    # before the first decision the look-ahead's run is the plain plan's
+    monkeypatch.undo()
+    off = simulate(two, schedule="planned", split=True, agents=3, steps=2500, progress=False, look_ahead=False)
+    np.testing.assert_array_equal(off.positions[:k0 + 1], looked.positions[:k0 + 1])
+    assert off.summary()["plan_split_rollout"] is False
+
+
+def test_split_look_ahead_needs_a_motion_without_state(two):
+    tr = simulate(two, schedule="planned", motion="mpc", split=True, agents=3, steps=20, progress=False)
+    s = tr.summary()
+    assert s["plan_split_rollout"] is False and s["plan_split_rollout_runs"] == 0

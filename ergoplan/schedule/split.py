@@ -101,11 +101,15 @@ class GreedySplitSchedule:
         return {}
 
 
-def make_split_schedule(name: str, problem, grid, n_agents: int, steps: int, *, mode: str = "theorem1", **options):
-    """The split team's schedule ``name`` (greedy | planned)."""
+def make_split_schedule(name: str, problem, grid, n_agents: int, steps: int, *, mode: str = "theorem1",
+                        look_ahead: bool = True, **options):
+    """The split team's schedule ``name`` (greedy | planned); ``look_ahead`` (planned, the paper's laws)
+    the split look-ahead (``split_rollout``), ``options`` PlannedSplitSchedule's and its settings' fields."""
     if name == "greedy":
         return GreedySplitSchedule.from_problem(problem, grid)
     if name == "planned":
+        if not look_ahead:
+            options = {**options, "rollout": False}
         return PlannedSplitSchedule.from_problem(problem, grid, n_agents, steps, mode=mode, **options)
     from ..errors import FlagError
     raise FlagError("--schedule", f"found {name!r}, expected greedy or planned with --split on")
@@ -133,11 +137,16 @@ class AllocationQP:
         self.A = sp.csc_matrix(np.vstack([np.ones((1, m)), np.eye(m)]))
         self.l = np.concatenate([[self.N], np.zeros(m)])
         self.u = np.concatenate([[self.N], np.full(m, float(self.N))])
+        self._setup = (self.t, self.eta, self.N)
         self.solver = osqp.OSQP()
         P, q = self._objective(np.zeros(m), 1.0, float(self.N))
         self.solver.setup(P, q, self.A, self.l, self.u, verbose=False, eps_abs=1e-7, eps_rel=1e-7,
                           polishing=True, warm_starting=True)
         self.solves = 0
+
+    def fresh(self) -> "AllocationQP":
+        """A new solver of the same problem, with no warm start or history."""
+        return AllocationQP(*self._setup)
 
     def _objective(self, Z: np.ndarray, T: float, M_T: float):
         import scipy.sparse as sp
@@ -241,6 +250,9 @@ class PlannedSplitSchedule:
        their target. The first holes are the base slots and each floater's first hole, matched to the
        starts by distance (linear_sum_assignment).
 
+    With a motion that keeps no state (the paper's laws) the look-ahead (``split_rollout``) then decides,
+    by simulating a window ahead, whether the plan's moves are made now or held a while.
+
     ``hysteresis`` 0.5, measured with the MPC on the paper scenario (planned split + MPC, N = 5 / 8:
     400.1 / 434.7 at 2.0, 402.8 / 407.5 at 1.0, 412.3 / 405.7 at 0.5): a narrow band costs a floater more
     transits and pays where four holes float; the region-mass model, which fills a hole perfectly, prefers
@@ -251,15 +263,17 @@ class PlannedSplitSchedule:
 
     def __init__(self, grid, n_agents: int, steps: int, v_max: float, mass_cov, mode: str = "theorem1", *,
                  window: int = 400, window_fraction: float = 0.5, replan_every: int = 10,
-                 hysteresis: float = 0.5, max_dwell: int = 2000):
+                 hysteresis: float = 0.5, max_dwell: int = 2000, **look_ahead):
         from ..options import MODES, check_choice
         from .plan.calibration import fill_efficiency_prior
+        from .split_rollout import SplitLookAhead, SplitLookAheadSettings
 
         check_choice("--mode", mode, MODES)
         self.grid, self.N, self.K, self.mode = grid, int(n_agents), int(steps), mode
         self.v_max, self.window, self.replan_every, self.max_dwell = float(v_max), int(window), int(replan_every), int(max_dwell)
         self.window_fraction, self.hysteresis = float(window_fraction), float(hysteresis)
         self.qp = AllocationQP(grid.hole_target, fill_efficiency_prior(grid, mass_cov), n_agents)
+        self.look_ahead = SplitLookAhead(SplitLookAheadSettings(**look_ahead), steps)
         self.base = np.zeros(grid.n_holes, dtype=np.int64)
         self.floaters: list[list[int]] = []
         self.at: list[int] = []  # each floater's hole (its last move's destination)
@@ -274,7 +288,7 @@ class PlannedSplitSchedule:
                    max_dwell=problem.greedy.max_dwell, **options)
 
     def attach(self, mission) -> None:
-        pass
+        self.look_ahead.attach(mission, bool(self.floaters))
 
     def allocation(self, Z: np.ndarray, k: int, T: int | None = None) -> np.ndarray:
         """r (m,): the allocation QP at step k for the deposits ``Z`` each hole holds, over ``T`` steps
@@ -302,6 +316,37 @@ class PlannedSplitSchedule:
         return holes
 
     def decide(self, k: int, ledger, tracker) -> dict[int, Departure]:
+        """``{agent: Departure}`` at step k: the plan's moves, through the look-ahead where it is active."""
+        if self.look_ahead.active:
+            return self.look_ahead.decide(self, k, ledger, tracker)
+        return self.plan(k, ledger, tracker)
+
+    def state(self) -> tuple:
+        """What ``plan`` changes (the floaters' holes, the passes, the last event), for ``restore``."""
+        return tuple(self.at), tuple(self.passes), self._events, self._last, len(self.allocations)
+
+    def restore(self, state: tuple) -> None:
+        """Back to ``state`` (of ``state()``): a plan the look-ahead held is undone."""
+        at, passes, self._events, self._last, n = state
+        self.at, self.passes = list(at), list(passes)
+        del self.allocations[n:]
+
+    def plain(self, state: tuple) -> "PlannedSplitSchedule":
+        """A copy of this plan at ``state``, without the look-ahead, with its own fresh allocation QP (so
+        the run's solver and its warm start are never touched by a simulation), recording nothing."""
+        import copy
+
+        from .split_rollout import SplitLookAhead, SplitLookAheadSettings
+
+        new = copy.copy(self)
+        new.qp = self.qp.fresh()
+        new.look_ahead = SplitLookAhead(SplitLookAheadSettings(rollout=False), self.K)
+        new.allocations = []
+        new.restore(state[:4] + (0,))
+        return new
+
+    def plan(self, k: int, ledger, tracker) -> dict[int, Departure]:
+        """The plan's own moves at step k (see the class docstring); records the allocation."""
         targets, in_hole = tracker.target, tracker.in_hole
         event = (tuple(targets), tuple(in_hole))
         if not self.floaters or k == 0 or (event == self._events and k - self._last < self.replan_every):
@@ -354,7 +399,7 @@ class PlannedSplitSchedule:
     def stats(self) -> dict:
         return {"plan_split_base": [int(x) for x in self.base], "plan_split_floaters": self.floaters,
                 "plan_split_solves": self.qp.solves, "plan_split_moves": sum(self.passes) - self.N,
-                "plan_mode": self.mode}
+                "plan_mode": self.mode, **self.look_ahead.stats()}
 
 
 # ---------------------------------------------------------------------------------------------

@@ -30,7 +30,7 @@ def make_schedule(name: str, problem: Problem, grid: Grid, n_agents: int, steps:
     ``split``: each agent its own hole schedule."""
     if split:
         from ..schedule.split import make_split_schedule
-        return make_split_schedule(name, problem, grid, n_agents, steps, mode=mode, **options)
+        return make_split_schedule(name, problem, grid, n_agents, steps, mode=mode, look_ahead=look_ahead, **options)
     if name == "greedy":
         from ..schedule.greedy import GreedySchedule
         return GreedySchedule.from_problem(problem, grid)
