@@ -19,6 +19,10 @@ TWO = small_problem_text(edits={"start = [[30.0, 35.0], [5.0, 5.0], [55.0, 35.0]
                                 "start = [[15.0, 20.0], [45.0, 15.0], [30.0, 35.0]]"})
 
 
+#: the planned split's look-ahead over a short window (schedule.split_rollout), for tests
+LOOK = {"rollout_window": 600, "rollout_holds": (30, 120)}
+
+
 @pytest.fixture(scope="module")
 def two():
     return parse_problem(TWO, "two.toml")
@@ -97,7 +101,10 @@ def test_one_agent_split_runs_to_completion(tiny_problem):
 @pytest.mark.parametrize("mode", ["theorem1", "free"])
 def test_planned_split_meets_theorem1_per_agent(tiny_problem, mode):
     # three agents over two holes (r ≈ 1.8 / 1.2: one stays in each, one floats)
-    tr = simulate(tiny_problem, schedule="planned", mode=mode, split=True, agents=3, steps=3000, progress=False)
+    # (the look-ahead on, over a short window: its holds only ever delay a move, the carrier is checked as ever)
+    tr = simulate(tiny_problem, schedule="planned", mode=mode, split=True, agents=3, steps=3000, progress=False,
+                  schedule_options=LOOK)
+    assert tr.summary()["plan_split_rollout_decisions"] > 0
     done = [v for v in tr.visits if v.complete]
     assert len([v for v in done if v.start > 0]) >= 3          # moves after the first holes
     assert all(v.theorem1_ok or v.capped for v in done)        # the carriers have dwelt for long
@@ -106,7 +113,7 @@ def test_planned_split_meets_theorem1_per_agent(tiny_problem, mode):
 
 def test_theorem1_holds_a_lone_floater_that_free_mode_moves():
     # one agent, a band so narrow that it would leave before its own bound: theorem1 mode waits
-    opts = {"hysteresis": 0.05}
+    opts = {"hysteresis": 0.05, "rollout": False}   # the plan's own band, no look-ahead to hold it
     held = simulate(parse_problem(TINY, "tiny.toml"), schedule="planned", mode="theorem1", split=True, agents=1,
                     steps=800, progress=False, schedule_options=opts)
     free = simulate(parse_problem(TINY, "tiny.toml"), schedule="planned", mode="free", split=True, agents=1,
@@ -347,23 +354,37 @@ def test_split_mpc_groups_in_worker_processes_move_as_in_series(tmp_path):
 # ---------------------------------------------------------------------------------------------
 # the planned split's look-ahead (schedule.split_rollout)
 # ---------------------------------------------------------------------------------------------
-LOOK = {"rollout_window": 600, "rollout_holds": (30, 120)}
-
-
 @pytest.fixture(scope="module")
 def looked(two):
     return simulate(two, schedule="planned", split=True, agents=3, steps=2500, progress=False,
                     schedule_options={**LOOK, "rollout_workers": 1})
 
 
-def test_split_look_ahead_is_the_same_serial_and_forked(two, looked):
-    forked = simulate(two, schedule="planned", split=True, agents=3, steps=2500, progress=False,
-                      schedule_options={**LOOK, "rollout_workers": 2})
-    s, f = looked.summary(), forked.summary()
+def test_split_look_ahead_is_the_same_serial_and_forked(looked, tmp_path):
+    # forked in a fresh process: this one may have threads alive (then nothing is forked)
+    import subprocess
+    import sys
+    import textwrap
+
+    (tmp_path / "two.toml").write_text(TWO)
+    code = textwrap.dedent(f"""
+        import json, numpy as np
+        from ergoplan.problem import load_problem
+        from ergoplan.sim import simulate
+        tr = simulate(load_problem({str(tmp_path / "two.toml")!r}), schedule="planned", split=True, agents=3,
+                      steps=2500, progress=False, schedule_options={{**{LOOK!r}, "rollout_workers": 2}})
+        np.save({str(tmp_path / "positions.npy")!r}, tr.positions)
+        s = tr.summary()
+        print(json.dumps([s["plan_split_rollout_workers"], s["plan_split_rollout_choices"]]))
+    """)
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert done.returncode == 0, done.stderr
+    workers, choices = json.loads(done.stdout)
+    s = looked.summary()
     assert s["plan_split_rollout"] and s["plan_split_rollout_decisions"] >= 3 and s["plan_split_rollout_held"] >= 1
-    assert f["plan_split_rollout_workers"] == 2 and s["plan_split_rollout_workers"] == 1
-    assert s["plan_split_rollout_choices"] == f["plan_split_rollout_choices"]
-    np.testing.assert_array_equal(looked.positions, forked.positions)
+    assert workers == 2 and s["plan_split_rollout_workers"] == 1
+    assert choices == json.loads(json.dumps(s["plan_split_rollout_choices"]))
+    np.testing.assert_array_equal(np.load(tmp_path / "positions.npy"), looked.positions)
 
 
 def test_split_look_ahead_values_are_independent_runs_and_the_lowest_is_taken(two, looked, monkeypatch):
