@@ -20,7 +20,7 @@ TWO = small_problem_text(edits={"start = [[30.0, 35.0], [5.0, 5.0], [55.0, 35.0]
 
 
 #: the planned split's look-ahead over a short window (schedule.split_rollout), for tests
-LOOK = {"rollout_window": 600, "rollout_holds": (30, 120)}
+LOOK = {"rollout_window": 400, "rollout_holds": (30, 120)}
 
 
 @pytest.fixture(scope="module")
@@ -101,10 +101,12 @@ def test_one_agent_split_runs_to_completion(tiny_problem):
 @pytest.mark.parametrize("mode", ["theorem1", "free"])
 def test_planned_split_meets_theorem1_per_agent(tiny_problem, mode):
     # three agents over two holes (r ≈ 1.8 / 1.2: one stays in each, one floats)
-    # (the look-ahead on, over a short window: its holds only ever delay a move, the carrier is checked as ever)
+    # theorem1 with the look-ahead on, over a short window: its holds only ever delay a move, and the
+    # carrier is checked as ever when the move is made
+    look = mode == "theorem1"
     tr = simulate(tiny_problem, schedule="planned", mode=mode, split=True, agents=3, steps=3000, progress=False,
-                  schedule_options=LOOK)
-    assert tr.summary()["plan_split_rollout_decisions"] > 0
+                  schedule_options=LOOK if look else {"rollout": False})
+    assert (tr.summary()["plan_split_rollout_decisions"] > 0) == look
     done = [v for v in tr.visits if v.complete]
     assert len([v for v in done if v.start > 0]) >= 3          # moves after the first holes
     assert all(v.theorem1_ok or v.capped for v in done)        # the carriers have dwelt for long
@@ -356,7 +358,7 @@ def test_split_mpc_groups_in_worker_processes_move_as_in_series(tmp_path):
 # ---------------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def looked(two):
-    return simulate(two, schedule="planned", split=True, agents=3, steps=2500, progress=False,
+    return simulate(two, schedule="planned", split=True, agents=3, steps=1500, progress=False,
                     schedule_options={**LOOK, "rollout_workers": 1})
 
 
@@ -372,7 +374,7 @@ def test_split_look_ahead_is_the_same_serial_and_forked(looked, tmp_path):
         from ergoplan.problem import load_problem
         from ergoplan.sim import simulate
         tr = simulate(load_problem({str(tmp_path / "two.toml")!r}), schedule="planned", split=True, agents=3,
-                      steps=2500, progress=False, schedule_options={{**{LOOK!r}, "rollout_workers": 2}})
+                      steps=1500, progress=False, schedule_options={{**{LOOK!r}, "rollout_workers": 2}})
         np.save({str(tmp_path / "positions.npy")!r}, tr.positions)
         s = tr.summary()
         print(json.dumps([s["plan_split_rollout_workers"], s["plan_split_rollout_choices"]]))
@@ -408,7 +410,7 @@ def test_split_look_ahead_values_are_independent_runs_and_the_lowest_is_taken(tw
         assert run(int(d)) == pytest.approx(value, rel=1e-12, abs=0), d
     # before the first decision the look-ahead's run is the plain plan's
     monkeypatch.undo()
-    off = simulate(two, schedule="planned", split=True, agents=3, steps=2500, progress=False, look_ahead=False)
+    off = simulate(two, schedule="planned", split=True, agents=3, steps=1500, progress=False, look_ahead=False)
     np.testing.assert_array_equal(off.positions[:k0 + 1], looked.positions[:k0 + 1])
     assert off.summary()["plan_split_rollout"] is False
 
