@@ -186,7 +186,6 @@ def test_steps_until_dwell_and_theorem1_by_stepping(n, start, data):
     _assert_first(t.steps_until_theorem1(k), t.theorem1_holds, k)
 
 
-
 def test_steps_until_theorem1_past_the_stepping_limit():
     # a = 0.999: the bound a/(1−a)·h is ~1,000 times the transit; the answer lies past 5,000 steps of
     # stepping (found by hypothesis: the stepping oracle once took that for "never")
@@ -199,6 +198,7 @@ def test_steps_until_theorem1_past_the_stepping_limit():
     assert 5000 < got < FOREVER
     assert t.theorem1_holds(8 + got) and not t.theorem1_holds(8 + got - 1)
     assert abs(t.dwell_steps(8 + got) - 999 * t.transit_steps(8)) <= 1   # h′ ≈ 999·h at the first step
+
 
 @settings(max_examples=300, deadline=None)
 @given(hole=st.integers(1, 4), angle=st.floats(0.0, 2 * math.pi), scale=st.floats(0.9, 1.1))

@@ -205,6 +205,32 @@ def plan_continuations(dwell, scales: tuple) -> list[tuple]:
 # ---------------------------------------------------------------------------------------------
 # the look-ahead of one run
 # ---------------------------------------------------------------------------------------------
+class Simulations:
+    """A look-ahead's candidate simulations over one run, counted (``runs``, ``steps``), on ``workers``
+    forked processes decided at the first call (``requested``: None, one per core; see
+    ``parallel.fork_workers``). Shared by the whole team's look-ahead and the split's."""
+
+    def __init__(self, requested: int | None):
+        self.requested = requested
+        self.workers: int | None = None
+        self.runs = self.steps = 0
+
+    def evaluate(self, tasks: list, interrupt) -> list[float]:
+        """Run the simulations ``tasks`` (each → (Σ V_k, steps)) on the forked workers where that is safe,
+        else serially — the same numbers either way — and count them; a Ctrl-C noted on ``interrupt``
+        ends them. (Threads do not pay: the Python part of a step holds the GIL.)"""
+        if self.workers is None:
+            self.workers = fork_workers(self.requested)
+        results = run_tasks(tasks, self.workers, interrupt)
+        self.runs += len(results)
+        self.steps += sum(steps for _, steps in results)
+        return [value for value, _ in results]
+
+    def stats(self, prefix: str) -> dict:
+        """``{prefix}_runs``, ``_workers`` (0 before any simulation) and ``_steps``."""
+        return {f"{prefix}_runs": self.runs, f"{prefix}_workers": self.workers or 0, f"{prefix}_steps": self.steps}
+
+
 class LookAhead:
     """The look-ahead's choices over one run. At step 0 (``choose_order``) Algorithm 1's rule is
     simulated on every candidate order; at each arrival (``choose``) every candidate departure. Because
@@ -215,11 +241,11 @@ class LookAhead:
     def __init__(self, settings: LookAheadSettings, mode: str, horizon: int):
         self.settings, self.mode, self.horizon = settings, mode, int(horizon)
         self.mission = None              # the run's Mission, once ``attach`` found it can be cloned
-        self.workers: int | None = None  # forked workers, decided at the first simulation
+        self.simulations = Simulations(settings.rollout_workers)
         self.incumbent: Policy = RulePolicy()   # the continuation the last choice was simulated with
         self._visit = -1                 # tracker.start of the visit the last choice is for
         self._choice = None              # the chosen decider of that visit (``decide`` and ``stay``)
-        self.runs = self.steps = self.orders = 0
+        self.orders = 0
         self.seconds = 0.0
         self.verify_error = 0.0          # largest |re-simulated incumbent − its prediction|
         self.predicted: list[float] = []
@@ -236,15 +262,7 @@ class LookAhead:
         return self.active
 
     def _evaluate(self, tasks: list) -> list[float]:
-        """Run the simulations ``tasks`` (each → (Σ V_k, steps)) on the forked workers where that is safe,
-        else serially — the same numbers either way — and count them. (Threads do not pay: the Python
-        part of a step holds the GIL.)"""
-        if self.workers is None:
-            self.workers = fork_workers(self.settings.rollout_workers)
-        results = run_tasks(tasks, self.workers, self.mission.interrupt)
-        self.runs += len(results)
-        self.steps += sum(steps for _, steps in results)
-        return [value for value, _ in results]
+        return self.simulations.evaluate(tasks, self.mission.interrupt)
 
     def _simulate_order(self, continuations: Continuations, tour: tuple) -> tuple[float, int]:
         """Σ V_k of Algorithm 1's rule on ``tour`` from step 0 (a clone of the run, re-begun)."""
@@ -325,9 +343,7 @@ class LookAhead:
             "plan_rollout": self.active,
             "plan_rollout_decisions": len(self.predicted),
             "plan_rollout_orders": self.orders,
-            "plan_rollout_runs": self.runs,
-            "plan_rollout_workers": self.workers if self.workers is not None else 0,
-            "plan_rollout_steps": self.steps,
+            **self.simulations.stats("plan_rollout"),
             "plan_rollout_seconds": self.seconds,
             "plan_rollout_predicted": self.predicted,
             "plan_rollout_verify_error": self.verify_error if self.settings.rollout_verify else None,

@@ -23,7 +23,7 @@ import functools
 import time
 from dataclasses import dataclass
 
-from ..parallel import fork_workers, run_tasks
+from .rollout import Simulations
 
 
 @dataclass(frozen=True)
@@ -77,9 +77,8 @@ class SplitLookAhead:
     def __init__(self, settings: SplitLookAheadSettings, horizon: int):
         self.settings, self.horizon = settings, int(horizon)
         self.mission = None               # the run's Mission, once ``attach`` found it can be cloned
-        self.workers: int | None = None   # forked workers, decided at the first simulation
+        self.simulations = Simulations(settings.rollout_workers)
         self.hold_until = -1              # no one leaves before this step (a hold the look-ahead chose)
-        self.runs = self.steps = 0
         self.seconds = 0.0
         self.choices: list[dict] = []     # per decision: k, the hold chosen (0: now), every candidate's value
 
@@ -107,12 +106,7 @@ class SplitLookAhead:
         after = schedule.state()
         tasks = [functools.partial(self._simulate, schedule.plain(after), moves, k, end)]
         tasks += [functools.partial(self._simulate, schedule.plain(before), {}, k + d, end) for d in holds]
-        if self.workers is None:
-            self.workers = fork_workers(self.settings.rollout_workers)
-        results = run_tasks(tasks, self.workers, self.mission.interrupt)
-        self.runs += len(results)
-        self.steps += sum(steps for _, steps in results)
-        values = [value for value, _ in results]
+        values = self.simulations.evaluate(tasks, self.mission.interrupt)
         best = min(range(len(values)), key=lambda i: (values[i], i))   # "now" (index 0) wins ties
         hold = 0 if best == 0 else holds[best - 1]
         self.choices.append({"k": int(k), "hold": int(hold), "window_end": int(end),
@@ -133,9 +127,7 @@ class SplitLookAhead:
             "plan_split_rollout": self.active,
             "plan_split_rollout_decisions": len(self.choices),
             "plan_split_rollout_held": sum(1 for c in self.choices if c["hold"]),
-            "plan_split_rollout_runs": self.runs,
-            "plan_split_rollout_steps": self.steps,
-            "plan_split_rollout_workers": self.workers if self.workers is not None else 0,
+            **self.simulations.stats("plan_split_rollout"),
             "plan_split_rollout_seconds": self.seconds,
             "plan_split_rollout_choices": self.choices,
         }
