@@ -28,7 +28,7 @@ from ergoplan.report.claims import (  # noqa: E402
     NOT_REPRODUCED, PARTLY, REPRODUCED, claim_combined_beats_nearest, claim_keeps_decreasing,
     claim_more_agents, claim_theorem1, window_means)
 from ergoplan.report.runs import (  # noqa: E402
-    RunResult, downsample, load_result, make_spec, plan_runs, replay, run_all, scaled_snapshots)
+    RunResult, downsample, load_result, make_spec, plan_runs, replay, run_all, run_order, scaled_snapshots)
 from conftest import REPORT_TOML  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -85,6 +85,20 @@ def test_plan_runs_scales_snapshots_and_dedups():
     assert all("lists only 2 starts" in why for _, why in two.skipped)
     assert two.fig4_labels == ("N = 1, nearest", "N = 1, nearest + grad", "N = 2, nearest + grad")
     assert two.fig4[2] == two.compare[0]
+
+
+def test_the_report_starts_its_longest_runs_first():
+    """``make report``'s order against the seconds its runs took (fresh clone, 2 workers): the paper-law
+    runs first (the planned look-ahead's ~130 s before greedy's ~2 s), then the MPC runs longest first —
+    split N = 8 (241 s), N = 5 (166 s), N = 3 (111 s) before the whole team's N = 3 (78-86 s), N = 1 last."""
+    plan = plan_runs(load_problem(ROOT / "problems" / "paper_4holes.toml"), split=True)
+    order = sorted(plan.specs, key=run_order)
+    mpc = [s for s in order if s.motion == "mpc"]
+    assert all(s.motion != "mpc" for s in order[:len(order) - len(mpc)])
+    assert [s.schedule for s in order[:2]] == ["planned", "planned"]
+    assert [(s.split, s.agents) for s in mpc[:3]] == [(True, 8), (True, 5), (True, 3)]
+    assert [(s.split, s.agents) for s in mpc[3:6]] == [(False, 3)] * 3
+    assert (mpc[-1].split, mpc[-1].agents) == (True, 1)
 
 
 def test_downsample_is_a_block_mean():

@@ -48,6 +48,8 @@ def run_cost(spec: RunSpec) -> float:
     base = {"mpc": 100.0, "smc": 10.0}.get(spec.motion, 1.0)
     if spec.schedule == "planned" and spec.motion == "paper":
         base = 50.0   # the look-ahead simulates the rest of the run many times
+    if spec.split and spec.motion == "mpc":
+        base = 140.0  # one MPC per hole's group: split N = 3 took 111 s in the report, the whole team's 78-86 s
     return base * spec.agents * spec.steps
 
 
