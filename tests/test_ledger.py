@@ -224,3 +224,34 @@ def test_benchmark_runs_and_its_baselines_agree_with_the_ledger():
                         "--repeat", "1"], capture_output=True, text=True, cwd=ROOT, timeout=600)
     assert r.returncode == 0, r.stderr
     assert "steps/s" in r.stdout
+
+
+def test_shape_and_mass_split_v_into_region_masses_and_the_rest(tiny_grid_cache):
+    """examples/shape_and_mass.py (the README's split-team diagnosis): the mass part is Σ_r |∫_r ρ_k − ∫_r ρ*|
+    summed cell by cell over the disjoint regions, the shape part the rest of V_k, ≥ 0 in each region."""
+    import sys
+
+    from conftest import ROOT
+    sys.path.insert(0, str(ROOT / "examples"))
+    from shape_and_mass import shape_and_mass
+
+    grid = tiny_grid_cache
+    rng = np.random.default_rng(3)
+    positions = rng.uniform(grid.lower, grid.upper, size=(41, 2, 2))
+    rows = shape_and_mass(grid, positions, [5, 40])
+    assert [r["k"] for r in rows] == [5, 40]
+    labels = grid.region_labels()
+    for row in rows:
+        S = np.zeros(grid.n_cells)
+        for pos in positions[: row["k"] + 1]:   # eq. 4 again, through a ledger of its own per step
+            one = DensityLedger(grid, 2)
+            one.deposit(pos)
+            S += one.deposits.ravel()
+        rho = S / (2 * (row["k"] + 1))
+        phi = (rho - grid.rho_star.ravel()) * grid.cell_area
+        mass = sum(abs(phi[labels == r].sum()) for r in range(grid.n_holes + 1))
+        V = np.abs(phi).sum()
+        assert row["V"] == pytest.approx(V, abs=1e-10)
+        assert row["mass"] == pytest.approx(mass, abs=1e-10)
+        assert row["shape"] == pytest.approx(V - mass, abs=1e-10)
+        assert np.all(row["shape_by_region"] >= -1e-12) and row["shape"] > 0.0
