@@ -1,0 +1,64 @@
+"""Compile numba's kernels once, into their on-disk cache, so that no later run pays for it.
+
+    python -m ergoplan.warm [--problems DIR]
+
+``make install`` runs this once after installing. On a fresh clone the kernels take about a minute to
+compile on this machine's two cores. Without the warm-up, that minute lands on the first run. There it
+shows in the run's wall time, in the first worker processes of a report (each compiles the same kernels
+side by side), and as a process that cannot take Ctrl-C until numba is done. This runs a few short
+missions in this process, one per motion and schedule kind, and draws one matplotlib page (its font
+cache). Nothing is written but the caches. Runs on the repository's problems (``--problems``, default
+``problems/`` beside the package).
+"""
+from __future__ import annotations
+
+import argparse
+import io
+import time
+from pathlib import Path
+
+#: (problem file, simulate's arguments): every kernel family a run or report uses — the paper laws and
+#: the ledger (greedy, planned with its look-ahead's compiled stretches), the MPC's cost kernels for one
+#: group and for a split team's groups, the SMC peer, and a raster map with no-go zones.
+MISSIONS = (
+    ("paper_4holes.toml", dict(schedule="planned", steps=300)),
+    ("paper_4holes.toml", dict(motion="mpc", steps=3)),
+    ("paper_4holes.toml", dict(schedule="planned", motion="mpc", split=True, steps=3)),
+    ("paper_4holes.toml", dict(motion="smc", steps=3)),
+    ("paper_4holes.toml", dict(split=True, steps=50)),
+    ("sar_map.toml", dict(steps=50)),
+)
+
+
+def warm(problems: Path, log=print) -> float:
+    """Run ``MISSIONS`` on the problems in ``problems`` and draw a page; returns the seconds taken."""
+    from .problem import load_problem
+    from .sim import simulate
+
+    t0 = time.perf_counter()
+    for name, options in MISSIONS:
+        t = time.perf_counter()
+        simulate(load_problem(problems / name), progress=False, **options)
+        log(f"warm: {name} {options}: {time.perf_counter() - t:.1f} s")
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig = plt.figure()
+    fig.text(0.5, 0.5, "ρ_k")
+    fig.savefig(io.BytesIO(), format="pdf")
+    plt.close(fig)
+    return time.perf_counter() - t0
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m ergoplan.warm", description=__doc__.splitlines()[0])
+    ap.add_argument("--problems", type=Path, default=Path(__file__).resolve().parents[1] / "problems",
+                    help="folder holding paper_4holes.toml and sar_map.toml (default: the repository's)")
+    args = ap.parse_args(argv)
+    print(f"warm: numba's kernels compiled or loaded in {warm(args.problems):.1f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
