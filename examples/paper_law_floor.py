@@ -25,7 +25,9 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "examples"))
 
+from shape_and_mass import shape_and_mass  # noqa: E402
 from ergoplan.density.grid import Grid  # noqa: E402
 from ergoplan.density.ledger import DensityLedger  # noqa: E402
 from ergoplan.problem import load_problem  # noqa: E402
@@ -41,19 +43,11 @@ EVERY = 100          # steps between the replayed splits
 
 def split_late(problem, grid, trace) -> dict:
     """Mean over k ≥ LATE (every EVERY steps) of Ω₁'s |mass error|, the holes' Σ |mass error| and the
-    in-hole shape error Σ_i (∫_{X_i} |φ_k| − |∫_{X_i} φ_k|), from the trace's positions alone."""
-    n_agents = trace.positions.shape[1]
-    ledger = DensityLedger(grid, n_agents, max_steps=len(trace.V))
-    labels, rho_star = grid.region_labels(), grid.rho_star.ravel()
-    m = grid.n_holes + 1
-    rows = []
-    for k, pos in enumerate(trace.positions):
-        ledger.deposit(pos)
-        if k >= LATE and k % EVERY == 0:
-            phi = ledger.rho().ravel() - rho_star
-            mass = np.abs(np.bincount(labels, weights=phi, minlength=m)) * grid.cell_area
-            absolute = np.bincount(labels, weights=np.abs(phi), minlength=m) * grid.cell_area
-            rows.append((mass[0], mass[1:].sum(), (absolute - mass)[1:].sum(), (absolute - mass)[0]))
+    in-hole shape error Σ_i (∫_{X_i} |φ_k| − |∫_{X_i} φ_k|), from the trace's positions alone
+    (``shape_and_mass``)."""
+    ks = [k for k in range(LATE, len(trace.positions)) if k % EVERY == 0]
+    rows = [(r["mass_by_region"][0], r["mass_by_region"][1:].sum(), r["shape_by_region"][1:].sum(),
+             r["shape_by_region"][0]) for r in shape_and_mass(grid, trace.positions, ks)]
     r = np.mean(rows, axis=0)
     return {"omega1_excess": r[0], "hole_mass_mismatch": r[1], "hole_shape_error": r[2], "omega1_shape": r[3]}
 

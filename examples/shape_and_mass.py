@@ -26,21 +26,21 @@ from ergoplan.problem import load_problem  # noqa: E402
 
 
 def shape_and_mass(grid: Grid, positions: np.ndarray, ks) -> list[dict]:
-    """At each k of ``ks``: V_k, the mass part and the shape part (total and per region) of the run whose
-    positions (K+1, N, 2) are given."""
+    """At each k of ``ks``: V_k, the mass part (the sum is ``DensityLedger.region_bound()``) and the shape
+    part, in total and per region (Ω₁ first), of the run whose positions (K+1, N, 2) are given."""
     ks = sorted(set(int(k) for k in ks))
+    wanted = set(ks)
     ledger = DensityLedger(grid, positions.shape[1], max_steps=len(positions) - 1)
     labels, m = grid.region_labels(), grid.n_holes + 1
-    target = np.bincount(labels, grid.rho_star.ravel() * grid.cell_area, m)
     rows = []
     for k, pos in enumerate(positions[: ks[-1] + 1]):
         ledger.deposit(pos)
-        if k in ks:
+        if k in wanted:
             phi = ledger.phi().ravel() * grid.cell_area
-            mass = np.abs(np.bincount(labels, ledger.rho().ravel() * grid.cell_area, m) - target)
+            mass = np.abs(np.bincount(labels, phi, m))          # |∫_r ρ_k − ∫_r ρ*| per region
             shape = np.bincount(labels, np.abs(phi), m) - mass
-            rows.append({"k": k, "V": ledger.V, "mass": ledger.region_bound(), "shape": float(shape.sum()),
-                         "shape_by_region": shape})
+            rows.append({"k": k, "V": ledger.V, "mass": float(mass.sum()), "shape": float(shape.sum()),
+                         "mass_by_region": mass, "shape_by_region": shape})
     return rows
 
 

@@ -26,17 +26,16 @@ PROBLEMS = ROOT / "problems"
 
 @pytest.fixture(scope="session", autouse=True)
 def compiled_kernels(tmp_path_factory):
-    """Compile (or load) numba's kernels once, through the CLI as the subprocess tests call it, before any
-    test runs: on a fresh clone the first compile takes ~30 s, during which a process cannot take the
-    Ctrl-C / SIGTERM the signal tests send it, and their time limits would measure numba, not ergoplan."""
+    """Compile (or load) numba's kernels once before any test runs, as ``make install`` does
+    (``python -m ergoplan.warm``), and a tiny report through the CLI: on a fresh clone the first compile
+    takes ~30 s, during which a process cannot take the Ctrl-C / SIGTERM the signal tests send it, and
+    their time limits would measure numba, not ergoplan."""
     import subprocess
     import sys
 
     out = tmp_path_factory.mktemp("warm")
-    for flags in (["--schedule", "planned", "--steps", "300"], ["--motion", "mpc", "--steps", "3"],
-                  ["--motion", "smc", "--steps", "3"], ["--split", "on", "--steps", "50"]):
-        subprocess.run([sys.executable, "-m", "ergoplan", "run", str(PROBLEMS / "paper_4holes.toml"), *flags,
-                        "--quiet", "--out", str(out / "run")], check=True, capture_output=True, timeout=600)
+    subprocess.run([sys.executable, "-m", "ergoplan.warm", "--problems", str(PROBLEMS)], check=True,
+                   capture_output=True, timeout=600)
     subprocess.run([sys.executable, "-m", "ergoplan", "report", str(PROBLEMS / "paper_4holes.toml"), "--steps", "30",
                     "--workers", "2", "--out", str(out / "report.pdf")], check=True, capture_output=True, timeout=600)
 
