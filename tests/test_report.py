@@ -28,7 +28,8 @@ from ergoplan.report.claims import (  # noqa: E402
     NOT_REPRODUCED, PARTLY, REPRODUCED, claim_combined_beats_nearest, claim_keeps_decreasing,
     claim_more_agents, claim_theorem1, window_means)
 from ergoplan.report.runs import (  # noqa: E402
-    RunResult, downsample, load_result, make_spec, plan_runs, replay, run_all, run_order, scaled_snapshots)
+    RunResult, downsample, is_quick, load_result, make_spec, plan_runs, replay, run_all, run_order,
+    scaled_snapshots)
 from conftest import REPORT_TOML  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -88,17 +89,34 @@ def test_plan_runs_scales_snapshots_and_dedups():
 
 
 def test_the_report_starts_its_longest_runs_first():
-    """``make report``'s order against the seconds its runs took (fresh clone, 2 workers): the paper-law
-    runs first (the planned look-ahead's ~130 s before greedy's ~2 s), then the MPC runs longest first —
-    split N = 8 (241 s), N = 5 (166 s), N = 3 (111 s) before the whole team's N = 3 (78-86 s), N = 1 last."""
+    """``make report``'s order against the seconds its runs took (2 workers): the planned look-ahead runs
+    of the paper's law first (~130-150 s each), then the MPC runs longest first — split N = 8 (231 s), N = 5
+    (185 s), N = 3 (123 s) before the whole team's N = 3 (78-83 s), split N = 1 (44 s) — and the runs of
+    seconds (greedy, greedy split, SMC: 1-7 s) last, where they even out the two workers' ends."""
     plan = plan_runs(load_problem(ROOT / "problems" / "paper_4holes.toml"), split=True)
     order = sorted(plan.specs, key=run_order)
-    mpc = [s for s in order if s.motion == "mpc"]
-    assert all(s.motion != "mpc" for s in order[:len(order) - len(mpc)])
-    assert [s.schedule for s in order[:2]] == ["planned", "planned"]
+    assert [(s.schedule, s.motion) for s in order[:2]] == [("planned", "paper")] * 2
+    mpc = order[2:9]
+    assert all(s.motion == "mpc" for s in mpc)
     assert [(s.split, s.agents) for s in mpc[:3]] == [(True, 8), (True, 5), (True, 3)]
     assert [(s.split, s.agents) for s in mpc[3:6]] == [(False, 3)] * 3
     assert (mpc[-1].split, mpc[-1].agents) == (True, 1)
+    quick = order[9:]
+    assert quick and all(is_quick(s) and s.schedule in ("greedy", "none") for s in quick)
+    assert not any(is_quick(s) for s in order[:9])
+
+
+def test_the_budget_for_all_runs_never_cuts_a_quick_run(tmp_path):
+    """With the budget for all runs spent before the first start, the planned look-ahead run (long) is
+    not started and the greedy runs (quick) still run to the end: Figs. 3-4 never go missing for it."""
+    problem = parse_problem(TINY)
+    long_run = make_spec("planned", "paper", "combined", 2, 50, mode="theorem1")
+    quick = [make_spec("greedy", "paper", "combined", n, 50) for n in (1, 2)]
+    assert not is_quick(long_run) and all(is_quick(s) for s in quick)
+    results = run_all(problem, [long_run, *quick], tmp_path, workers=2, total_budget=0.0)
+    assert "not started: the report's budget of 0 s for all runs ran out" in results[long_run.key].error
+    assert all(results[s.key].ok and len(results[s.key].V) == 51 for s in quick)
+    assert mp.active_children() == []
 
 
 def test_downsample_is_a_block_mean():

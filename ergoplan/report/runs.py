@@ -221,10 +221,19 @@ def default_budgets(steps: int) -> tuple[float, float]:
     return 30.0 + 420.0 * scale, 60.0 + 420.0 * scale
 
 
+def is_quick(spec: RunSpec) -> bool:
+    """A run of seconds: the paper's laws without a look-ahead (greedy, greedy split) and the SMC peer."""
+    return spec.motion != "mpc" and not (spec.schedule == "planned" and spec.look_ahead)
+
+
 def run_order(spec: RunSpec) -> tuple:
-    """The paper-law runs first (seconds each; Figs. 3-4 and the schedules need them), longest first;
-    the MPC runs (minutes each) after them, so a time budget can only cut MPC short."""
-    return (spec.motion == "mpc", -run_cost(spec))
+    """The long runs longest first — the planned look-ahead runs of the paper's laws (minutes each; the
+    schedule pages need them), then the MPC runs by ``run_cost`` — and the quick runs (``is_quick``) last:
+    a run of seconds going alone at the end leaves the other worker idle for seconds, not the minute of
+    an MPC run (``make report``: split + MPC N = 1, 44 s, ran alone after the rest had finished). The
+    budget for all runs never cuts a quick run (``run_all``), so Figs. 3-4 are there whatever it cuts."""
+    return (0 if spec.motion != "mpc" and not is_quick(spec) else 1 if spec.motion == "mpc" else 2,
+            -run_cost(spec))
 
 
 def run_all(problem: Problem, specs, runs_dir: str | Path, *, workers: int | None = None,
@@ -232,9 +241,10 @@ def run_all(problem: Problem, specs, runs_dir: str | Path, *, workers: int | Non
             log=None) -> dict[str, RunResult]:
     """Run every spec in its own process, at most ``workers`` at a time (default: the cores), in
     ``run_order``; each writes its folder under ``runs_dir`` and is read back from there. A run still going
-    after ``run_budget`` seconds, or when ``total_budget`` seconds have passed, is ended and reported
-    as not available. On any exception (KeyboardInterrupt included) the processes started here are
-    ended before it propagates. Returns key → RunResult."""
+    after ``run_budget`` seconds, or a long one (not ``is_quick``) when ``total_budget`` seconds have
+    passed, is ended and reported as not available; a long run not started by then is not started. On
+    any exception (KeyboardInterrupt included) the processes started here are ended before it
+    propagates. Returns key → RunResult."""
     specs = sorted(specs, key=run_order)
     n = max(1, min(workers or os.cpu_count() or 1, len(specs)))
     runs_dir = Path(runs_dir)
@@ -255,7 +265,7 @@ def run_all(problem: Problem, specs, runs_dir: str | Path, *, workers: int | Non
         while queue or running:
             while queue and len(running) < n:
                 spec = queue.pop(0)
-                if total_budget is not None and time.monotonic() - t_all > total_budget:
+                if total_budget is not None and time.monotonic() - t_all > total_budget and not is_quick(spec):
                     finish(spec, RunResult(spec, error=f"not started: the report's budget of "
                                                         f"{total_budget:.0f} s for all runs ran out"))
                     continue
@@ -275,7 +285,7 @@ def run_all(problem: Problem, specs, runs_dir: str | Path, *, workers: int | Non
                     finish(spec, load_result(spec, runs_dir, now - t0, proc.exitcode))
                     continue
                 over_run = run_budget is not None and now - t0 > run_budget
-                over_all = total_budget is not None and now - t_all > total_budget
+                over_all = total_budget is not None and now - t_all > total_budget and not is_quick(spec)
                 if over_run or over_all:
                     _end(proc)
                     del running[sentinel]
