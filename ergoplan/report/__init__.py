@@ -57,7 +57,8 @@ def build_report(problem_path: str | Path, out_pdf: str | Path, steps: int | Non
     ``runs_dir``: where the runs' summary.json / trace.npz go (default: ``<out stem>_runs`` beside the PDF).
     ``methods``: names of ``runs.METHODS`` to compare (default: all of them). ``run_budget`` / ``total_budget``:
     seconds one run / all runs may take before they are ended and shown as not available (default
-    ``runs.default_budgets(K)``: 450 s / 480 s at K = 10000). ``log``: a callable told about progress
+    ``runs.default_budgets(K)``: 450 s / 480 s at K = 10000; the budget for all runs never cuts the runs
+    of seconds, ``runs.is_quick``). ``log``: a callable told about progress
     (default: none; the CLI passes one writing to stderr when it is a terminal). ``ensemble``: also run the comparison's methods on that many
     start sets drawn from ``seed`` (default run.seed) and add the ensemble page (``report.ensemble``).
     ``split``: Fig. 4's team sizes also as split teams (``runs.SPLIT_SERIES``): Σ V against N whole vs split,
