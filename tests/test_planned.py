@@ -290,13 +290,14 @@ def test_solver_agrees_with_brute_force_on_a_tiny_instance(mode, overfill):
     fine quadrature, 4 sub-intervals per dwell) lands within 0.5 % of the best, and never below it."""
     inp = two_holes(horizon=48, eta=np.array([0.95, 0.9]), theorem1=mode == "theorem1", overfill_weight=overfill)
     solver = PlanSolver(2, PlanSettings(sqp_iterations=20, eps=1e-6, quad=4))
+    refs = {V: brute_force(inp, V) for V in (1, 2, 3, 4)}
     for V in (2, 3, 4):
-        ref = brute_force(inp, V)
+        ref = refs[V]
         got = solver.solve(inp, V, iterations=20, final=True)
         assert got.decoded is not None and got.decoded.feasible
         assert got.score >= ref - 1e-9                     # nothing beats exhaustive search
         assert got.score <= ref * 1.005 + 1e-9, (V, got.score, ref)
-    best_V = min(brute_force(inp, V) for V in (1, 2, 3, 4))
+    best_V = min(refs.values())
     found = search_visits(solver, inp, iterations=20, final=True)
     assert found.score <= best_V * 1.005
 
