@@ -184,8 +184,9 @@ def test_steps_until_dwell_and_theorem1_by_stepping(n, start, data):
     for dwell in (0.0, 1.0, data.draw(st.floats(0.0, 400.0))):
         _assert_first(t.steps_until_dwell(k, dwell), lambda s: t.dwell_steps(s) >= dwell, k)
     # an endless dwell is never reached: FOREVER, and false at every step (50 stepped, then 10^7 on)
-    assert t.steps_until_dwell(k, math.inf) == FOREVER
-    _assert_first(t.steps_until_dwell(k, math.inf), lambda s: t.dwell_steps(s) >= math.inf, k, limit=50)
+    endless = t.steps_until_dwell(k, math.inf)
+    assert endless == FOREVER
+    _assert_first(endless, lambda s: t.dwell_steps(s) >= math.inf, k, limit=50)
     _assert_first(t.steps_until_theorem1(k), t.theorem1_holds, k)
 
 

@@ -232,8 +232,7 @@ def run_order(spec: RunSpec) -> tuple:
     a run of seconds going alone at the end leaves the other worker idle for seconds, not the minute of
     an MPC run (``make report``: split + MPC N = 1, 44 s, ran alone after the rest had finished). The
     budget for all runs never cuts a quick run (``run_all``), so Figs. 3-4 are there whatever it cuts."""
-    return (0 if spec.motion != "mpc" and not is_quick(spec) else 1 if spec.motion == "mpc" else 2,
-            -run_cost(spec))
+    return (2 if is_quick(spec) else int(spec.motion == "mpc"), -run_cost(spec))
 
 
 def run_all(problem: Problem, specs, runs_dir: str | Path, *, workers: int | None = None,
