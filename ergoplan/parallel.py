@@ -20,8 +20,18 @@ from .errors import FlagError, one_line
 _FORKED: list = []   # the tasks of the current run_tasks call, inherited by its forked workers
 
 
+class _Interrupted:
+    """A forked task's result when it raised KeyboardInterrupt: the interrupt flag it read was set in
+    the parent before the fork (a signal between the parent's last look at it and the pool's start)."""
+
+
 def _forked_task(i: int):
-    return _FORKED[i]()
+    try:
+        return _FORKED[i]()
+    except KeyboardInterrupt:
+        # not raised here: a KeyboardInterrupt escaping a pool worker prints its traceback and kills the
+        # worker; the parent raises it instead
+        return _Interrupted()
 
 
 def _worker_init(parent: int) -> None:
@@ -54,11 +64,14 @@ def run_tasks(tasks: list, workers: int = 1, interrupt=None) -> list:
     """Call each of ``tasks`` (callables without arguments, deterministic) and return their results in
     order. With ``workers`` > 1 they run in that many forked processes, which inherit the tasks and the
     state they read (copy-on-write: nothing is pickled but the results), so the results are the serial
-    ones. A Ctrl-C or SIGTERM noted on ``interrupt`` ends the workers and raises KeyboardInterrupt; a
-    task's exception is raised here. Workers ignore SIGINT, die of SIGTERM, and die with this process."""
+    ones. A Ctrl-C or SIGTERM noted on ``interrupt`` ends the workers and raises KeyboardInterrupt — also
+    one noted just before the fork, which the workers inherit and their tasks report; a task's
+    exception is raised here. Workers ignore SIGINT, die of SIGTERM, and die with this process."""
     global _FORKED
     if workers <= 1 or len(tasks) < 2:
         return [task() for task in tasks]
+    if interrupt is not None and interrupt.requested:   # noted already: fork no workers for it
+        raise KeyboardInterrupt
     import multiprocessing as mp
     _FORKED = tasks
     try:
@@ -70,7 +83,10 @@ def run_tasks(tasks: list, workers: int = 1, interrupt=None) -> list:
                     pending.wait(0.05)
                     if interrupt is not None and interrupt.requested:
                         raise KeyboardInterrupt
-                return pending.get()
+                results = pending.get()
+                if any(isinstance(r, _Interrupted) for r in results):
+                    raise KeyboardInterrupt
+                return results
             except BaseException:
                 # terminate, never kill: a worker waiting for its next task holds the task queue's lock,
                 # and a killed one never gives it back, so the pool's own terminate (the with-block's

@@ -600,6 +600,45 @@ def test_run_tasks_interrupted_while_a_worker_waits_for_a_task_returns():
     assert (done.returncode, done.stdout.strip(), done.stderr) == (0, "interrupted", "")
 
 
+def test_run_tasks_interrupt_noted_before_the_fork_is_one_keyboard_interrupt_without_tracebacks():
+    """A SIGTERM noted between the parent's last look at the flag and the pool's fork: the workers
+    inherit the set flag and their tasks raise KeyboardInterrupt at their first check. That used to
+    escape the pool workers, each printing its traceback on stderr (a user saw them above the one-line
+    'interrupted'; CI caught it once in ``compare``). Now the parent raises the one KeyboardInterrupt,
+    both when it sees the flag before forking and when only the tasks see it (``Inherited``: False in
+    the parent, True in the workers — before, their tasks were lost with them and the run hung)."""
+    import subprocess
+    import sys
+    import textwrap
+
+    code = textwrap.dedent("""
+        import os
+        from ergoplan.parallel import run_tasks
+
+        class Flag:
+            requested = True
+
+        class Inherited:
+            @property
+            def requested(self):
+                return os.getpid() != PARENT
+
+        PARENT = os.getpid()
+
+        def task(flag):
+            if flag.requested:          # as Mission.check_interrupt does
+                raise KeyboardInterrupt
+            return os.getpid()
+
+        for flag in (Flag(), Inherited()):
+            try:
+                run_tasks([lambda: task(flag), lambda: task(flag)], 2, interrupt=flag)
+            except KeyboardInterrupt:
+                print("interrupted")
+    """)
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert (done.returncode, done.stdout.split(), done.stderr) == (0, ["interrupted", "interrupted"], "")
+
 def test_rollout_off_follows_the_plan_and_a_stateful_motion_is_not_cloned(tiny_problem):
     from ergoplan.density import DensityLedger, Grid
     from ergoplan.motion.paper import PaperMotion
