@@ -403,9 +403,13 @@ def interrupt_policy():
 def child_signals(parent: int | None = None) -> None:
     """In a worker process this process forked: SIGINT ignored (the parent takes Ctrl-C for the
     group), SIGTERM back to its default (the parent ends workers with it), and on Linux SIGTERM
-    from the kernel if the parent dies (PR_SET_PDEATHSIG), so no worker outlives it."""
+    from the kernel if the parent dies (PR_SET_PDEATHSIG), so no worker outlives it. The parent forks
+    inside ``signals_deferred``: the worker starts with both signals held, and takes them only now,
+    under these dispositions — not under the parent's handlers it inherited, which would raise
+    KeyboardInterrupt in the worker and print its traceback."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, set(HELD))
     _Signals.installed = False
     if not sys.platform.startswith("linux"):
         return
@@ -421,7 +425,8 @@ def child_signals(parent: int | None = None) -> None:
 
 @contextmanager
 def signals_deferred():
-    """Hold SIGINT/SIGTERM back while a group of renames completes (main thread only)."""
+    """Hold SIGINT/SIGTERM back while a group of renames completes, or while worker processes are
+    forked (they start with both held, until their ``child_signals``); main thread only."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return

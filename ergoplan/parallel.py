@@ -73,10 +73,17 @@ def run_tasks(tasks: list, workers: int = 1, interrupt=None) -> list:
     if interrupt is not None and interrupt.requested:   # noted already: fork no workers for it
         raise KeyboardInterrupt
     import multiprocessing as mp
+
+    from .io import signals_deferred
     _FORKED = tasks
     try:
-        with mp.get_context("fork").Pool(min(workers, len(tasks)), initializer=_worker_init,
-                                          initargs=(os.getpid(),)) as pool:
+        with ExitStack() as stack:
+            # the workers start with SIGINT/SIGTERM held until their _worker_init (so do the pool's
+            # threads, which fork any replacement); one held here is taken as the block ends, the pool
+            # entered (its exit terminates it)
+            with signals_deferred():
+                pool = stack.enter_context(mp.get_context("fork").Pool(
+                    min(workers, len(tasks)), initializer=_worker_init, initargs=(os.getpid(),)))
             try:
                 pending = pool.map_async(_forked_task, range(len(tasks)), chunksize=1)
                 while not pending.ready():

@@ -319,3 +319,55 @@ def test_sigterm_is_exit_130_and_leaves_nothing(case, tmp_path):
 @pytest.mark.parametrize("case", ["compare", "report", "sweep"])
 def test_ctrl_c_to_the_process_group_is_exit_130_and_leaves_nothing(case, tmp_path):
     _signal_case(tmp_path, case, signal.SIGINT, group=True)
+
+
+def test_a_signal_between_a_workers_fork_and_its_child_signals_waits_for_them():
+    """Each process that forks workers (the look-ahead's pool, the report's runs, the split MPC's
+    groups) forks them with SIGINT/SIGTERM held, and a worker takes them only once ``child_signals``
+    has set its own dispositions. Here that window is made a second wide (``child_signals`` sleeps
+    first) and a Ctrl-C reaches the workers inside it: held, then ignored, so every worker finishes
+    its task with nothing on stderr. Forked with the parent's handlers live, each worker raised
+    KeyboardInterrupt in that window and printed its traceback (and the pool's tasks were lost)."""
+    code = f"""
+import multiprocessing as mp, os, signal, sys, threading, time
+import numpy as np
+import ergoplan.io as io
+real = io.child_signals
+
+def slow(parent=None):
+    time.sleep(1.0)
+    real(parent)
+
+io.child_signals = slow
+import ergoplan.report.runs as runs
+runs.child_signals = slow
+from ergoplan import load_problem
+from ergoplan.density import DensityLedger, Grid
+from ergoplan.motion.mpc.split import SplitMPCMotion, _Workers
+from ergoplan.parallel import run_tasks
+
+def poke():   # a Ctrl-C to the group, as the workers see it: inside their window
+    time.sleep(0.5)
+    for child in mp.active_children():
+        os.kill(child.pid, signal.SIGINT)
+
+def poked(start):
+    threading.Thread(target=poke, daemon=True).start()
+    return start()
+
+print(poked(lambda: sum(pid != os.getpid() for pid in run_tasks([os.getpid, os.getpid], 2))))
+problem = load_problem({str(PAPER)!r})
+spec = runs.make_spec("greedy", "paper", "combined", 1, 20)
+print(poked(lambda: runs.run_all(problem, [spec], sys.argv[1], workers=1)[spec.key].ok))
+grid = Grid.from_problem(problem)
+ledger = DensityLedger(grid, 2, 10)
+workers = poked(lambda: _Workers(SplitMPCMotion(problem, grid, 2, workers=2), ledger, 1))
+time.sleep(1.5)
+print(workers.procs[1].is_alive())
+workers.close()
+"""
+    import tempfile
+    with tempfile.TemporaryDirectory() as runs_dir:
+        done = subprocess.run([sys.executable, "-c", code, runs_dir], capture_output=True, text=True, cwd=ROOT,
+                              timeout=120)
+    assert (done.returncode, done.stdout.split(), done.stderr) == (0, ["2", "True", "True"], "")

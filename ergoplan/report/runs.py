@@ -28,7 +28,7 @@ from ..density import DensityLedger, Grid
 from ..errors import one_line
 from ..options import RunSpec
 from ..problem import Problem
-from ..io import child_signals, write_json_atomic
+from ..io import child_signals, signals_deferred, write_json_atomic
 
 #: The paper's horizon and its Fig. 3 snapshot steps (Section VI).
 PAPER_K = 10_000
@@ -270,8 +270,9 @@ def run_all(problem: Problem, specs, runs_dir: str | Path, *, workers: int | Non
                     continue
                 proc = ctx.Process(target=_worker, args=(problem, spec, str(runs_dir), os.getpid()), daemon=True,
                                    name=f"ergoplan-report-{spec.key}")
-                proc.start()
-                running[proc.sentinel] = (proc, spec, time.monotonic())
+                with signals_deferred():   # held in the worker until its child_signals; here until it is listed
+                    proc.start()
+                    running[proc.sentinel] = (proc, spec, time.monotonic())
             if not running:
                 break
             ready = mp_wait(list(running), timeout=0.5)

@@ -142,6 +142,8 @@ class _Workers:
     def __init__(self, motion: SplitMPCMotion, ledger, count: int):
         import multiprocessing as mp
 
+        from ...io import signals_deferred
+
         ledger.share_deposits()
         ctx = mp.get_context("fork")
         self.conns, self.procs = [None], [None]                  # worker w at index w (0 is this process)
@@ -149,10 +151,11 @@ class _Workers:
             mine, theirs = ctx.Pipe()
             proc = ctx.Process(target=_serve, args=(motion, ledger, theirs, os.getpid()),
                                daemon=True, name="ergoplan-split-mpc")
-            proc.start()
+            with signals_deferred():   # held in the worker until its child_signals; here until it is listed
+                proc.start()
+                self.conns.append(mine)
+                self.procs.append(proc)
             theirs.close()
-            self.conns.append(mine)
-            self.procs.append(proc)
 
     def send(self, ledger, work: dict) -> None:
         """Hand each worker w its groups' (key, positions, in_hole) of this step."""
