@@ -400,18 +400,26 @@ def interrupt_policy():
             signal.signal(s, handler if handler is not None else signal.SIG_DFL)
 
 
+# the main thread as this process knew it: in a child forked from another thread, threading.main_thread()
+# is that thread (the threading module rebinds it after a fork), this object is not
+_MAIN_THREAD = threading.main_thread()
+
+
 def child_signals(parent: int | None = None) -> None:
     """In a worker process this process forked: SIGINT ignored (the parent takes Ctrl-C for the
     group), SIGTERM back to its default (the parent ends workers with it), and on Linux SIGTERM
     from the kernel if the parent dies (PR_SET_PDEATHSIG), so no worker outlives it. The parent forks
     inside ``signals_deferred``: the worker starts with both signals held, and takes them only now,
     under these dispositions — not under the parent's handlers it inherited, which would raise
-    KeyboardInterrupt in the worker and print its traceback."""
+    KeyboardInterrupt in the worker and print its traceback. A worker forked from a thread other than
+    the main one (a pool's worker-handler thread replacing a dead worker) gets no PR_SET_PDEATHSIG: the
+    kernel sends it when the forking *thread* ends, which the handler does at the pool's terminate —
+    the worker would die inside the pool's task-queue lock and that terminate would wait for ever."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
     signal.pthread_sigmask(signal.SIG_UNBLOCK, set(HELD))
     _Signals.installed = False
-    if not sys.platform.startswith("linux"):
+    if not sys.platform.startswith("linux") or threading.current_thread() is not _MAIN_THREAD:
         return
     try:
         import ctypes

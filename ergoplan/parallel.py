@@ -34,6 +34,16 @@ def _forked_task(i: int):
         return _Interrupted()
 
 
+def _death(exitcode: int) -> str:
+    """How a process ended, from its exit code: "died of SIGKILL", "exited with code 1"."""
+    if exitcode < 0:
+        try:
+            return f"died of {signal.Signals(-exitcode).name}"
+        except ValueError:
+            return f"died of signal {-exitcode}"
+    return f"exited with code {exitcode}"
+
+
 def _worker_init(parent: int) -> None:
     # Ctrl-C is the parent's to take; the pool ends workers with SIGTERM, which must kill them
     # quietly (not raise inside a task); and a worker dies with its parent, even by SIGKILL
@@ -66,7 +76,9 @@ def run_tasks(tasks: list, workers: int = 1, interrupt=None) -> list:
     state they read (copy-on-write: nothing is pickled but the results), so the results are the serial
     ones. A Ctrl-C or SIGTERM noted on ``interrupt`` ends the workers and raises KeyboardInterrupt — also
     one noted just before the fork, which the workers inherit and their tasks report; a task's
-    exception is raised here. Workers ignore SIGINT, die of SIGTERM, and die with this process."""
+    exception is raised here, and a worker that dies (the OOM killer's SIGKILL, say) is a RuntimeError
+    within a poll, not a wait for its lost task. Workers ignore SIGINT, die of SIGTERM, and die with this
+    process."""
     global _FORKED
     if workers <= 1 or len(tasks) < 2:
         return [task() for task in tasks]
@@ -84,12 +96,19 @@ def run_tasks(tasks: list, workers: int = 1, interrupt=None) -> list:
             with signals_deferred():
                 pool = stack.enter_context(mp.get_context("fork").Pool(
                     min(workers, len(tasks)), initializer=_worker_init, initargs=(os.getpid(),)))
+            # the pool's own list of its workers (private, no public accessor): until the pool ends a worker
+            # exits only by dying, and the task it held is lost with it — the pool would wait for it for ever
+            started = list(pool._pool)
             try:
                 pending = pool.map_async(_forked_task, range(len(tasks)), chunksize=1)
                 while not pending.ready():
                     pending.wait(0.05)
                     if interrupt is not None and interrupt.requested:
                         raise KeyboardInterrupt
+                    dead = [p.exitcode for p in started if p.exitcode is not None]
+                    if dead and not pending.ready():
+                        raise RuntimeError(f"a worker process of the look-ahead {_death(dead[0])} before its "
+                                           f"simulation ended (out of memory?)")
                 results = pending.get()
                 if any(isinstance(r, _Interrupted) for r in results):
                     raise KeyboardInterrupt

@@ -692,3 +692,34 @@ def test_a_clone_runs_the_same_numbers_as_the_run(tiny_problem):
     assert Vs_a == Vs_c and a.V_sum == c.V_sum == b.V_sum
     assert [v.depart for v in a.tracker.visits] == [v.depart for v in c.tracker.visits]
     assert np.array_equal(a.ledger.deposits, c.ledger.deposits)
+
+
+def test_run_tasks_with_a_worker_killed_is_an_error_not_a_wait_for_ever():
+    """A worker killed mid-task (the OOM killer's SIGKILL) loses its task; the pool replaces the worker
+    but would wait for that task for ever. run_tasks names the death instead, within its poll, and
+    leaves no worker behind — also the replacement, which the pool's worker-handler thread forked (its
+    PR_SET_PDEATHSIG, fired as that thread ended, killed it inside the task-queue lock that the pool's
+    terminate waits for: that terminate hung, 8 times in 9)."""
+    import subprocess
+    import sys
+    import textwrap
+
+    code = textwrap.dedent("""
+        import multiprocessing as mp, os, signal, time
+        from ergoplan.parallel import run_tasks
+
+        def die():
+            os.kill(os.getpid(), signal.SIGKILL)
+
+        for _ in range(3):
+            t0 = time.monotonic()
+            try:
+                run_tasks([die, lambda: time.sleep(60)], 2)
+            except RuntimeError as exc:
+                print(exc)
+            print(time.monotonic() - t0 < 10, mp.active_children())
+    """)
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0 and done.stderr == "", done.stderr
+    assert done.stdout.splitlines() == 3 * ["a worker process of the look-ahead died of SIGKILL before its "
+                                            "simulation ended (out of memory?)", "True []"]
