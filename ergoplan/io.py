@@ -405,6 +405,12 @@ def interrupt_policy():
 _MAIN_THREAD = threading.main_thread()
 
 
+def forked_off_main_thread() -> bool:
+    """Whether this process runs in a thread other than its first process's main thread: a child that
+    another thread forked (a pool's worker-handler thread replacing a dead worker)."""
+    return threading.current_thread() is not _MAIN_THREAD
+
+
 def child_signals(parent: int | None = None) -> None:
     """In a worker process this process forked: SIGINT ignored (the parent takes Ctrl-C for the
     group), SIGTERM back to its default (the parent ends workers with it), and on Linux SIGTERM
@@ -419,7 +425,7 @@ def child_signals(parent: int | None = None) -> None:
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
     signal.pthread_sigmask(signal.SIG_UNBLOCK, set(HELD))
     _Signals.installed = False
-    if not sys.platform.startswith("linux") or threading.current_thread() is not _MAIN_THREAD:
+    if not sys.platform.startswith("linux") or forked_off_main_thread():
         return
     try:
         import ctypes

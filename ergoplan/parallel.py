@@ -11,6 +11,7 @@ import logging
 import os
 import signal
 import threading
+import time
 import uuid
 from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass
@@ -47,8 +48,15 @@ def _death(exitcode: int) -> str:
 def _worker_init(parent: int) -> None:
     # Ctrl-C is the parent's to take; the pool ends workers with SIGTERM, which must kill them
     # quietly (not raise inside a task); and a worker dies with its parent, even by SIGKILL
-    from .io import child_signals
+    from .io import child_signals, forked_off_main_thread
     child_signals(parent)
+    if forked_off_main_thread():
+        # forked by the pool's worker-handler thread to replace a worker that died: run_tasks ends the
+        # pool as it sees the death, so this one takes no task (nor the task queue's lock) and only waits
+        # for the pool's SIGTERM — or for its parent's death, which sends it no signal (see child_signals)
+        while os.getppid() == parent:
+            time.sleep(0.1)
+        os._exit(0)
 
 
 def _cores() -> int:
