@@ -321,7 +321,7 @@ def test_ctrl_c_to_the_process_group_is_exit_130_and_leaves_nothing(case, tmp_pa
     _signal_case(tmp_path, case, signal.SIGINT, group=True)
 
 
-def test_a_signal_between_a_workers_fork_and_its_child_signals_waits_for_them():
+def test_a_signal_between_a_workers_fork_and_its_child_signals_waits_for_them(tmp_path):
     """Each process that forks workers (the look-ahead's pool, the report's runs, the split MPC's
     groups) forks them with SIGINT/SIGTERM held, and a worker takes them only once ``child_signals``
     has set its own dispositions. Here that window is made a second wide (``child_signals`` sleeps
@@ -366,8 +366,6 @@ time.sleep(1.5)
 print(workers.procs[1].is_alive())
 workers.close()
 """
-    import tempfile
-    with tempfile.TemporaryDirectory() as runs_dir:
-        done = subprocess.run([sys.executable, "-c", code, runs_dir], capture_output=True, text=True, cwd=ROOT,
-                              timeout=120)
+    done = subprocess.run([sys.executable, "-c", code, str(tmp_path)], capture_output=True, text=True, cwd=ROOT,
+                          timeout=120)
     assert (done.returncode, done.stdout.split(), done.stderr) == (0, ["2", "True", "True"], "")

@@ -607,8 +607,6 @@ def test_run_tasks_interrupt_noted_before_the_fork_is_one_keyboard_interrupt_wit
     'interrupted'; CI caught it once in ``compare``). Now the parent raises the one KeyboardInterrupt,
     both when it sees the flag before forking and when only the tasks see it (``Inherited``: False in
     the parent, True in the workers — before, their tasks were lost with them and the run hung)."""
-    import subprocess
-    import sys
     import textwrap
 
     code = textwrap.dedent("""
@@ -638,6 +636,7 @@ def test_run_tasks_interrupt_noted_before_the_fork_is_one_keyboard_interrupt_wit
     """)
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert (done.returncode, done.stdout.split(), done.stderr) == (0, ["interrupted", "interrupted"], "")
+
 
 def test_rollout_off_follows_the_plan_and_a_stateful_motion_is_not_cloned(tiny_problem):
     from ergoplan.density import DensityLedger, Grid
@@ -699,7 +698,7 @@ def test_run_tasks_with_a_worker_killed_is_an_error_not_a_wait_for_ever():
     but would wait for that task for ever. run_tasks names the death instead, within its poll, and
     leaves no worker behind — also the replacement, which the pool's worker-handler thread forked (its
     PR_SET_PDEATHSIG, fired as that thread ended, killed it inside the task-queue lock that the pool's
-    terminate waits for: that terminate hung, 8 times in 9)."""
+    terminate waits for: that terminate hung, 5 times in 5)."""
     import textwrap
 
     code = textwrap.dedent("""
