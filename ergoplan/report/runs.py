@@ -49,7 +49,7 @@ def run_cost(spec: RunSpec) -> float:
     if spec.schedule == "planned" and spec.motion == "paper":
         base = 50.0   # the look-ahead simulates the rest of the run many times
     if spec.split and spec.motion == "mpc":
-        base = 140.0  # one MPC per hole's group: split N = 3 took 111 s in the report, the whole team's 78-86 s
+        base = 140.0  # one MPC per hole's group: a split team's MPC run is longer than the whole team's
     return base * spec.agents * spec.steps
 
 
@@ -98,7 +98,7 @@ METHODS = {spec.method: spec for spec in (
 
 #: The split-team series of Fig. 4 (``split``): label → (schedule, motion, mode, split). Greedy split with the
 #: paper's law against Fig. 4's own whole-team greedy runs, and planned split + MPC. (Greedy split + MPC,
-#: another ~450 s of runs, is left to ``ergoplan run``: with it ``make report`` would take 12 minutes.)
+#: four more MPC runs, is left to ``ergoplan run``: with it ``make report`` would pass its 10 minutes.)
 SPLIT_SERIES = (("greedy, whole team (paper law)", ("greedy", "paper", None, False)),
                 ("greedy split (paper law)", ("greedy", "paper", None, True)),
                 ("planned theorem1 split + MPC", ("planned", "mpc", "theorem1", True)))
@@ -230,7 +230,7 @@ def run_order(spec: RunSpec) -> tuple:
     """The long runs longest first — the planned look-ahead runs of the paper's laws (minutes each; the
     schedule pages need them), then the MPC runs by ``run_cost`` — and the quick runs (``is_quick``) last:
     a run of seconds going alone at the end leaves the other worker idle for seconds, not the minute of
-    an MPC run (``make report``: split + MPC N = 1, 44 s, ran alone after the rest had finished). The
+    an MPC run. The
     budget for all runs never cuts a quick run (``run_all``), so Figs. 3-4 are there whatever it cuts."""
     return (2 if is_quick(spec) else int(spec.motion == "mpc"), -run_cost(spec))
 

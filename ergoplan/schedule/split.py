@@ -253,10 +253,9 @@ class PlannedSplitSchedule:
     With a motion that keeps no state (the paper's laws) the look-ahead (``split_rollout``) then decides,
     by simulating a window ahead, whether the plan's moves are made now or held a while.
 
-    ``hysteresis`` 0.5, measured with the MPC on the paper scenario (planned split + MPC, N = 5 / 8:
-    400.1 / 434.7 at 2.0, 402.8 / 407.5 at 1.0, 412.3 / 405.7 at 0.5): a narrow band costs a floater more
-    transits and pays where four holes float; the region-mass model, which fills a hole perfectly, prefers
-    2.0."""
+    ``hysteresis`` 0.5 (chosen with the MPC on the paper scenario, the README's measured figures): a narrow
+    band costs a floater more transits and pays where four holes float; the region-mass model, which fills
+    a hole perfectly, prefers a wider one."""
 
     name = "planned"
     split = True

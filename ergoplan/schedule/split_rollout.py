@@ -35,9 +35,8 @@ class SplitLookAheadSettings:
     processes (None: one per core; serial where forking is unsafe, see ``parallel.fork_workers``) — the
     same numbers either way.
 
-    W = 4,000 and d = 30 / 80 / 200 / 400, measured on the paper scenario (planned split, paper's law,
-    ΣV for N = 2 / 3 / 5 / 8): 3,929.1 / 4,234.7 / 4,482.9 / 4,253.8; a prototype with W = 2,000 gave
-    4,293.6 / 4,143.6 / 4,465.6 / 4,303.8, and W to the horizon N = 5 4,520.7 (more in the README)."""
+    The defaults W = 4,000 and d = 30 / 80 / 200 / 400 were chosen on the paper scenario against a shorter
+    window and one to the horizon (the README's measured figures)."""
 
     rollout: bool = True
     rollout_window: int = 4000

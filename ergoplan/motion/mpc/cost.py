@@ -373,7 +373,7 @@ def cost_window(ledger, hole: int, half_cells: tuple[int, int], models: LocalMod
     """The first-order map (sign φ ∗ N(0, Σ^R), shallow deficits counted +1: step 2 of ``docs/mpc.md``)
     and W on the cell centres around ``hole`` (1-based), by convolution, for deposits landing at
     ``count`` (default M + N). For the benchmark's deficit-seeking motion."""
-    from scipy.signal import fftconvolve          # here: importing scipy.signal takes ~1.3 s
+    from scipy.signal import fftconvolve          # here: importing scipy.signal is slow
     count = ledger.M + ledger.n_agents if count is None else float(count)
     g = ledger.grid
     nx, ny = g.shape

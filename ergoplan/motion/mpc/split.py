@@ -11,8 +11,7 @@ warm starts and solver memory cannot move), placed when it first appears on the 
 fewest agents to steer that step. A worker reads the ledger's deposits where this process makes them
 (``DensityLedger.share_deposits``: S in shared memory, no copy per step) and writes only its own groups'
 state, so the positions are the serial ones whatever the placement. (Two threads were tried first: the
-Python around the solves holds the GIL, and on a 3,000-step eight-agent run two processes took 11 % less
-time than two threads.)"""
+Python around the solves holds the GIL, and two processes were faster; the README's measured figures.)"""
 from __future__ import annotations
 
 import os
