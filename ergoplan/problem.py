@@ -83,6 +83,10 @@ class _Checker:
         (a, b), (c, d) = m
         if abs(b - c) > 1e-12 * max(1.0, abs(b), abs(c)):
             raise self.fail(name, f"found off-diagonal {_fmt(b)} != {_fmt(c)}, expected a symmetric matrix")
+        if not math.isfinite(a * d - b * c):
+            size = _fmt(max(abs(a), abs(b), abs(d)))
+            raise self.fail(name, f"found a determinant beyond float64 (entries up to {size}), expected a "
+                                  "covariance of finite size (grid units²)")
         if not (a > 0 and a * d - b * c > 0):
             raise self.fail(name, f"found eigenvalues {_eig(a, b, d)}, expected a positive-definite matrix")
         return ((a, b), (b, d))

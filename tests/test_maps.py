@@ -4,6 +4,7 @@ shortest path around a wall."""
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -161,13 +162,27 @@ def _error(fn, *args, **kw) -> ProblemError:
     (lambda p: np.save(p, np.array([[1.0, np.nan]])), "NaN"),
     (lambda p: np.save(p, np.array([[1.0, np.inf]])), "NaN/inf"),
     (lambda p: np.save(p, np.zeros((3, 3))), "all zero"),
+    (lambda p: np.save(p, np.full((3, 3), np.finfo(float).max)), "sum overflows"),   # each finite, their sum not
 ])
+@pytest.mark.filterwarnings("error")   # no numpy warning before the one line
 def test_bad_raster_files(tmp_path, make, needle):
     path = tmp_path / "m.npy"
     make(path)
     err = _error(read_raster, path, source="sar.toml")
     assert err.field == "reference.file" and err.source == "sar.toml"
     assert needle in err.message
+
+
+@pytest.mark.parametrize("name,raw,needle", [
+    ("m.csv", b"", "at least one row"),                                 # numpy's loadtxt warns "no data"
+    ("m.tif", b"II*\x00garbage", "could not read"),                   # a TIFF header, then bytes Pillow warns of
+])
+def test_a_decoders_warning_is_not_printed_before_the_error(tmp_path, name, raw, needle):
+    (tmp_path / name).write_bytes(raw)
+    with warnings.catch_warnings(record=True) as shown:   # recorded, not raised: a raised one would be "could not read"
+        warnings.simplefilter("always")
+        assert needle in _error(read_raster, tmp_path / name, source="sar.toml").message
+    assert [str(w.message) for w in shown] == []
 
 
 def test_bad_suffix_and_caps(tmp_path):
@@ -187,6 +202,28 @@ def test_aspect_mismatch_names_both_aspects():
     resample(np.ones((10, 11)), (0, 0), (100, 100), (10, 10))
     # within 1 %: accepted
     resample(np.ones((200, 201)), (0, 0), (100, 100), (10, 10))
+
+
+def test_a_blur_wider_than_the_grid_is_uniform_and_quick():
+    # oracle: with σ ≫ the grid every cell's blur weight over the grid is the same (to (n/σ)²), so ρ* is
+    # uniform; σ = 1e300 (σ² overflows) is exactly flat. Scipy's kernel would reach 4σ cells: 4·10⁶ taps.
+    raster = np.zeros((40, 40))
+    raster[3, 30] = 1.0
+    for sigma in (1e6, 1e300):
+        rho = resample(raster, (0, 0), (40, 40), (40, 40), smooth=sigma)
+        np.testing.assert_allclose(rho, 1.0 / 1600, rtol=1e-8)
+
+
+def test_a_blur_cut_at_the_grid_keeps_the_full_kernels_result():
+    # with mode "constant" a tap beyond n − 1 cells meets only zeros: σ = 30 cells on 20 cells (scipy's
+    # kernel 120 taps each way, cut to 19) is scipy's own uncut blur, renormalised
+    from scipy.ndimage import gaussian_filter
+
+    rng = np.random.default_rng(5)
+    raster = rng.uniform(size=(20, 20))
+    rho = resample(raster, (0, 0), (20, 20), (20, 20), smooth=30.0)
+    full = gaussian_filter(raster[::-1, :].T, sigma=30.0, mode="constant", cval=0.0)
+    np.testing.assert_allclose(rho, full / full.sum(), rtol=1e-12)
 
 
 def test_bad_smooth():

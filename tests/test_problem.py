@@ -49,7 +49,10 @@ def test_frozen(tiny_problem):
     (("resolution = 1.0", "resolution = 1.0\ncolour = 3"), "domain.colour"),
     (("upper = [60.0, 40.0]", "upper = [-60.0, 40.0]"), "domain.upper[0]"),
     (("steps = 400", "steps = -4"), "run.steps"),
+    (("cov = [[9.0, 2.0], [2.0, 6.0]]", "cov = [[1e300, 0.0], [0.0, 1e300]]"), "components[1].cov"),   # det = inf
+    (("cov = [[9.0, 2.0], [2.0, 6.0]]", "cov = [[1e300, 1e300], [1e300, 1e300]]"), "components[1].cov"),
 ])
+@pytest.mark.filterwarnings("error")   # and no numpy warning before the one line
 def test_bad_fields_are_named(tiny_toml, edit, field):
     old, new = edit
     assert old in tiny_toml

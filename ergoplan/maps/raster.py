@@ -11,6 +11,7 @@ mass / grid unit², normalised so that Σ ρ*·dA = 1 (DESIGN.md's discretisatio
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -75,14 +76,16 @@ def read_raster(path, *, source: str | None = None, field: str = "reference.file
 
     extent = None
     try:
-        if suffix == ".npy":
-            values = _read_npy(path, fail, max_cells)
-        elif suffix == ".csv":
-            values = _read_csv(path, fail, max_cells)
-        elif suffix in (".tif", ".tiff") and _rasterio() is not None:
-            values, extent = _read_geotiff(path, fail, max_cells)
-        else:
-            values = _read_image(path, fail, max_cells)
+        with warnings.catch_warnings():   # a decoder's warnings (empty CSV, corrupt EXIF): its error, or ours, says it
+            warnings.simplefilter("ignore")
+            if suffix == ".npy":
+                values = _read_npy(path, fail, max_cells)
+            elif suffix == ".csv":
+                values = _read_csv(path, fail, max_cells)
+            elif suffix in (".tif", ".tiff") and _rasterio() is not None:
+                values, extent = _read_geotiff(path, fail, max_cells)
+            else:
+                values = _read_image(path, fail, max_cells)
     except ProblemError:
         raise
     except Exception as exc:  # any decoder failure is an unreadable file, said on one line
@@ -218,6 +221,11 @@ def validate_values(values, source: str, field: str = "reference.file", name: st
                    f"column {c}), expected values >= 0")
     if not arr.any():
         raise fail(f"found {name} all zero, expected some cells > 0 (the priority map)")
+    with np.errstate(over="ignore"):
+        total = float(arr.sum())
+    if not math.isfinite(total):
+        raise fail(f"found values in {name} whose sum overflows float64 (max {arr.max():.6g}), expected a map "
+                   f"with a finite total (only its shape matters: divide it by its maximum)")
     arr = np.array(arr, dtype=float, copy=True) if arr is values else arr
     arr.setflags(write=False)
     return arr
@@ -331,8 +339,11 @@ def resample(raster, lower, upper, shape, *, smooth: float = 0.0, extent=None,
     if smooth:
         if not (math.isfinite(smooth) and smooth > 0):
             raise ProblemError(source, "reference.smooth", f"found {smooth!r}, expected a number >= 0 (world units)")
-        sigma = (smooth * nx / (hi[0] - lo[0]), smooth * ny / (hi[1] - lo[1]))   # cells per axis
-        mass = gaussian_filter(mass, sigma=sigma, mode="constant", cval=0.0)
+        sigma = (float(smooth * nx / (hi[0] - lo[0])), float(smooth * ny / (hi[1] - lo[1])))   # cells per axis
+        # scipy's kernel reaches 4σ; with mode "constant" its taps beyond n − 1 cells meet only zeros, so a
+        # wider blur is cut there (the renormalisation below absorbs its kernel's own normalisation)
+        radius = [min(int(4.0 * s + 0.5), n - 1) for s, n in zip(sigma, (nx, ny))]
+        mass = gaussian_filter(mass, sigma=sigma, mode="constant", cval=0.0, radius=radius)
         np.maximum(mass, 0.0, out=mass)
     total = float(mass.sum())
     if not total > 0:
