@@ -32,6 +32,10 @@ RESOLUTION_TOLERANCE = 1e-9
 #: agents.v_max at most this many domain diagonals: a step is clipped to the domain, so no speed above
 #: one diagonal moves differently, and far above it a step's arithmetic (v_max²) overflows.
 MAX_V_MAX_DIAGONALS = 1000.0
+#: agents.v_max at least this share of the domain diagonal: a crossing within a million steps. A transit
+#: round no-go zones is walked step by step (the planner's transit times, the motion's waypoints), and
+#: below an ulp of the distance a step stops moving in floating point.
+MIN_V_MAX_DIAGONALS = 1e-6
 
 
 # ---------------------------------------------------------------------------------------------
@@ -491,6 +495,9 @@ def problem_from_dict(doc: dict, source: str = "<dict>", *, max_cells: int = MAX
     if not (v_max <= MAX_V_MAX_DIAGONALS * diagonal and math.isfinite(v_max * v_max)):
         raise ck.fail("agents.v_max", f"found {_fmt(v_max)}, expected at most {MAX_V_MAX_DIAGONALS:g} x the "
                                       f"domain diagonal {_fmt(diagonal)} (a step is clipped to the domain)")
+    if not v_max >= MIN_V_MAX_DIAGONALS * diagonal:
+        raise ck.fail("agents.v_max", f"found {_fmt(v_max)}, expected at least {MIN_V_MAX_DIAGONALS:g} x the "
+                                      f"domain diagonal {_fmt(diagonal)} (a crossing within a million steps)")
     mass_cov = ck.spd(a.get("mass_cov", [[3.0, 0.0], [0.0, 3.0]]), "agents.mass_cov")
     team = None
     if "team" in a:

@@ -95,3 +95,38 @@ def tiny_grid():
 def test_unknown_law_is_refused(grid):
     with pytest.raises(ValueError, match="law"):
         PaperMotion(grid, 1.0, "teleport")
+
+
+SHAVE_SCRIPT = """
+import types
+import numpy as np
+from ergoplan.maps.zones import TransitGuide
+from ergoplan.motion.mpc.motion import MPCMotion
+from ergoplan.motion.paper import paper_step
+
+# v_max = 422.6 ulps of x = 100: a step of v_max along x lands 423 ulps on, 1e-3 of v_max too far, which
+# shaves of 1e-15 (the MPC's 1e-12) of the step at a time take ~1e12 (1e9) tries to undo
+v = 422.6 * float(np.spacing(100.0))
+p = np.array([[100.0, 100.0]])
+out = np.empty((1, 2))
+paper_step(np.zeros(4), np.zeros(4), 1.0, p, np.array([False]), np.array([200.0, 100.0]),
+           np.zeros(0, dtype=np.int64), 2, v, 0.0, 0.0, 400.0, 400.0, 1.0, 2, 2, out)
+ns = types.SimpleNamespace(grid=types.SimpleNamespace(lower=np.zeros(2), upper=np.full(2, 400.0)), v_max=v,
+                           clipped=0)
+mpc = MPCMotion._guard(ns, p, p + np.array([[1.01 * v, 0.0]]))
+zone = TransitGuide._within_v_max(types.SimpleNamespace(v_max=v), p[0], p[0] + np.array([v, 0.0]))
+print(*(float(np.hypot(*(q - p[0])) / v) for q in (out[0], mpc[0], zone)))
+"""
+
+
+def test_a_step_of_a_tiny_v_max_is_shortened_within_it_and_quickly():
+    # each guard shortens a step whose rounding lands past v_max; where an ulp of the position is a large
+    # share of v_max, fixed 1e-15 shaves would take hours (found as a greedy run of 50 steps taking minutes
+    # at v_max 1e-8). Oracle: every move ≤ v_max, and not shortened by much more than those ulps.
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, "-c", SHAVE_SCRIPT], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    ratios = [float(r) for r in done.stdout.split()]
+    assert len(ratios) == 3 and all(0.99 < r <= 1.0 for r in ratios), ratios

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..motion.paper import SHAVES_BEFORE_DOUBLING
 from .nogo import FreeSpace, NoGo, check_nogo, check_starts_free, string_pull, waypoints
 
 
@@ -369,9 +370,13 @@ class TransitGuide:
             ex, ey = ox - px, oy - py
             return max(math.hypot(ex, ey), math.sqrt(ex * ex + ey * ey))
 
+        shave, shaves = 1e-15, 0
         while length(ox, oy) > self.v_max:
-            dx, dy = dx * (1.0 - 1e-15), dy * (1.0 - 1e-15)
+            dx, dy = dx * (1.0 - shave), dy * (1.0 - shave)
             ox, oy = px + dx, py + dy
+            shaves += 1
+            if shaves >= SHAVES_BEFORE_DOUBLING:   # an ulp of p may be a large share of a tiny v_max
+                shave = min(2.0 * shave, 0.5)
         return np.array((ox, oy))
 
 

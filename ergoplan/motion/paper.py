@@ -20,6 +20,8 @@ from numba import njit
 from ..density.kernels import deposit_step, grad_phi_at, nearest_deficit, value_at
 
 LAWS = {"nearest": 0, "gradient": 1, "combined": 2}
+#: Shaves of a step's last rounding excess at a fixed relative size before the size doubles each time.
+SHAVES_BEFORE_DOUBLING = 16
 LAW_NEAREST, LAW_GRADIENT, LAW_COMBINED = 0, 1, 2
 
 
@@ -69,9 +71,15 @@ def paper_step(S, rs, M, positions, in_hole, target_mean, cells, law, v_max,
                 sx, sy = sx * v_max / norm, sy * v_max / norm
         ox, oy = min(max(px + sx, lx), ux), min(max(py + sy, ly), uy)
         # p + s rounds to the nearest float: the move made may exceed v_max by an ulp; shorten it until not
+        # (by 1e-15 at a time, SHAVES_BEFORE_DOUBLING times, then doubling: an ulp of p may be a large share
+        # of a tiny v_max)
+        shave, shaves = 1e-15, 0
         while math.sqrt((ox - px) * (ox - px) + (oy - py) * (oy - py)) > v_max:
-            sx, sy = sx * (1.0 - 1e-15), sy * (1.0 - 1e-15)
+            sx, sy = sx * (1.0 - shave), sy * (1.0 - shave)
             ox, oy = min(max(px + sx, lx), ux), min(max(py + sy, ly), uy)
+            shaves += 1
+            if shaves >= SHAVES_BEFORE_DOUBLING:
+                shave = min(2.0 * shave, 0.5)
         out[j, 0] = ox
         out[j, 1] = oy
     return out

@@ -14,7 +14,7 @@ import time
 
 import numpy as np
 
-from ..paper import PaperMotion
+from ..paper import SHAVES_BEFORE_DOUBLING, PaperMotion
 from .config import MPCConfig
 from .cost import LocalModels
 from .nlp import TeamNLP, ZonePieces, zone_planes
@@ -193,9 +193,13 @@ class MPCMotion:
             self.clipped += int(over.sum())
             step[over] *= (self.v_max / norm[over])[:, None]
             new = x0 + step
+            shave, shaves = 1e-12, 0
             while np.any(np.linalg.norm(new - x0, axis=1) > self.v_max):   # rounding: shave a hair
-                step *= 1.0 - 1e-12
+                step *= 1.0 - shave
                 new = x0 + step
+                shaves += 1
+                if shaves >= SHAVES_BEFORE_DOUBLING:   # an ulp of x0 may be a large share of a tiny v_max
+                    shave = min(2.0 * shave, 0.5)
         return new
 
     def _initial_guess(self, nlp: TeamNLP, ledger, x0, mean, radius, in_hole, target):
