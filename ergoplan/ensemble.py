@@ -45,6 +45,9 @@ MIN_FREE_SHARE = 1e-3
 BATCH = 1024
 JITTER_BATCH = 64
 MAX_TRIES_PER_START = 16 * BATCH
+#: At most this many start sets: each is a run of every method (a day of two cores at a second a run), and
+#: the sets are drawn, and the rows kept, before the first run.
+MAX_START_SETS = 100_000
 
 INTERVAL = "t-interval of the mean"
 RATIO_INTERVAL = "bootstrap CI of the mean paired ratio (BCa; percentile when BCa is degenerate)"
@@ -90,6 +93,8 @@ def draw_start_sets(region: StartRegion, n_agents: int, count: int, seed: int, *
     """
     source = region.source
     count = _integer("--ensemble", count, 1)
+    if count > MAX_START_SETS:
+        raise FlagError("--ensemble", f"found {count}, expected at most {MAX_START_SETS:,} start sets")
     n_agents = _integer("--agents", n_agents, 1)
     seed = _integer("--seed", seed, 0)
     if kind not in KINDS:

@@ -145,6 +145,9 @@ def test_bad_flags_and_fields(region):
     with pytest.raises(FlagError) as e:
         draw_start_sets(region, 2, 0, 0)
     assert e.value.flag == "--ensemble" and str(e.value) == "--ensemble: found 0, expected an integer ≥ 1"
+    with pytest.raises(FlagError) as e:   # refused before any set is drawn (10⁸ took hours to draw)
+        draw_start_sets(region, 2, 10 ** 8, 0)
+    assert str(e.value) == "--ensemble: found 100000000, expected at most 100,000 start sets"
     with pytest.raises(FlagError) as e:
         draw_start_sets(region, 2, 3, -1)
     assert e.value.flag == "--seed"
