@@ -458,3 +458,22 @@ def test_paper_scenario_planned_mpc_reaches_the_issue_numbers(paper_problem):
     assert s["max_step"] <= paper_problem.agents.v_max
     assert s["V_integral"] <= 2500.0
     assert s["V_final"] <= 0.15
+
+
+@pytest.mark.parametrize("split", [False, True])
+def test_an_mpc_run_of_transit_steps_only_writes_its_solve_times_as_null(tmp_path, split):
+    # two steps from fig2's starts reach no hole: no NLP is solved, and the median of no solve time was a
+    # NaN that summary.json (strict JSON) refused — the run failed as an internal error
+    import json
+    from pathlib import Path
+
+    from ergoplan.problem import load_problem
+    from ergoplan.trace import write_run
+
+    problem = load_problem(Path(__file__).resolve().parents[1] / "problems" / "fig2_3holes.toml")
+    trace = simulate(problem, motion="mpc", steps=2, split=split, progress=False,
+                     schedule="planned" if split else "greedy")
+    assert trace.extra.get("mpc_solves", 0) == 0
+    write_run(trace, tmp_path / "run")
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary.get("mpc_solve_ms_median") is None and summary.get("mpc_solve_ms_p95") is None

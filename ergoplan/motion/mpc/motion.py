@@ -139,8 +139,9 @@ class MPCMotion:
         return self._guard(x0, self.fallback.step(ledger, x0, in_hole, target))
 
     def stats(self) -> dict:
-        ms = np.array(self.solve_ms) if self.solve_ms else np.array([np.nan])
-        out = {"mpc_solve_ms_median": float(np.median(ms)), "mpc_solve_ms_p95": float(np.percentile(ms, 95)),
+        ms = np.array(self.solve_ms)   # no solve at all (a run of transit steps only): null in summary.json
+        out = {"mpc_solve_ms_median": float(np.median(ms)) if ms.size else None,
+               "mpc_solve_ms_p95": float(np.percentile(ms, 95)) if ms.size else None,
                "mpc_fallbacks": self.fallbacks, "mpc_builds": self.builds, "mpc_solves": self.solves,
                "mpc_resolves": self.resolves,
                "mpc_transit_steps": self.transit_steps, "mpc_guess_shifted": self.guesses[0],

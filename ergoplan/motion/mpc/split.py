@@ -99,9 +99,9 @@ class SplitMPCMotion:
             return {"mpc_groups": 0}
         parts = [figures[key] for key in sorted(figures)]
         out = {"mpc_groups": len(parts)}
-        ms = np.concatenate([np.array(p["solve_ms"]) for p in parts if p["solve_ms"]] or [np.array([np.nan])])
-        out["mpc_solve_ms_median"] = float(np.median(ms))
-        out["mpc_solve_ms_p95"] = float(np.percentile(ms, 95))
+        ms = np.concatenate([np.array(p["solve_ms"]) for p in parts if p["solve_ms"]] or [np.zeros(0)])
+        out["mpc_solve_ms_median"] = float(np.median(ms)) if ms.size else None   # no solve: null
+        out["mpc_solve_ms_p95"] = float(np.percentile(ms, 95)) if ms.size else None
         for name in _COUNTS:
             out[f"mpc_{name}"] = int(sum(p[name] for p in parts))
         statuses: dict[str, int] = {}
