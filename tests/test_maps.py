@@ -461,3 +461,10 @@ def test_check_nogo_errors():
     assert err.field == "nogo" and "every cell" in err.message
     err = _error(check_nogo, space, [above], [(5, 18), (5, 11)], zones, source="p.toml")
     assert err.field == "agents.start[2]"
+    # a start below the wall with the hole above it: the hole is reached from start 1, not from start 2
+    err = _error(check_nogo, space, [above], [(5, 18), (5, 2)], zones, source="p.toml")
+    assert err.field == "agents.start[2]" and "cut off from hole 1" in err.message
+    below = np.zeros((20, 20), dtype=bool)
+    below[5, 3] = True
+    err = _error(check_nogo, space, [above, below], [(5, 18)], zones, source="p.toml")
+    assert err.field == "nogo" and "hole 2 cut off from every start" in err.message

@@ -247,11 +247,12 @@ def test_mpc_plans_its_own_steps_round_a_zone(tmp_path, monkeypatch):
     no clip): its transit cost pulls it straight at the hole, yet none of its own steps meets the wall
     — and without the half-planes (zone slots 0) the same run steps into it, so the constraints, not
     luck, keep it out."""
-    problem = _small(tmp_path, hx=55.0, wall=[[36.0, 0.0], [44.0, 0.0], [44.0, 80.0], [36.0, 80.0]])
+    wall = [[36.0, 0.0], [44.0, 0.0], [44.0, 76.0], [36.0, 76.0]]   # the way round it, over the top, is long
+    problem = _small(tmp_path, hx=55.0, wall=wall)
     steps, grid = _mpc_walk(problem, 12, [[30.0, 40.0]], 1)
     p0 = np.array([s[0][0] for s in steps])
     p1 = np.array([s[1][0] for s in steps])
-    assert (clearance(p0, p1, [[36.0, 0.0], [44.0, 0.0], [44.0, 80.0], [36.0, 80.0]]) > 0).all()
+    assert (clearance(p0, p1, wall) > 0).all()
     assert p1[-1, 0] > 35.0                            # it went up to the wall, not off elsewhere
     monkeypatch.setattr(mpc_motion, "_ZONE_SLOTS", 0)
     free, _ = _mpc_walk(problem, 12, [[30.0, 40.0]], 1)

@@ -620,7 +620,8 @@ def check_starts_free(starts: np.ndarray, inside: np.ndarray, source: str) -> No
 def check_nogo(space: FreeSpace, hole_masks, starts, nogo: NoGo | None = None, source: str = "",
                field: str = "nogo") -> None:
     """ProblemError if a start lies in a zone (``agents.start[j]``), a zone covers every cell of a hole,
-    or a hole cannot be reached from any start (``field``)."""
+    a hole cannot be reached from any start (``field``), or a start cannot reach every hole
+    (``agents.start[j]``: the team visits every hole, and the planner's transit times must be finite)."""
     starts = np.asarray(starts, dtype=float).reshape(-1, 2)
     if nogo is not None and len(nogo):
         check_starts_free(starts, nogo.contains(starts), source)
@@ -629,6 +630,12 @@ def check_nogo(space: FreeSpace, hole_masks, starts, nogo: NoGo | None = None, s
         if not (mask & ~space.fine_blocked).any():
             raise ProblemError(source, field, f"found the no-go zones covering every cell of hole {i} "
                                               f"({int(mask.sum())} cells), expected part of it free")
-        if not any(space.reachable(s, mask, key=("hole", i)) for s in starts):
+        reach = [space.reachable(s, mask, key=("hole", i)) for s in starts]
+        if not any(reach):
             raise ProblemError(source, field, f"found hole {i} cut off from every start by the no-go zones, "
                                               f"expected a free path from at least one start")
+        if not all(reach):
+            j = reach.index(False)
+            raise ProblemError(source, f"agents.start[{j + 1}]",
+                               f"found the start ({starts[j, 0]:g}, {starts[j, 1]:g}) cut off from hole {i} by the "
+                               f"no-go zones, expected a free path to every hole (the team visits them all)")
