@@ -398,6 +398,8 @@ def main(argv: list[str] | None = None) -> int:
             if unknown:
                 raise FlagError(_clip(unknown[0]), f"unknown for 'ergoplan {args.command}' "
                                                    f"(see ergoplan {args.command} --help)")
+            if getattr(args, "out", None) is not None and not args.out.strip():   # not ".", the folder it is in
+                raise FlagError("--out", "found an empty path, expected a file or folder path")
             return COMMANDS[args.command](args)
     except KeyboardInterrupt:
         return _interrupted()

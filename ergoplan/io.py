@@ -74,9 +74,9 @@ def check_writable(path: str | Path, *, folder: bool, flag: str = "--out", names
     writable; ``names`` are the entries the command will replace inside it, each nothing or a regular file.
     In both cases the nearest existing ancestor must be a writable folder (missing ones are created later).
     """
-    path = Path(path)
-    if not str(path):
+    if not str(path).strip():   # before Path(): Path("") is "."
         raise FlagError(flag, "found an empty path, expected a file or folder path")
+    path = Path(path)
     st = _lstat(path)
     want = "a folder path" if folder else "a file path"
     if st is not None:

@@ -107,6 +107,26 @@ def test_a_bad_out_is_refused_before_any_work(command, probe, tmp_path, problem_
     assert os.path.exists("/dev/null") and stat.S_ISCHR(os.stat("/dev/null").st_mode)
 
 
+@pytest.mark.parametrize("command", WRITERS)
+def test_an_empty_out_is_refused_and_writes_nothing_where_it_runs(command, tmp_path, problem_file):
+    # Path("") is ".": an empty --out wrote run's three files into the folder the command ran in
+    problem = problem_file(steps=20)
+    head, _ = COMMANDS[command]
+    argv = [a.format(p=inputs(tmp_path, command, problem, 20), k=20) for a in head] + ["--out", ""]
+    work = tmp_path / "cwd"
+    work.mkdir()
+    r = subprocess.run([sys.executable, "-m", "ergoplan", *argv], capture_output=True, text=True, cwd=work,
+                       timeout=120, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert_one_line_error(r.returncode, r.stderr, "--out")
+    assert list(work.iterdir()) == []
+
+
+def test_a_report_goes_to_a_pdf_path(tmp_path, problem_file):
+    r = ergoplan("report", problem_file(steps=20), "--steps", 20, "--out", tmp_path / "r.txt", timeout=60)
+    assert_one_line_error(r.returncode, r.stderr, "--out")
+    assert "ending in .pdf" in r.stderr and list(tmp_path.glob("r*")) == []
+
+
 @pytest.mark.parametrize("command", [c for c in WRITERS if COMMANDS[c][1] != "folder"])
 def test_a_file_output_overwrites_its_own_earlier_output(command, tmp_path, problem_file, monkeypatch):
     from ergoplan.io import check_writable

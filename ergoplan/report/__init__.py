@@ -20,6 +20,7 @@ from pathlib import Path
 
 
 from ..density import Grid
+from ..errors import FlagError
 from ..problem import Problem, load_problem
 from ..io import atomic_path, check_folder_replaceable, check_writable, staged_folder
 from ..resources import check_runs, resolve_steps
@@ -109,6 +110,8 @@ def default_runs_dir(out_pdf: str | Path) -> Path:
 def check_report_out(out_pdf: str | Path, runs_dir: str | Path | None = None) -> None:
     """``--out`` of a report, before any work: the PDF path is nothing or a regular file (an earlier
     report), and the runs folder beside it nothing or a folder an earlier report wrote."""
+    if Path(out_pdf).suffix.lower() != ".pdf":
+        raise FlagError("--out", f"found {str(out_pdf)!r}, expected a path ending in .pdf")
     out_pdf = Path(out_pdf)
     check_writable(out_pdf, folder=False)
     runs_dir = Path(runs_dir) if runs_dir is not None else default_runs_dir(out_pdf)
