@@ -185,6 +185,15 @@ def test_a_decoders_warning_is_not_printed_before_the_error(tmp_path, name, raw,
     assert [str(w.message) for w in shown] == []
 
 
+def test_a_no_go_mask_is_read_as_cells_above_zero(tmp_path):
+    np.save(tmp_path / "zero.npy", np.zeros((3, 3)))
+    err = _error(read_raster, tmp_path / "zero.npy", source="p.toml", field="nogo[1].file", mask=True)
+    assert err.field == "nogo[1].file" and "(the no-go cells)" in err.message
+    huge = np.full((3, 3), np.finfo(float).max)      # a sum that overflows says nothing against "> 0"
+    np.save(tmp_path / "huge.npy", huge)
+    assert (read_raster(tmp_path / "huge.npy", field="nogo[1].file", mask=True).values > 0).all()
+
+
 def test_bad_suffix_and_caps(tmp_path):
     (tmp_path / "m.jpg").write_bytes(b"x")
     assert ".npy" in _error(read_raster, tmp_path / "m.jpg").message

@@ -58,7 +58,7 @@ def build_zones(polygons, mask_files, lower, upper, shape, source: str) -> Zones
     raster_blocked = None
     for index, path in mask_files:
         field = f"nogo[{index}].file"
-        r = read_raster(path, source=source, field=field)
+        r = read_raster(path, source=source, field=field, mask=True)
         if r.extent is None:
             check_aspect(r.shape, lower, upper, source, field)
             cells = cells_from_raster_mask(r.values > 0, lower, upper, shape)

@@ -53,7 +53,7 @@ class Raster:
 # reading
 # ---------------------------------------------------------------------------------------------
 def read_raster(path, *, source: str | None = None, field: str = "reference.file",
-                max_cells: int = MAX_RASTER_CELLS, max_bytes: int = MAX_RASTER_BYTES) -> Raster:
+                max_cells: int = MAX_RASTER_CELLS, max_bytes: int = MAX_RASTER_BYTES, mask: bool = False) -> Raster:
     """Read ``path`` (.npy | .csv | .png | .tif | .tiff) into a validated :class:`Raster`.
 
     ``source`` names the problem file in errors (default: the raster path). Every failure is a
@@ -91,7 +91,7 @@ def read_raster(path, *, source: str | None = None, field: str = "reference.file
     except Exception as exc:  # any decoder failure is an unreadable file, said on one line
         reason = " ".join(str(exc).split()) or type(exc).__name__
         raise fail(f"could not read {path.name!r} ({reason[:120]}), expected a {suffix} raster") from None
-    return Raster(validate_values(values, source, field, name=path.name), extent, source)
+    return Raster(validate_values(values, source, field, name=path.name, mask=mask), extent, source)
 
 
 def _read_npy(path: Path, fail, max_cells: int) -> np.ndarray:
@@ -198,8 +198,10 @@ def _check_shape(shape, fail, max_cells: int, name: str) -> None:
         raise fail(f"found {name!r} of {shape[0]}x{shape[1]} = {cells} cells, expected at most {max_cells}")
 
 
-def validate_values(values, source: str, field: str = "reference.file", name: str = "the raster") -> np.ndarray:
-    """Check a raster array: 2-D, finite, ≥ 0, not all zero. Returns it as float64 (read-only)."""
+def validate_values(values, source: str, field: str = "reference.file", name: str = "the raster", *,
+                    mask: bool = False) -> np.ndarray:
+    """Check a raster array: 2-D, finite, ≥ 0, not all zero, and (a priority map, not a no-go ``mask``,
+    whose values only say > 0) a finite sum. Returns it as float64 (read-only)."""
     arr = np.asarray(values, dtype=float)
 
     def fail(message: str) -> ProblemError:
@@ -220,10 +222,11 @@ def validate_values(values, source: str, field: str = "reference.file", name: st
         raise fail(f"found {int(neg.sum())} negative values in {name} (min {arr.min():.6g} ; first at row {r}, "
                    f"column {c}), expected values >= 0")
     if not arr.any():
-        raise fail(f"found {name} all zero, expected some cells > 0 (the priority map)")
+        raise fail(f"found {name} all zero, expected some cells > 0 "
+                   f"({'the no-go cells' if mask else 'the priority map'})")
     with np.errstate(over="ignore"):
         total = float(arr.sum())
-    if not math.isfinite(total):
+    if not mask and not math.isfinite(total):
         raise fail(f"found values in {name} whose sum overflows float64 (max {arr.max():.6g}), expected a map "
                    f"with a finite total (only its shape matters: divide it by its maximum)")
     arr = np.array(arr, dtype=float, copy=True) if arr is values else arr
