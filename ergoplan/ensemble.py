@@ -127,6 +127,10 @@ def draw_start_sets(region: StartRegion, n_agents: int, count: int, seed: int, *
                 or not math.isfinite(radius) or radius <= 0):
             raise ProblemError(source, "ensemble.radius", f"found {radius!r}, expected a radius > 0 "
                                                           "(world units)")
+        diagonal = float(np.hypot(*(upper - lower)))
+        if radius > diagonal:   # a wider disc only lands more draws outside the domain
+            raise ProblemError(source, "ensemble.radius", f"found {radius!r}, expected at most the domain "
+                                                          f"diagonal {diagonal:g} (world units)")
         if region.starts is None:
             raise ProblemError(source, "agents.start", "found no listed starts, expected them for kind 'jitter'")
         listed = np.asarray(region.starts, dtype=float).reshape(-1, 2)
@@ -188,7 +192,7 @@ def _jitter_set(rng, free, starts: np.ndarray, radius: float, source: str) -> np
                 break
         else:
             raise ProblemError(source, "ensemble.starts",
-                               f"no point within radius {radius:g} of agents.start[{j}] = {start.tolist()} "
+                               f"no point within radius {radius:g} of agents.start[{j + 1}] = {start.tolist()} "
                                f"is inside the domain and outside every hole and no-go zone after "
                                f"{MAX_TRIES_PER_START} draws, expected room around the start")
     return out

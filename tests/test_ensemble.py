@@ -129,12 +129,12 @@ def test_rejection_sampling_gives_up_after_a_bounded_number_of_draws():
 
 def test_jitter_around_a_start_buried_in_a_hole_is_a_problem_error():
     buried = StartRegion(LOWER, UPPER, in_any_hole, starts=np.array([[15.0, 20.0]]), source="b.toml")
-    with pytest.raises(ProblemError, match=r"agents.start\[0\]") as e:
+    with pytest.raises(ProblemError, match=r"agents.start\[1\]") as e:   # counted from 1, as everywhere
         draw_start_sets(buried, 1, 2, 0, kind="jitter", radius=1.0)
     assert e.value.field == "ensemble.starts"
 
 
-@pytest.mark.parametrize("radius", [0.0, -1.0, None, float("nan"), float("inf")])
+@pytest.mark.parametrize("radius", [0.0, -1.0, None, float("nan"), float("inf"), 1e300])   # 1e300: past the diagonal
 def test_a_jitter_radius_must_be_positive(region, radius):
     with pytest.raises(ProblemError) as e:
         draw_start_sets(region, 2, 3, 0, kind="jitter", radius=radius)
