@@ -340,6 +340,7 @@ def test_triangle_even_odd_matches_half_plane():
     ([[0, 0], [1, 0], [1, 1e-20]], "area"),
     ([[0, 0], [1, 0], [1, 0], [0, 1]], "repeated"),
     ([[0, 0], [float("nan"), 0], [0, 1]], "non-finite"),
+    ([[-1e300, -1e300], [1e300, -1e300], [1e300, -1e299]], "at most 1e+12"),   # its area overflowed
     ([[0, 0, 0], [1, 0, 0], [0, 1, 0]], "[x, y]"),
     ("abc", "[x, y]"),
     ([[0, 0], [4, 0], [4, 4], [2, 0], [0, 4]], "not self-intersecting"),   # vertex touching an edge
