@@ -310,7 +310,8 @@ def cmd_compare(args) -> int:
 
 def _compare_ensemble(args, problem, out: Path) -> int:
     """``compare --ensemble M``: every method on M start sets; ensemble.json, ensemble.csv, the table."""
-    from .compare import ENSEMBLE_FILES, draw_ensemble, ensemble_files, ensemble_specs, run_ensemble
+    from .compare import (ENSEMBLE_FILES, check_ensemble_runs, draw_ensemble, ensemble_files, ensemble_specs,
+                          run_ensemble)
     from .ensemble import format_ensemble_table
     from .io import check_writable, write_files_atomic
 
@@ -324,6 +325,7 @@ def _compare_ensemble(args, problem, out: Path) -> int:
     specs = ensemble_specs(methods, motion=args.motion or "paper", law=args.law, peers=args.peers,
                            look_ahead=args.look_ahead != "off", split=args.split == "on")
     check_writable(out, folder=True, names=ENSEMBLE_FILES)
+    check_ensemble_runs(args.ensemble, len(specs))
     seed = problem.run.seed if args.seed is None else args.seed
     start_sets = draw_ensemble(problem, args.ensemble, seed, args.agents)
     doc, rows = run_ensemble(problem, specs, start_sets, steps=args.steps, seed=seed, workers=args.workers,

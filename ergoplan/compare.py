@@ -179,6 +179,17 @@ def draw_ensemble(problem, count: int, seed: int | None = None, agents: int | No
     return draw_start_sets(start_region(problem), N, count, seed, kind=e.starts, radius=e.radius)
 
 
+def check_ensemble_runs(count: int, n_methods: int) -> None:
+    """FlagError on ``--ensemble`` if ``count`` start sets of ``n_methods`` methods are more runs than a sweep
+    may have (``resources.MAX_SWEEP_RUNS``), before any set is drawn."""
+    from .errors import FlagError
+    from .resources import MAX_SWEEP_RUNS
+
+    if count * n_methods > MAX_SWEEP_RUNS:
+        raise FlagError("--ensemble", f"found {count:,} start sets x {n_methods} methods = {count * n_methods:,} runs, "
+                                      f"expected at most {MAX_SWEEP_RUNS:,}")
+
+
 def run_ensemble(problem, specs: list[RunSpec], start_sets, *, steps: int | None = None, seed: int = 0,
                  workers: int | None = None, scheduler: str | None = None, progress: bool | None = None,
                  n_resamples: int = 9999) -> tuple[dict, list[dict]]:

@@ -379,3 +379,12 @@ def test_table_shows_the_figures_and_the_failed_runs(hand):
     assert "0.900" in smc and "100 %" in smc
     assert "failed runs: 3 of 13" in table and "smc: 2 (sets 0, 1)" in table and "greedy: 1 (sets 4)" in table
     assert "t-interval of the mean" in table and "Wilcoxon" in table
+
+
+def test_an_ensemble_has_at_most_a_sweeps_runs():
+    from ergoplan.compare import check_ensemble_runs
+
+    check_ensemble_runs(50_000, 2)                    # 100,000 runs: the sweep's limit, allowed
+    with pytest.raises(FlagError) as e:
+        check_ensemble_runs(50_001, 2)
+    assert str(e.value) == "--ensemble: found 50,001 start sets x 2 methods = 100,002 runs, expected at most 100,000"

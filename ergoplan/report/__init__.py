@@ -25,7 +25,7 @@ from ..problem import Problem, load_problem
 from ..io import atomic_path, check_folder_replaceable, check_writable, staged_folder
 from ..resources import check_runs, resolve_steps
 from . import figures as F
-from ..compare import draw_ensemble
+from ..compare import check_ensemble_runs, draw_ensemble
 from .claims import evaluate_claims, is_paper_problem
 from .ensemble import ensemble_claim, ensemble_page, run_report_ensemble
 from .runs import METHODS, PAPER_K, ReportPlan, RunResult, default_budgets, plan_runs, replay, run_all
@@ -76,6 +76,8 @@ def build_report(problem_path: str | Path, out_pdf: str | Path, steps: int | Non
     check_runs(problem, plan.specs, workers or os.cpu_count() or 1, what="the report's runs")
     grid = Grid.from_problem(problem)
     seed = problem.run.seed if seed is None else seed
+    if ensemble is not None:
+        check_ensemble_runs(ensemble, len(plan.compare))
     start_sets = draw_ensemble(problem, ensemble, seed, plan.team) if ensemble is not None else None
     command = command or f"build_report({str(problem_path)!r}, {str(out_pdf)!r}, steps={steps}, workers={workers})"
 
