@@ -499,6 +499,10 @@ def problem_from_dict(doc: dict, source: str = "<dict>", *, max_cells: int = MAX
         raise ck.fail("agents.v_max", f"found {_fmt(v_max)}, expected at least {MIN_V_MAX_DIAGONALS:g} x the "
                                       f"domain diagonal {_fmt(diagonal)} (a crossing within a million steps)")
     mass_cov = ck.spd(a.get("mass_cov", [[3.0, 0.0], [0.0, 3.0]]), "agents.mass_cov")
+    side = max(upper[0] - lower[0], upper[1] - lower[1])
+    if math.sqrt(max(mass_cov[0][0], mass_cov[1][1])) > side:   # each deposit would cover the whole grid
+        raise ck.fail("agents.mass_cov", f"found a deposit σ of {_fmt(math.sqrt(max(mass_cov[0][0], mass_cov[1][1])))}, "
+                                         f"expected at most the domain's longer side {_fmt(side)} (grid units)")
     team = None
     if "team" in a:
         team = ck.integer(a["team"], "agents.team", 1)

@@ -44,6 +44,7 @@ def test_frozen(tiny_problem):
     (("v_max = 3.0", "v_max = 0.0"), "agents.v_max"),
     (("v_max = 3.0", "v_max = nan"), "agents.v_max"),
     (("v_max = 3.0", "v_max = 7e-5"), "agents.v_max"),     # a 60 x 40 domain crossed in over 10⁶ steps
+    (("mass_cov = [[1.5, 0.0], [0.0, 1.5]]", "mass_cov = [[3601.0, 0.0], [0.0, 1.0]]"), "agents.mass_cov"),  # σ > 60
     (("mean = [15.0, 20.0]", "mean = [15.0, 20.0, 1.0]"), "components[1].mean"),
     (("mean = [15.0, 20.0]", "mean = [75.0, 20.0]"), "components[1].mean"),
     (("[[55.0, 35.0]]".replace("[[", "[").replace("]]", "]"), "[55.0, 41.0]"), "agents.start[3]"),
