@@ -500,9 +500,10 @@ def problem_from_dict(doc: dict, source: str = "<dict>", *, max_cells: int = MAX
                                       f"domain diagonal {_fmt(diagonal)} (a crossing within a million steps)")
     mass_cov = ck.spd(a.get("mass_cov", [[3.0, 0.0], [0.0, 3.0]]), "agents.mass_cov")
     side = max(upper[0] - lower[0], upper[1] - lower[1])
-    if math.sqrt(max(mass_cov[0][0], mass_cov[1][1])) > side:   # each deposit would cover the whole grid
-        raise ck.fail("agents.mass_cov", f"found a deposit σ of {_fmt(math.sqrt(max(mass_cov[0][0], mass_cov[1][1])))}, "
-                                         f"expected at most the domain's longer side {_fmt(side)} (grid units)")
+    sigma = math.sqrt(max(mass_cov[0][0], mass_cov[1][1]))
+    if sigma > side:   # each deposit would cover the whole grid
+        raise ck.fail("agents.mass_cov", f"found a deposit σ of {_fmt(sigma)}, expected at most the domain's "
+                                         f"longer side {_fmt(side)} (grid units)")
     team = None
     if "team" in a:
         team = ck.integer(a["team"], "agents.team", 1)

@@ -78,8 +78,9 @@ def validate_polygon(points, source: str = "", field: str = "nogo[1].points") ->
     if not np.all(np.isfinite(pts)):
         raise fail(f"found a non-finite coordinate at point {int(np.argwhere(~np.isfinite(pts))[0, 0]) + 1}, "
                    f"expected finite [x, y]")
-    if np.abs(pts).max() > MAX_COORDINATE:
-        raise fail(f"found a coordinate of {np.abs(pts).max():g} at point {int(np.argmax(np.abs(pts).max(axis=1))) + 1}, "
+    size = np.abs(pts).max(axis=1)
+    if size.max() > MAX_COORDINATE:
+        raise fail(f"found a coordinate of {size.max():g} at point {int(np.argmax(size)) + 1}, "
                    f"expected at most {MAX_COORDINATE:g} in size (grid units)")
     if len(pts) >= 2 and np.array_equal(pts[0], pts[-1]):
         pts = pts[:-1]
