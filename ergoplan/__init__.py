@@ -50,16 +50,28 @@ def _numba_cache_dir() -> str:
 
 _os.environ.setdefault("NUMBA_CACHE_DIR", _numba_cache_dir())   # before numba is imported
 
-from .density import DensityLedger, Grid  # noqa: E402
-from .errors import ErgoplanError, FlagError, ProblemError, ResourceError, SolverError
-from .problem import Problem, load_problem, parse_problem
-from .options import RunSpec
-from .sim import run, simulate
-from .trace import Trace, summarize, write_run
+#: The public API: name → the module that defines it. Imported on first use (PEP 562), so that the command
+#: line's ``ergoplan.cli`` starts without numpy, numba and the kernels: its interrupt policy is then in place
+#: a few milliseconds after start, not after the second of imports a Ctrl-C would break with a traceback.
+_EXPORTS = {
+    "DensityLedger": "density", "Grid": "density", "Problem": "problem", "load_problem": "problem",
+    "parse_problem": "problem", "RunSpec": "options", "run": "sim", "simulate": "sim", "Trace": "trace",
+    "summarize": "trace", "write_run": "trace", "ErgoplanError": "errors", "FlagError": "errors",
+    "ProblemError": "errors", "ResourceError": "errors", "SolverError": "errors",
+}
 
-__all__ = [
-    "DensityLedger", "Grid", "Problem", "RunSpec", "Trace", "load_problem", "parse_problem", "run", "simulate",
-    "summarize",
-    "write_run", "ErgoplanError", "FlagError", "ProblemError", "ResourceError", "SolverError",
-]
+__all__ = list(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name not in _EXPORTS:
+        raise AttributeError(f"module 'ergoplan' has no attribute {name!r}")
+    import importlib
+    value = getattr(importlib.import_module(f".{_EXPORTS[name]}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_EXPORTS))
 __version__ = "0.1.0"

@@ -13,8 +13,7 @@ import sys
 from pathlib import Path
 
 from .errors import ErgoplanError, FlagError, one_line
-from .options import LAWS, MODES, MOTIONS, SCHEDULES, RunSpec
-from .resources import MAX_CELLS
+from .options import LAWS, MAX_CELLS, MODES, MOTIONS, SCHEDULES, RunSpec
 
 
 class _Parser(argparse.ArgumentParser):
@@ -391,11 +390,12 @@ def main(argv: list[str] | None = None) -> int:
     """Run one command. Every file it writes goes through ``io``'s output log, so a failure or an
     interrupt (SIGINT or SIGTERM: exit 130) takes back what this invocation wrote."""
     from .io import interrupt_policy, interrupted, output_transaction
-    from .resources import map_large_allocations
 
-    map_large_allocations()   # a grid's arrays: returned when freed, resident only where written
     try:
         with interrupt_policy(), output_transaction():
+            # numpy and the rest are imported from here on, under the policy: a Ctrl-C during them is exit 130
+            from .resources import map_large_allocations
+            map_large_allocations()   # a grid's arrays: returned when freed, resident only where written
             args, unknown = build_parser().parse_known_args(argv)
             if unknown:
                 raise FlagError(_clip(unknown[0]), f"unknown for 'ergoplan {args.command}' "

@@ -6,6 +6,9 @@ from dataclasses import dataclass, field, replace
 
 from .errors import FlagError
 
+#: Default guard: refuse grids above this many cells (raise with ``max_cells`` / ``--max-cells``).
+MAX_CELLS = 20_000_000
+
 SCHEDULES = ("greedy", "planned", "none")
 MOTIONS = ("paper", "mpc", "smc")
 LAWS = ("nearest", "gradient", "combined")

@@ -18,9 +18,7 @@ from typing import Any
 import numpy as np
 
 from .errors import ProblemError, ResourceError
-
-#: Default guard: refuse grids above this many cells (raise with ``max_cells`` / ``--max-cells``).
-MAX_CELLS = 20_000_000
+from .options import MAX_CELLS
 
 #: Most holes a problem may have (hole membership is kept as a bit mask per cell).
 MAX_HOLES = 62

@@ -300,6 +300,25 @@ def test_same_problem_same_flags_bit_identical_traces(tmp_path):
         assert a[key].tobytes() == b[key].tobytes() == c[key].tobytes(), key
 
 
+def test_the_command_line_takes_its_interrupt_policy_before_the_heavy_imports():
+    # a Ctrl-C during the second of imports (numpy, numba, the kernels) printed a KeyboardInterrupt traceback:
+    # the console script's module imports none of them, and main enters the policy before it imports them
+    probe = ("import sys, ergoplan.cli, ergoplan.io as io\n"
+             "heavy = [m for m in ('numpy', 'numba', 'scipy', 'ergoplan.density') if m in sys.modules]\n"
+             "seen = []\n"
+             "real = io.interrupt_policy\n"
+             "def policy():\n"
+             "    seen.append('numpy' in sys.modules)\n"
+             "    return real()\n"
+             "io.interrupt_policy = policy\n"
+             "ergoplan.cli.main(['check', sys.argv[1]])\n"
+             "print(heavy, seen)\n")
+    done = subprocess.run([sys.executable, "-c", probe, str(ROOT / "problems" / "fig2_3holes.toml")],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip().splitlines()[-1] == "[] [False]"
+
+
 def test_sigint_exits_130_and_leaves_no_partial_output(tmp_path):
     out = tmp_path / "out"
     proc = subprocess.Popen([sys.executable, "-m", "ergoplan", "run", str(PROBLEMS / "paper_4holes.toml"),
