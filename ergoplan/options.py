@@ -8,6 +8,9 @@ from .errors import FlagError
 
 #: Default guard: refuse grids above this many cells (raise with ``max_cells`` / ``--max-cells``).
 MAX_CELLS = 20_000_000
+#: The motions' guards shave a step that rounds past v_max by a fixed relative size this many times, then
+#: by doubling sizes (an ulp of the position may be a large share of a tiny v_max).
+SHAVES_BEFORE_DOUBLING = 16
 
 SCHEDULES = ("greedy", "planned", "none")
 MOTIONS = ("paper", "mpc", "smc")

@@ -17,6 +17,8 @@ from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass
 
 from .errors import FlagError, one_line
+# at import, in the main thread: io keeps that thread to tell a worker forked off another thread
+from .io import child_signals, forked_off_main_thread, signals_deferred
 
 _FORKED: list = []   # the tasks of the current run_tasks call, inherited by its forked workers
 
@@ -48,7 +50,6 @@ def _death(exitcode: int) -> str:
 def _worker_init(parent: int) -> None:
     # Ctrl-C is the parent's to take; the pool ends workers with SIGTERM, which must kill them
     # quietly (not raise inside a task); and a worker dies with its parent, even by SIGKILL
-    from .io import child_signals, forked_off_main_thread
     child_signals(parent)
     if forked_off_main_thread():
         # forked by the pool's worker-handler thread to replace a worker that died: run_tasks ends the
@@ -94,7 +95,6 @@ def run_tasks(tasks: list, workers: int = 1, interrupt=None) -> list:
         raise KeyboardInterrupt
     import multiprocessing as mp
 
-    from .io import signals_deferred
     _FORKED = tasks
     try:
         with ExitStack() as stack:

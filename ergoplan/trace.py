@@ -9,11 +9,14 @@ from __future__ import annotations
 import io
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .io import json_bytes, write_files_atomic
-from .sim.visits import Visit
+
+if TYPE_CHECKING:   # an annotation only: importing ergoplan.sim here would import its loop, which imports this
+    from .sim.visits import Visit
 
 
 @dataclass

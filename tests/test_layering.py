@@ -69,3 +69,17 @@ def test_the_graph_sees_relative_and_lazy_imports():
 
 def test_no_import_cycle():
     assert find_cycle(import_graph()) is None
+
+
+def test_every_top_level_module_imports_first_in_a_fresh_process():
+    # the package's exports load lazily, so a module is often the first of ergoplan a process imports;
+    # ergoplan.trace did not import so (its ..sim.visits ran ergoplan/sim, whose loop imports trace)
+    import subprocess
+    import sys
+
+    names = sorted(module_name(p) for p in PACKAGE.glob("*.py") if p.stem not in ("__init__", "__main__"))
+    names += sorted(module_name(p / "__init__.py") for p in PACKAGE.iterdir() if (p / "__init__.py").exists())
+    procs = {n: subprocess.Popen([sys.executable, "-c", f"import {n}"], stderr=subprocess.PIPE, text=True)
+             for n in names}
+    failed = {n: p.communicate(timeout=300)[1].strip().splitlines()[-1:] for n, p in procs.items()}
+    assert {n: e for n, e in failed.items() if procs[n].returncode} == {}

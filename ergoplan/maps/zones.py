@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..motion.paper import SHAVES_BEFORE_DOUBLING
+from ..options import SHAVES_BEFORE_DOUBLING
 from .nogo import FreeSpace, NoGo, check_nogo, check_starts_free, string_pull, waypoints
 
 

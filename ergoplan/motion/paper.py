@@ -18,10 +18,9 @@ import numpy as np
 from numba import njit
 
 from ..density.kernels import deposit_step, grad_phi_at, nearest_deficit, value_at
+from ..options import SHAVES_BEFORE_DOUBLING
 
 LAWS = {"nearest": 0, "gradient": 1, "combined": 2}
-#: Shaves of a step's last rounding excess at a fixed relative size before the size doubles each time.
-SHAVES_BEFORE_DOUBLING = 16
 LAW_NEAREST, LAW_GRADIENT, LAW_COMBINED = 0, 1, 2
 
 

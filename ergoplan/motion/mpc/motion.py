@@ -14,7 +14,8 @@ import time
 
 import numpy as np
 
-from ..paper import SHAVES_BEFORE_DOUBLING, PaperMotion
+from ...options import SHAVES_BEFORE_DOUBLING
+from ..paper import PaperMotion
 from .config import MPCConfig
 from .cost import LocalModels
 from .nlp import TeamNLP, ZonePieces, zone_planes
