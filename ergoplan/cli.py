@@ -294,7 +294,7 @@ def cmd_compare(args) -> int:
     for flag in ("seed", "methods", "look_ahead", "workers", "scheduler"):
         if getattr(args, flag) is not None:
             raise FlagError("--" + flag.replace("_", "-"), "applies only with --ensemble M")
-    check_writable(out, folder=True)
+    check_writable(args.out, folder=True)   # the string given: Path('') would be '.'
     comparison = compare(problem, args.steps, args.agents, motion=args.motion or "paper", law=args.law, peers=args.peers,
                          split=args.split == "on", progress=_progress(args),
                          on_trace=lambda method, trace: write_run(trace, out / method))
@@ -323,7 +323,7 @@ def _compare_ensemble(args, problem, out: Path) -> int:
         methods = None
     specs = ensemble_specs(methods, motion=args.motion or "paper", law=args.law, peers=args.peers,
                            look_ahead=args.look_ahead != "off", split=args.split == "on")
-    check_writable(out, folder=True, names=ENSEMBLE_FILES)
+    check_writable(args.out, folder=True, names=ENSEMBLE_FILES)
     check_ensemble_runs(args.ensemble, len(specs))
     seed = problem.run.seed if args.seed is None else args.seed
     start_sets = draw_ensemble(problem, args.ensemble, seed, args.agents)
@@ -400,8 +400,6 @@ def main(argv: list[str] | None = None) -> int:
             if unknown:
                 raise FlagError(_clip(unknown[0]), f"unknown for 'ergoplan {args.command}' "
                                                    f"(see ergoplan {args.command} --help)")
-            if getattr(args, "out", None) is not None and not args.out.strip():   # not ".", the folder it is in
-                raise FlagError("--out", "found an empty path, expected a file or folder path")
             return COMMANDS[args.command](args)
     except KeyboardInterrupt:
         return _interrupted()

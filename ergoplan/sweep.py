@@ -314,8 +314,8 @@ def run_sweep(sweep_path: str | Path, out_dir: str | Path, workers: int | None =
 def check_sweep_out(out_dir: str | Path) -> None:
     """``--out`` of a sweep, before any run: a folder (or nothing) whose sweep.json and sweep.csv are
     regular files or absent, and whose runs/ is absent or a folder an earlier sweep wrote."""
+    check_writable(out_dir, folder=True, names=("sweep.json", "sweep.csv"))   # before Path(): Path('') is '.'
     out_dir = Path(out_dir)
-    check_writable(out_dir, folder=True, names=("sweep.json", "sweep.csv"))
     if (out_dir / "runs").exists() or (out_dir / "runs").is_symlink():
         check_folder_replaceable(out_dir / "runs")
 

@@ -136,10 +136,10 @@ class Animation:
 def animate(problem: Problem, spec: RunSpec, out: str | Path, progress: bool | None = None,
             max_cells: int = MAX_CELLS) -> tuple[Animation, "Trace"]:
     """Simulate ``spec`` (the flags of ``ergoplan run``) and write its GIF to ``out``."""
-    out = Path(out)
-    if out.suffix.lower() != ".gif":
+    if Path(out).suffix.lower() != ".gif":   # the path as given: Path('') would show as '.'
         raise FlagError("--out", f"found {str(out)!r}, expected a path ending in .gif")
     check_writable(out, folder=False)
+    out = Path(out)
     trace = run(problem, spec, progress=progress, max_cells=max_cells)
     grid = Grid.from_problem(problem)
     width, height = int(FIGSIZE[0] * DPI), int(FIGSIZE[1] * DPI)

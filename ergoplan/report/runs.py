@@ -230,8 +230,8 @@ def run_order(spec: RunSpec) -> tuple:
     """The long runs longest first — the planned look-ahead runs of the paper's laws (minutes each; the
     schedule pages need them), then the MPC runs by ``run_cost`` — and the quick runs (``is_quick``) last:
     a run of seconds going alone at the end leaves the other worker idle for seconds, not the minute of
-    an MPC run. The
-    budget for all runs never cuts a quick run (``run_all``), so Figs. 3-4 are there whatever it cuts."""
+    an MPC run. The budget for all runs never cuts a quick run (``run_all``), so Figs. 3-4 are there
+    whatever it cuts."""
     return (2 if is_quick(spec) else int(spec.motion == "mpc"), -run_cost(spec))
 
 
