@@ -133,7 +133,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--methods", metavar="LIST",
                    help="with --ensemble: comma-separated methods across motions instead of --motion/--peers, "
                         "from greedy, planned-theorem1, planned-free, greedy-mpc, planned-theorem1-mpc, "
-                        "planned-free-mpc, smc (one greedy method is the baseline)")
+                        "planned-free-mpc, smc and the split teams' greedy-split, planned-theorem1-split, "
+                        "planned-free-split, greedy-split-mpc, ... (the first greedy one named is the baseline)")
     _add_choice(p, "--look-ahead", ("on", "off"), None,
                 "with --ensemble: the planned schedule with the paper's laws chooses each departure by "
                 "simulating candidates (default on; off follows the plan, far faster)")

@@ -68,10 +68,11 @@ ENSEMBLE_FILES = ("ensemble.json", "ensemble.csv")
 
 
 def method_specs(law: str = "combined", look_ahead: bool = True) -> dict:
-    """Every method by its ``RunSpec.method`` name (greedy, planned-theorem1, planned-free, the same with
-    -mpc, smc), with the in-hole ``law`` and, for planned with the paper's laws, ``look_ahead``."""
-    specs = [RunSpec(schedule, motion, law, mode, look_ahead)
-             for motion in ("paper", "mpc") for schedule, mode in
+    """Every method by its ``RunSpec.method`` name (greedy, planned-theorem1, planned-free, each also with a
+    split team, ``-split``; all of them again with ``-mpc``; smc), with the in-hole ``law`` and, for planned
+    with the paper's laws, ``look_ahead``."""
+    specs = [RunSpec(schedule, motion, law, mode, look_ahead, split=split)
+             for motion in ("paper", "mpc") for split in (False, True) for schedule, mode in
              (("greedy", None), ("planned", "theorem1"), ("planned", "free"))]
     return {spec.method: spec for spec in specs + [RunSpec(motion="smc")]}
 
@@ -79,7 +80,9 @@ def method_specs(law: str = "combined", look_ahead: bool = True) -> dict:
 def ensemble_specs(methods=None, *, motion: str = "paper", law: str = "combined", peers: bool = False,
                    look_ahead: bool = True, split: bool = False) -> list[RunSpec]:
     """The methods of an ensemble, the baseline (the first greedy method) first: ``methods`` names of
-    ``method_specs`` (``--methods``), or by default those of ``comparison_specs(motion, law, peers)``."""
+    ``method_specs`` (``--methods``; a split name pairs a split team with the whole team's on the same start
+    sets), or by default those of ``comparison_specs(motion, law, peers)``. ``split`` (``--split on``) makes
+    every schedule method a split team's."""
     from .errors import FlagError
 
     if methods is None:
@@ -99,7 +102,13 @@ def ensemble_specs(methods=None, *, motion: str = "paper", law: str = "combined"
         specs = [known[n] for n in names]
     if split:   # --split on: every schedule method with a split team (the SMC peer has no holes)
         from dataclasses import replace
+        given = [s.method for s in specs]
         specs = [s if s.motion == "smc" else replace(s, split=True, label="") for s in specs]
+        for i, s in enumerate(specs):
+            twin = next((j for j in range(i) if specs[j] == s), None)
+            if twin is not None:
+                raise FlagError("--split", f"found 'on' with --methods {given[twin]} and {given[i]}, expected "
+                                           f"off: both would run {s.method}")
     greedy = [s for s in specs if s.schedule == "greedy"]
     if not greedy:
         raise FlagError("--methods", f"found {', '.join(s.method for s in specs)}, expected a greedy method "
@@ -233,7 +242,7 @@ def run_ensemble(problem, specs: list[RunSpec], start_sets, *, steps: int | None
         "problem": problem.name, "problem_file": problem.source, "steps": K, "agents": N,
         "count": len(start_sets), "seed": seed, "starts": problem.ensemble.starts, "radius": problem.ensemble.radius,
         "methods": [{"method": s.method, "label": s.label, "schedule": s.schedule, "motion": s.motion,
-                     "law": s.law, "mode": s.mode, "look_ahead": s.look_ahead} for s in specs],
+                     "law": s.law, "mode": s.mode, "look_ahead": s.look_ahead, "split": s.split} for s in specs],
         "baseline": specs[0].method, "workers": workers, "scheduler": scheduler, "wall_seconds": wall,
         "start_sets": [[[float(x), float(y)] for x, y in s] for s in start_sets],
         "summary": summary,

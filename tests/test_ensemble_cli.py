@@ -110,6 +110,35 @@ def test_each_row_is_the_run_from_its_start_set(base):
     assert row["V_integral"] == float(trace.V.sum()) and row["V_final"] == float(trace.V[-1])
 
 
+def _listing(toml: str, starts) -> str:
+    """tiny.toml with its starts replaced by ``starts`` (written as repr: the same floats)."""
+    listed = ", ".join(f"[{x!r}, {y!r}]" for x, y in starts)
+    return toml.replace("start = [[30.0, 35.0], [5.0, 5.0], [55.0, 35.0]]", f"start = [{listed}]")
+
+
+def test_split_methods_pair_split_teams_with_the_whole_team_on_the_same_sets(tmp_path):
+    """``--methods greedy,greedy-split,planned-theorem1-split``: every row is a plain simulate() of its
+    method from its start set, the split rows with ``split=True``, and the split's paired ratio to the
+    whole team's greedy is the mean of the rows' quotients."""
+    from ergoplan import parse_problem, simulate
+
+    methods = ["greedy", "greedy-split", "planned-theorem1-split"]
+    out = ensemble(tmp_path, "split", "--ensemble", "2", "--methods", ",".join(methods))
+    doc, raw = load(out)
+    assert [(m["method"], m["split"]) for m in doc["methods"]] == list(zip(methods, (False, True, True)))
+    V = {(r["method"], r["set"]): r["V_integral"] for r in read_ensemble_csv(raw)}
+    runs = {"greedy": {}, "greedy-split": {"split": True},
+            "planned-theorem1-split": {"schedule": "planned", "split": True, "look_ahead": False}}
+    for s, starts in enumerate(doc["start_sets"]):
+        problem = parse_problem(_listing(TINY_TOML, starts), f"set{s}.toml")
+        for method, kwargs in runs.items():
+            assert V[method, s] == float(simulate(problem, steps=STEPS, **kwargs).V.sum())
+    assert any(V["greedy-split", s] != V["greedy", s] for s in range(2))   # the split team ran
+    ratio = next(m for m in doc["summary"]["methods"] if m["method"] == "greedy-split")["ratio"]
+    assert ratio["mean"] == pytest.approx(np.mean([V["greedy-split", s] / V["greedy", s] for s in range(2)]),
+                                          rel=1e-12)
+
+
 def test_serial_and_dask_give_the_same_csv(base):
     tmp, out = base
     dask = ensemble(tmp, "dask", "--ensemble", "3", "--workers", "2")
@@ -136,6 +165,8 @@ def test_jitter_stays_within_its_radius(tmp_path):
     (["--seed", "3"], TINY_TOML, "--seed"),
     (["--ensemble", "2", "--methods", "greedy,nope"], TINY_TOML, "--methods"),
     (["--ensemble", "2", "--methods", "smc"], TINY_TOML, "--methods"),
+    (["--ensemble", "2", "--methods", "smc-split"], TINY_TOML, "--methods"),
+    (["--ensemble", "2", "--methods", "greedy,greedy-split", "--split", "on"], TINY_TOML, "--split"),
     (["--ensemble", "2"], TINY_TOML + "[holes]\nradius = 40.0\n", "ensemble.starts"),
     (["--ensemble", "2"], TINY_TOML + '[ensemble]\nstarts = "jitter"\nradius = 0.0\n', "ensemble.radius"),
     (["--ensemble", "2"], TINY_TOML + '[ensemble]\nstarts = "jitter"\nradius = -1.0\n', "ensemble.radius"),
