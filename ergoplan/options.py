@@ -11,6 +11,9 @@ MAX_CELLS = 20_000_000
 #: The motions' guards shave a step that rounds past v_max by a fixed relative size this many times, then
 #: by doubling sizes (an ulp of the position may be a large share of a tiny v_max).
 SHAVES_BEFORE_DOUBLING = 16
+#: A count of steps no run reaches: "until something else changes" (a schedule's ``Stay``, the visit
+#: tracker's steps to a dwell or bound that can never be met).
+FOREVER = 1 << 62
 
 SCHEDULES = ("greedy", "planned", "none")
 MOTIONS = ("paper", "mpc", "smc")

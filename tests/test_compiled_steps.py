@@ -16,12 +16,13 @@ from conftest import PROBLEMS
 from test_maps_problem import _blobs, _write
 from ergoplan.density import DensityLedger, Grid
 from ergoplan.motion.paper import PaperMotion, _surely_outside
+from ergoplan.options import FOREVER
 from ergoplan.problem import load_problem
 from ergoplan.schedule.greedy import GreedySchedule
 from ergoplan.schedule.planned import PlannedSchedule
 from ergoplan.schedule.rollout import Continuations, DwellPolicy
 from ergoplan.sim.mission import Mission
-from ergoplan.sim.visits import FOREVER, VisitTracker
+from ergoplan.sim.visits import VisitTracker
 
 
 def _mission(problem, grid, sched, law="combined", max_steps=None, steps=None):

@@ -1,7 +1,9 @@
 """The package's layering: no import cycle among ergoplan's modules, module-level or inside functions.
 
 The import graph is read from the source (ast), so a lazy import inside a function counts too: a cycle
-hidden that way still means two modules that need each other."""
+hidden that way still means two modules that need each other. Importing a.b.c also runs the package
+a.b's ``__init__``; with those edges added (for the imports that run: not those under
+``if TYPE_CHECKING:``) there is no cycle either."""
 from __future__ import annotations
 
 import ast
@@ -15,12 +17,27 @@ def module_name(path: Path) -> str:
     return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
 
 
-def import_graph() -> dict[str, set[str]]:
+def _imports(tree: ast.AST, runtime: bool):
+    """The Import/ImportFrom nodes of ``tree``; with ``runtime``, not those under ``if TYPE_CHECKING:``."""
+    for node in ast.iter_child_nodes(tree):
+        if isinstance(node, (ast.Import, ast.ImportFrom)):
+            yield node
+        if runtime and isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test):
+            for child in node.orelse:
+                yield from _imports(ast.Module(body=[child], type_ignores=[]), runtime)
+            continue
+        yield from _imports(node, runtime)
+
+
+def import_graph(runtime: bool = False) -> dict[str, set[str]]:
+    """Module → the ergoplan modules it imports. ``runtime``: only the imports that run, each also an
+    edge to every package the imported module lies in (its ``__init__`` runs first), bar the module's
+    own packages (already running) and the root (its exports load on attribute access)."""
     modules = {module_name(p): p for p in PACKAGE.rglob("*.py")}
     graph: dict[str, set[str]] = {m: set() for m in modules}
     for name, path in modules.items():
         package = name if path.name == "__init__.py" else name.rpartition(".")[0]
-        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        for node in _imports(ast.parse(path.read_text(), str(path)), runtime):
             targets = []
             if isinstance(node, ast.Import):
                 targets = [a.name for a in node.names]
@@ -30,7 +47,12 @@ def import_graph() -> dict[str, set[str]]:
                     anchor = package.split(".")[: len(package.split(".")) - node.level + 1]
                     base = ".".join(anchor + ([base] if base else []))
                 targets = [f"{base}.{a.name}" if f"{base}.{a.name}" in modules else base for a in node.names]
-            graph[name] |= {t for t in targets if t in modules and t != name}
+            targets = [t for t in targets if t in modules and t != name]
+            if runtime:
+                parts = [t.split(".") for t in targets]
+                targets += [".".join(p[:i]) for p in parts for i in range(2, len(p))]
+                targets = [t for t in targets if t != name and not name.startswith(t + ".")]
+            graph[name] |= set(targets)
     return graph
 
 
@@ -69,6 +91,19 @@ def test_the_graph_sees_relative_and_lazy_imports():
 
 def test_no_import_cycle():
     assert find_cycle(import_graph()) is None
+
+
+def test_the_runtime_graph_runs_the_packages_and_skips_type_only_imports():
+    graph = import_graph(runtime=True)
+    assert "ergoplan.density" in graph["ergoplan.motion.paper"]    # from ..density.kernels …: runs ergoplan/density
+    assert "ergoplan.sim.visits" in import_graph()["ergoplan.trace"]   # under TYPE_CHECKING: counted …
+    assert "ergoplan.sim" not in graph["ergoplan.trace"]               # … but it never runs
+
+
+def test_no_import_cycle_through_the_packages_either():
+    # schedule.greedy took FOREVER from sim.visits, which ran ergoplan/sim and its loop, which imports
+    # the schedules: it ran only because the loop's import of them waits inside a function
+    assert find_cycle(import_graph(runtime=True)) is None
 
 
 def test_every_top_level_module_imports_first_in_a_fresh_process():

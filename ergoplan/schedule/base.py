@@ -24,7 +24,7 @@ class Stay:
     as long as no agent arrives in its target hole and, if ``deficit_above`` is given, the hole's signed
     deficit ∫_{X(target)} (ρ* − ρ_k) dx at each of those steps stays above it (mass). It lets the
     simulator advance those steps without asking (``Mission.advance_decided``); ``steps`` = 0 promises
-    nothing. ``FOREVER`` (``sim.visits``) steps: until an arrival."""
+    nothing. ``FOREVER`` (``options``) steps: until an arrival."""
 
     steps: int
     deficit_above: float | None = None

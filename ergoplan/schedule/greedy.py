@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 
-from ..sim.visits import FOREVER
+from ..options import FOREVER
 from .base import Departure, Stay, first_hole_eq15
 from .tours import nearest_neighbour_tour
 

@@ -12,7 +12,7 @@ from dataclasses import fields
 
 import numpy as np
 
-from ..sim.visits import FOREVER
+from ..options import FOREVER
 from .base import Departure, Stay, first_hole_eq15, next_departure
 from .plan import Decoded, Outcome, Planner, PlanSettings
 from .rollout import Continuations, LookAhead, LookAheadSettings

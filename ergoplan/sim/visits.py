@@ -17,8 +17,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-
-FOREVER = 1 << 62   # a count of steps no run reaches: "until something else changes"
+from ..options import FOREVER
 
 
 def _first_step(holds, k: int, guess: float) -> int:
