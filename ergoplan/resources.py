@@ -88,7 +88,8 @@ def check_resources(problem: Problem, steps: int, agents: int, *, max_cells: int
                             f"(~{cells * BYTES_PER_CELL / 2**30:.1f} GiB) exceeds the limit of {max_cells:,} "
                             f"cells; coarsen the resolution or raise --max-cells")
     if motion == "smc" and problem.smc.modes > max(nx, ny):
-        raise ResourceError(f"{problem.source}: smc.modes: found {problem.smc.modes}, expected at most "
+        default = " (the default)" if problem.smc.modes == type(problem.smc)().modes else ""
+        raise ResourceError(f"{problem.source}: smc.modes: found {problem.smc.modes}{default}, expected at most "
                             f"{max(nx, ny)} (the cells along the grid's longer axis: finer cosines alias on "
                             f"the cell centres)")
     memory = physical_memory() if memory is None else memory

@@ -272,6 +272,16 @@ def test_run_that_cannot_fit_in_memory_is_refused_with_its_size(tiny_problem):
         check_resources(big, 10, 1, max_cells=10**12, memory=24 * 2**30)
 
 
+def test_too_many_smc_modes_says_when_the_count_is_the_default():
+    # 60 x 40 at resolution 4: 15 cells along the longer axis, fewer than the default 20 modes
+    coarse = parse_problem(TINY_TOML.replace("resolution = 1.0", "resolution = 4.0"), "coarse.toml")
+    with pytest.raises(ResourceError, match=r"smc\.modes: found 20 \(the default\), expected at most 15 "):
+        check_resources(coarse, 10, 3, motion="smc")
+    sixteen = parse_problem(TINY_TOML.replace("resolution = 1.0", "resolution = 4.0") + "[smc]\nmodes = 16\n", "sixteen.toml")
+    with pytest.raises(ResourceError, match=r"smc\.modes: found 16, expected at most 15 "):
+        check_resources(sixteen, 10, 3, motion="smc")
+
+
 def test_cli_refuses_a_huge_horizon(tmp_path, capsys):
     code = main(["run", str(PROBLEMS / "fig2_3holes.toml"), "--steps", str(10**12), "--out", str(tmp_path / "o")])
     err = capsys.readouterr().err
