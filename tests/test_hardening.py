@@ -274,10 +274,11 @@ def test_run_that_cannot_fit_in_memory_is_refused_with_its_size(tiny_problem):
 
 def test_too_many_smc_modes_says_when_the_count_is_the_default():
     # 60 x 40 at resolution 4: 15 cells along the longer axis, fewer than the default 20 modes
-    coarse = parse_problem(TINY_TOML.replace("resolution = 1.0", "resolution = 4.0"), "coarse.toml")
+    coarse_toml = TINY_TOML.replace("resolution = 1.0", "resolution = 4.0")
+    coarse = parse_problem(coarse_toml, "coarse.toml")
     with pytest.raises(ResourceError, match=r"smc\.modes: found 20 \(the default\), expected at most 15 "):
         check_resources(coarse, 10, 3, motion="smc")
-    sixteen = parse_problem(TINY_TOML.replace("resolution = 1.0", "resolution = 4.0") + "[smc]\nmodes = 16\n", "sixteen.toml")
+    sixteen = parse_problem(coarse_toml + "[smc]\nmodes = 16\n", "sixteen.toml")
     with pytest.raises(ResourceError, match=r"smc\.modes: found 16, expected at most 15 "):
         check_resources(sixteen, 10, 3, motion="smc")
 
