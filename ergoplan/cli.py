@@ -154,9 +154,9 @@ def build_parser() -> argparse.ArgumentParser:
                 "on: Fig. 4 also shows split teams (each agent its own hole schedule) against the whole team; "
                 "off (default): the paper's whole team only")
     p.add_argument("--ensemble", type=_positive_int, metavar="M",
-                   help="add the ensemble page: the comparison's methods on M start sets drawn as by "
-                        "'compare --ensemble' (box plots of the paired ratios to greedy, the table), and "
-                        "each comparison claim's verdict with its interval")
+                   help="add the ensemble page: the comparison's methods (with --split on, greedy split "
+                        "too) on M start sets drawn as by 'compare --ensemble' (box plots of the paired "
+                        "ratios to greedy, the table), and each comparison claim's verdict with its interval")
     p.add_argument("--seed", type=_nonnegative_int, metavar="S",
                    help="with --ensemble: seed of the start sets (default: the problem's run.seed)")
     p.add_argument("--out", required=True, help="PDF path")

@@ -499,3 +499,29 @@ def test_split_series_and_their_claim_by_hand():
     assert claim_split_more_agents(plan, results, "x", keys).verdict.startswith(PARTLY)
     results[keys[3]] = RunResult(plan.by_key[keys[3]], summary={"V_integral": 300.0})
     assert claim_split_more_agents(plan, results, "x", keys).verdict == NOT_REPRODUCED
+
+
+def test_a_split_reports_ensemble_pairs_greedy_split_with_the_whole_team_and_says_so():
+    """``--split on --ensemble M``: the ensemble runs greedy split at the comparison's team beside the
+    comparison's methods, and the split claim's verdict follows the paired ratio (hand-made rows)."""
+    from ergoplan.ensemble import summarize_ensemble
+    from ergoplan.report.ensemble import ensemble_specs, ensemble_split_claim
+
+    whole = ensemble_specs(plan_runs(parse_problem(TINY), 50, methods=("smc",)))
+    split = ensemble_specs(plan_runs(parse_problem(TINY), 50, methods=("smc",), split=True))
+    assert [s.method for s in whole] == ["greedy", "smc"]
+    assert [s.method for s in split] == ["greedy", "smc", "greedy-split"]
+    assert (split[-1].agents, split[-1].steps, split[-1].motion) == (whole[0].agents, 50, "paper")
+
+    def claim(factors):
+        rows = [{"method": m, "set": s, "V_integral": 1000.0 * f if m == "greedy-split" else 1000.0 + s,
+                 "V_final": 0.5, "error": None} for s, f in enumerate(factors) for m in ("greedy", "greedy-split")]
+        doc = {"summary": summarize_ensemble(rows, n_resamples=999), "agents": 3, "count": len(factors)}
+        return ensemble_split_claim(doc)
+
+    lower = claim([0.90, 0.92, 0.91, 0.93, 0.90, 0.94])   # every ratio ≈ 0.9: the whole interval below 1
+    assert lower.verdict == REPRODUCED and "lower on 6 of 6" in lower.measured and "N = 3" in lower.claim
+    assert claim([1.10, 1.12, 1.11, 1.13, 1.10, 1.14]).verdict == NOT_REPRODUCED
+    assert claim([0.80, 1.20, 0.90, 1.10, 0.85, 1.15]).verdict.startswith(PARTLY)
+    rows = [{"method": "greedy", "set": 0, "V_integral": 1.0, "V_final": 0.5, "error": None}]
+    assert ensemble_split_claim({"summary": summarize_ensemble(rows), "agents": 3, "count": 1}) is None

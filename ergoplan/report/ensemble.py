@@ -3,8 +3,9 @@ sets, box plots of each method's paired ratio to greedy and the statistics table
 claims with their intervals.
 
 The ensemble is ``compare.run_ensemble`` on the report's own comparison runs (same team, horizon and
-methods), drawn as ``compare --ensemble`` draws; its ensemble.json and ensemble.csv go to the report's
-runs folder (``ensemble/``), so every figure on the page can be recomputed from the CSV.
+methods; with ``--split on`` greedy split too, paired with the whole team's greedy), drawn as
+``compare --ensemble`` draws; its ensemble.json and ensemble.csv go to the report's runs folder
+(``ensemble/``), so every figure on the page can be recomputed from the CSV.
 """
 from __future__ import annotations
 
@@ -28,7 +29,7 @@ def run_report_ensemble(problem, plan, start_sets, seed: int, runs_dir: str | Pa
     from ..compare import ensemble_files, run_ensemble
     from ..io import write_files_atomic
 
-    specs = [plan.by_key[k] for k in plan.compare]
+    specs = ensemble_specs(plan)
     n = workers or os.cpu_count() or 1
     if log:
         log(f"report: ensemble of {len(start_sets)} start sets x {len(specs)} methods on {n} workers")
@@ -36,6 +37,17 @@ def run_report_ensemble(problem, plan, start_sets, seed: int, runs_dir: str | Pa
                              workers=n if n > 1 else None, progress=False)
     write_files_atomic(Path(runs_dir) / FOLDER, ensemble_files(doc, rows))
     return doc
+
+
+def ensemble_specs(plan) -> list:
+    """The ensemble's methods: the comparison's (greedy, the baseline, first) and, for a report with split
+    teams (``plan.split``), greedy split at the comparison's team — the whole team's greedy is its pair."""
+    from dataclasses import replace
+
+    specs = [plan.by_key[k] for k in plan.compare]
+    if plan.split:
+        specs.append(replace(specs[0], split=True, label=""))
+    return specs
 
 
 def paired_ratios(rows, baseline: str) -> dict[str, tuple[list[int], np.ndarray]]:
@@ -178,3 +190,20 @@ def ensemble_claim(doc: dict) -> Claim:
     verdict, interval = ratio_verdict(pick["ratio"], summary["confidence"])
     name = labels.get(pick["method"], pick["method"])
     return Claim(text, measured, f"{verdict} ({name}: {interval})" if interval else verdict)
+
+
+def ensemble_split_claim(doc: dict) -> Claim | None:
+    """The split teams' claim, measured on the ensemble: greedy split has a lower V_integral than the whole
+    team's greedy (the baseline) on the same start set. None when the ensemble has no split method."""
+    summary = doc["summary"]
+    split = next((m for m in summary["methods"] if m["method"] == "greedy-split"), None)
+    if split is None or summary["baseline"] != "greedy":
+        return None
+    text = (f"A split team has a lower V_integral than the whole team: greedy split against greedy, paper's law, "
+            f"N = {doc['agents']} (ergoplan's split teams; measured over {doc['count']} random start sets).")
+    verdict, interval = ratio_verdict(split["ratio"], summary["confidence"])
+    r = split["ratio"]
+    measured = (f"greedy split / greedy: {interval or verdict}" +
+                ("" if r is None or r["mean"] is None else f", lower on {r['n_beats']} of {r['n']}") +
+                ("" if r is None or r["wilcoxon_p"] is None else f", Wilcoxon p {r['wilcoxon_p']:.2g}") + ".")
+    return Claim(text, measured, verdict)
