@@ -401,7 +401,10 @@ def main(argv: list[str] | None = None) -> int:
             if unknown:
                 raise FlagError(_clip(unknown[0]), f"unknown for 'ergoplan {args.command}' "
                                                    f"(see ergoplan {args.command} --help)")
-            return COMMANDS[args.command](args)
+            code = COMMANDS[args.command](args)
+            if interrupted():   # a signal the policy took that a library swallowed on the way: still an interrupt
+                raise KeyboardInterrupt
+            return code
     except KeyboardInterrupt:
         return _interrupted()
     except ErgoplanError as exc:

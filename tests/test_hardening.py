@@ -344,6 +344,31 @@ def test_sigint_exits_130_and_leaves_no_partial_output(tmp_path):
     assert not out.exists() or not any(out.iterdir())
 
 
+def test_a_signal_a_library_swallows_is_still_exit_130_and_takes_back_the_outputs(tmp_path, monkeypatch, capsys):
+    """A command that writes its output and returns 0 after a SIGINT whose KeyboardInterrupt something on
+    the way caught: the policy saw the signal, so the command is interrupted (exit 130, nothing kept)."""
+    import ergoplan.cli as cli
+    from ergoplan import io
+    from ergoplan.io import write_json_atomic
+
+    monkeypatch.setattr(io._Signals, "fired", False)   # the policy leaves it set after the command: reset at teardown
+    out = tmp_path / "out.json"
+
+    def swallowing(args):
+        try:
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(1.0)   # the handler runs here and raises
+        except KeyboardInterrupt:
+            pass              # a library's broad except on the way
+        write_json_atomic(out, {"done": True})
+        return 0
+
+    monkeypatch.setitem(cli.COMMANDS, "check", swallowing)
+    assert main(["check", "whatever.toml"]) == 130
+    assert "interrupted" in capsys.readouterr().err
+    assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == []
+
+
 def test_a_signal_during_the_last_step_is_not_lost(tiny_problem, monkeypatch):
     """SIGINT while the last step runs (the loop reads its flag only between steps): the run still
     ends in KeyboardInterrupt, not in a finished trace — which is how a sweep once exited 0 after a
