@@ -8,7 +8,7 @@ import os
 import numpy as np
 
 from .errors import FlagError, ResourceError
-from .problem import MAX_CELLS, Problem
+from .problem import MAX_CELLS, Problem, SMCSettings
 
 #: Measured peak memory of the grid and ledger per cell (bytes; 77 at 2·10⁷ cells, 98 at 4·10⁶).
 BYTES_PER_CELL = 100
@@ -88,7 +88,7 @@ def check_resources(problem: Problem, steps: int, agents: int, *, max_cells: int
                             f"(~{cells * BYTES_PER_CELL / 2**30:.1f} GiB) exceeds the limit of {max_cells:,} "
                             f"cells; coarsen the resolution or raise --max-cells")
     if motion == "smc" and problem.smc.modes > max(nx, ny):
-        default = " (the default)" if problem.smc.modes == type(problem.smc)().modes else ""
+        default = " (the default)" if problem.smc.modes == SMCSettings.modes else ""
         raise ResourceError(f"{problem.source}: smc.modes: found {problem.smc.modes}{default}, expected at most "
                             f"{max(nx, ny)} (the cells along the grid's longer axis: finer cosines alias on "
                             f"the cell centres)")

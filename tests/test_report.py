@@ -505,10 +505,10 @@ def test_a_split_reports_ensemble_pairs_greedy_split_with_the_whole_team_and_say
     """``--split on --ensemble M``: the ensemble runs greedy split at the comparison's team beside the
     comparison's methods, and the split claim's verdict follows the paired ratio (hand-made rows)."""
     from ergoplan.ensemble import summarize_ensemble
-    from ergoplan.report.ensemble import ensemble_specs, ensemble_split_claim
+    from ergoplan.report.ensemble import report_ensemble_specs, ensemble_split_claim
 
-    whole = ensemble_specs(plan_runs(parse_problem(TINY), 50, methods=("smc",)))
-    split = ensemble_specs(plan_runs(parse_problem(TINY), 50, methods=("smc",), split=True))
+    whole = report_ensemble_specs(plan_runs(parse_problem(TINY), 50, methods=("smc",)))
+    split = report_ensemble_specs(plan_runs(parse_problem(TINY), 50, methods=("smc",), split=True))
     assert [s.method for s in whole] == ["greedy", "smc"]
     assert [s.method for s in split] == ["greedy", "smc", "greedy-split"]
     assert (split[-1].agents, split[-1].steps, split[-1].motion) == (whole[0].agents, 50, "paper")

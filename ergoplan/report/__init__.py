@@ -27,7 +27,7 @@ from ..resources import check_runs, resolve_steps
 from . import figures as F
 from ..compare import check_ensemble_runs, draw_ensemble
 from .claims import evaluate_claims, is_paper_problem
-from .ensemble import ensemble_claim, ensemble_page, ensemble_specs, ensemble_split_claim, run_report_ensemble
+from .ensemble import ensemble_claim, ensemble_page, ensemble_split_claim, report_ensemble_specs, run_report_ensemble
 from .runs import METHODS, PAPER_K, ReportPlan, RunResult, default_budgets, plan_runs, replay, run_all
 
 __all__ = ["build_report", "check_report_out", "ReportInfo", "METHODS", "plan_runs", "run_all"]
@@ -61,7 +61,7 @@ def build_report(problem_path: str | Path, out_pdf: str | Path, steps: int | Non
     ``runs.default_budgets(K)``: 450 s / 480 s at K = 10000; the budget for all runs never cuts the runs
     of seconds, ``runs.is_quick``). ``log``: a callable told about progress
     (default: none; the CLI passes one writing to stderr when it is a terminal). ``ensemble``: also run the
-    comparison's methods (with ``split``, greedy split too: ``report.ensemble.ensemble_specs``) on that many
+    comparison's methods (with ``split``, greedy split too: ``report.ensemble.report_ensemble_specs``) on that many
     start sets drawn from ``seed`` (default run.seed) and add the ensemble page (``report.ensemble``).
     ``split``: Fig. 4's team sizes also as split teams (``runs.SPLIT_SERIES``): Σ V against N whole vs split,
     the schedule per agent, and the claim for split teams; the budget for all runs grows by four per-run
@@ -78,7 +78,7 @@ def build_report(problem_path: str | Path, out_pdf: str | Path, steps: int | Non
     grid = Grid.from_problem(problem)
     seed = problem.run.seed if seed is None else seed
     if ensemble is not None:
-        check_ensemble_runs(ensemble, len(ensemble_specs(plan)))
+        check_ensemble_runs(ensemble, len(report_ensemble_specs(plan)))
     start_sets = draw_ensemble(problem, ensemble, seed, plan.team) if ensemble is not None else None
     command = command or f"build_report({str(problem_path)!r}, {str(out_pdf)!r}, steps={steps}, workers={workers})"
 

@@ -29,7 +29,7 @@ def run_report_ensemble(problem, plan, start_sets, seed: int, runs_dir: str | Pa
     from ..compare import ensemble_files, run_ensemble
     from ..io import write_files_atomic
 
-    specs = ensemble_specs(plan)
+    specs = report_ensemble_specs(plan)
     n = workers or os.cpu_count() or 1
     if log:
         log(f"report: ensemble of {len(start_sets)} start sets x {len(specs)} methods on {n} workers")
@@ -39,7 +39,7 @@ def run_report_ensemble(problem, plan, start_sets, seed: int, runs_dir: str | Pa
     return doc
 
 
-def ensemble_specs(plan) -> list:
+def report_ensemble_specs(plan) -> list:
     """The ensemble's methods: the comparison's (greedy, the baseline, first) and, for a report with split
     teams (``plan.split``), greedy split at the comparison's team — the whole team's greedy is its pair."""
     from dataclasses import replace
@@ -201,9 +201,9 @@ def ensemble_split_claim(doc: dict) -> Claim | None:
         return None
     text = (f"A split team has a lower V_integral than the whole team: greedy split against greedy, paper's law, "
             f"N = {doc['agents']} (ergoplan's split teams; measured over {doc['count']} random start sets).")
-    verdict, interval = ratio_verdict(split["ratio"], summary["confidence"])
-    r = split["ratio"]
-    measured = (f"greedy split / greedy: {interval or verdict}" +
-                ("" if r is None or r["mean"] is None else f", lower on {r['n_beats']} of {r['n']}") +
-                ("" if r is None or r["wilcoxon_p"] is None else f", Wilcoxon p {r['wilcoxon_p']:.2g}") + ".")
+    r = split["ratio"]   # never None: greedy split is not the baseline
+    verdict, interval = ratio_verdict(r, summary["confidence"])
+    measured = (f"greedy split / greedy: {interval or verdict}"
+                + ("" if r["mean"] is None else f", lower on {r['n_beats']} of {r['n']}")
+                + ("" if r["wilcoxon_p"] is None else f", Wilcoxon p {r['wilcoxon_p']:.2g}") + ".")
     return Claim(text, measured, verdict)
