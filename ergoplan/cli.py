@@ -387,13 +387,15 @@ def _command_line() -> str:
     return "ergoplan " + " ".join(shlex.quote(a) for a in sys.argv[1:])
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, final: bool = False) -> int:
     """Run one command. Every file it writes goes through ``io``'s output log, so a failure or an
-    interrupt (SIGINT or SIGTERM: exit 130) takes back what this invocation wrote."""
+    interrupt (SIGINT or SIGTERM: exit 130) takes back what this invocation wrote. ``final``: this is the
+    process's last act (``console``), and a signal after the command ends is ignored
+    (``io.interrupt_policy``)."""
     from .io import interrupt_policy, interrupted, output_transaction
 
     try:
-        with interrupt_policy(), output_transaction():
+        with interrupt_policy(final), output_transaction():
             # numpy and the rest are imported from here on, under the policy: a Ctrl-C during them is exit 130
             from .resources import map_large_allocations
             map_large_allocations()   # a grid's arrays: returned when freed, resident only where written
@@ -423,6 +425,11 @@ def main(argv: list[str] | None = None) -> int:
         return 1
 
 
+def console() -> int:
+    """The ``ergoplan`` executable and ``python -m ergoplan``: ``main`` as the process's last act."""
+    return main(final=True)
+
+
 def _interrupted() -> int:
     print("ergoplan: interrupted; no partial output was kept", file=sys.stderr)
     return 130
@@ -433,4 +440,4 @@ def _clip(text: str, width: int = 60) -> str:
 
 
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    sys.exit(console())

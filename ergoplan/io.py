@@ -379,10 +379,17 @@ def interrupted() -> bool:
 
 
 @contextmanager
-def interrupt_policy():
+def interrupt_policy(final: bool = False):
     """The commands' policy: SIGINT and SIGTERM both raise KeyboardInterrupt (main thread; exit 130),
     once — a second signal while the command cleans up (ends its workers, removes what it wrote) is
-    ignored. A signal the caller ignores stays ignored."""
+    ignored. A signal the caller ignores stays ignored.
+
+    ``final``: the policy of the process's own command line, after which nothing runs but the exit. The
+    signals are then left ignored when it ends, not given back their earlier handlers. By then the
+    command's outputs are committed or taken back, and what happened inside decides its exit code, so
+    a later signal can change nothing true. Given back, a Ctrl-C in the interpreter's teardown (a
+    quarter of a second after numba, CasADi and the rest) killed the process by SIGINT. A shell reads
+    that as 130, "interrupted", though the outputs were kept; once in 30 probes it crashed instead."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
@@ -397,7 +404,7 @@ def interrupt_policy():
     finally:
         _Signals.installed = False
         for s, handler in previous.items():
-            signal.signal(s, handler if handler is not None else signal.SIG_DFL)
+            signal.signal(s, signal.SIG_IGN if final else handler if handler is not None else signal.SIG_DFL)
 
 
 # the main thread as this process knew it: in a child forked from another thread, threading.main_thread()
@@ -449,6 +456,37 @@ def signals_deferred():
         yield
     finally:
         signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
+@contextmanager
+def sigint_held():
+    """Around a call into a native solver that installs its own SIGINT handler while it solves (OSQP,
+    also the OSQP inside CasADi's sqpmethod). Such a solver takes a Ctrl-C itself and returns early as
+    "interrupted"; Python's handler never sees the signal, so the Ctrl-C is lost and the run goes on with
+    the cut-short solve. Here SIGINT is held (this thread's signal mask) for the call: one that arrives
+    stays pending and reaches Python's handler as the solver returns (it puts back the handler it
+    replaced), and the solve is the one it would have been. A solve of this project lasts milliseconds,
+    so the Ctrl-C waits that long. A process-directed SIGINT can still reach the solver's handler
+    through another thread that does not hold it: ``solver_took_sigint`` is for that case."""
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
+def solver_took_sigint(solver: str):
+    """A native solver reports that it took a SIGINT itself (see ``sigint_held``): hand the signal to
+    this process's SIGINT disposition, as if it had arrived now. The policy's handler or the loop's flag
+    take it, and a default disposition ends the process. Then raise KeyboardInterrupt, since the solve
+    was cut short. If this process ignores SIGINT, raise RuntimeError instead: the signal was meant to
+    change nothing, yet it cut the solve short, and a result built on that solve would not be
+    reproducible."""
+    signal.raise_signal(signal.SIGINT)
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        raise RuntimeError(f"{solver} took a SIGINT that this process ignores and stopped its solve early; "
+                           f"the result would not be reproducible")
+    raise KeyboardInterrupt
 
 
 class _Interrupt:

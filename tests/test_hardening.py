@@ -318,11 +318,11 @@ def test_the_command_line_takes_its_interrupt_policy_before_the_heavy_imports():
              "heavy = [m for m in ('numpy', 'numba', 'scipy', 'ergoplan.density') if m in sys.modules]\n"
              "seen = []\n"
              "real = io.interrupt_policy\n"
-             "def policy():\n"
+             "def policy(*args):\n"
              "    seen.append('numpy' in sys.modules)\n"
-             "    return real()\n"
+             "    return real(*args)\n"
              "io.interrupt_policy = policy\n"
-             "ergoplan.cli.main(['check', sys.argv[1]])\n"
+             "assert ergoplan.cli.main(['check', sys.argv[1]]) == 0\n"
              "print(heavy, seen)\n")
     done = subprocess.run([sys.executable, "-c", probe, str(ROOT / "problems" / "fig2_3holes.toml")],
                           capture_output=True, text=True, timeout=120)
@@ -369,6 +369,27 @@ def test_a_signal_a_library_swallows_is_still_exit_130_and_takes_back_the_output
     assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == []
 
 
+def test_a_signal_after_the_command_has_finished_changes_nothing(tmp_path):
+    """A Ctrl-C after the command has finished (its output committed; here in the interpreter's teardown) is
+    ignored: the exit is the command's 0, its output is kept, and nothing is printed. Before, the signal met
+    the handler the policy gave back, and in the teardown's last part killed the process by SIGINT — a
+    shell's 130, "interrupted", with the output kept."""
+    probe = ("import atexit, os, signal, sys, time\n"
+             "def late():\n"
+             "    os.kill(os.getpid(), signal.SIGINT)\n"
+             "    time.sleep(0.3)\n"
+             "    os.kill(os.getpid(), signal.SIGTERM)\n"
+             "    time.sleep(0.3)\n"
+             "atexit.register(late)\n"
+             "from ergoplan.cli import console\n"
+             "sys.exit(console())\n")
+    out = tmp_path / "plan.json"
+    done = subprocess.run([sys.executable, "-c", probe, "plan", str(PROBLEMS / "fig2_3holes.toml"), "--out", str(out)],
+                          capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert (done.returncode, done.stderr) == (0, "")
+    assert json.loads(out.read_text())["status"] == "solved"
+
+
 def test_a_signal_during_the_last_step_is_not_lost(tiny_problem, monkeypatch):
     """SIGINT while the last step runs (the loop reads its flag only between steps): the run still
     ends in KeyboardInterrupt, not in a finished trace — which is how a sweep once exited 0 after a
@@ -387,6 +408,104 @@ def test_a_signal_during_the_last_step_is_not_lost(tiny_problem, monkeypatch):
     with pytest.raises(KeyboardInterrupt):
         simulate(tiny_problem, agents=2, steps=5, progress=False)
     assert len(calls) == 5
+
+
+# An OSQP solve of ~1–2 s (no termination check: it runs all its iterations), a SIGINT sent to the process
+# from outside 0.3 s into it, and a handler that only notes when it ran. "alone": this thread is the only one
+# that can take the signal; "thread": another thread is alive that does not hold SIGINT.
+_OSQP_UNDER_SIGINT = """
+import os, subprocess, sys, threading, time, signal
+import numpy as np, scipy.sparse as sp, osqp
+from ergoplan.schedule.plan.solver import solve_osqp
+n, iters = 500, 8000
+rng = np.random.default_rng(0)
+M = sp.random(n, n, density=0.01, random_state=0, format="csc")
+A = sp.vstack([sp.eye(n), sp.random(n, n, density=0.01, random_state=1)]).tocsc()
+l = np.concatenate([-np.ones(n), -rng.random(n)])
+s = osqp.OSQP()
+s.setup((M @ M.T + sp.eye(n)).tocsc(), rng.normal(size=n), A, l, -l, verbose=False, max_iter=iters,
+        eps_abs=1e-15, eps_rel=1e-15, adaptive_rho=False, check_termination=0, polishing=False)
+seen = []
+signal.signal(signal.SIGINT, lambda signum, frame: seen.append(time.perf_counter()))
+if sys.argv[1] == "thread":
+    threading.Thread(target=time.sleep, args=(30,), daemon=True).start()
+subprocess.Popen(["sh", "-c", f"sleep 0.3; kill -INT {os.getpid()}"])
+try:
+    res = solve_osqp(s)
+    outcome = f"{res.info.status}|{res.info.iter}"
+except KeyboardInterrupt:
+    outcome = "KeyboardInterrupt"
+time.sleep(0.2)
+print(outcome, len(seen), sep=";")
+"""
+
+
+@pytest.mark.parametrize("threads", ["alone", "thread"])
+def test_a_ctrl_c_during_an_osqp_solve_is_not_taken_by_osqp(threads):
+    """OSQP installs its own SIGINT handler while it solves, takes a Ctrl-C itself and returns "interrupted";
+    Python's handler never ran, so the Ctrl-C was lost and the run went on (how `compare` once exited 0
+    after a group Ctrl-C). Alone in the process, the solve now holds the signal: it completes all its
+    iterations, and Python's handler runs once, as the solve returns (it cannot run inside the C call). With another thread that takes the
+    signal into OSQP's handler, the interrupted solve hands it on: Python's handler runs, and the solve
+    raises KeyboardInterrupt instead of returning its cut-short result."""
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")   # no BLAS threads: "alone" is alone
+    done = subprocess.run([sys.executable, "-c", _OSQP_UNDER_SIGINT, threads], capture_output=True, text=True,
+                          timeout=120, env=env, cwd=ROOT)
+    assert done.returncode == 0, done.stderr
+    outcome, handled = done.stdout.strip().splitlines()[-1].split(";")   # OSQP prints when it is interrupted
+    assert handled == "1"
+    if threads == "alone":
+        status, iterations = outcome.split("|")
+        assert status != "interrupted" and iterations == "8000"
+    else:
+        assert outcome == "KeyboardInterrupt"
+
+
+def test_every_osqp_and_casadi_sqp_solve_holds_sigint(monkeypatch):
+    """The plan's QPs, the split's allocation QP and the MPC's sqpmethod (its QPs are OSQP's) are solved with
+    SIGINT held, so none of them can take a Ctrl-C into its own handler (the test above)."""
+    import osqp
+
+    from ergoplan.motion.mpc.nlp import TeamNLP
+
+    def held() -> bool:
+        return signal.SIGINT in signal.pthread_sigmask(signal.SIG_BLOCK, [])
+
+    calls = {"osqp": [], "sqp": []}
+    solve = osqp.OSQP.solve
+
+    def osqp_solve(self, *a, **k):
+        calls["osqp"].append(held())
+        return solve(self, *a, **k)
+
+    class Recorded:
+        def __init__(self, inner):
+            self.inner = inner
+
+        def __call__(self, *a):
+            calls["sqp"].append(held())
+            return self.inner(*a)
+
+        def stats(self):
+            return self.inner.stats()
+
+    memories = TeamNLP._memories
+
+    def recorded_memories(self):
+        memories(self)
+        if self._sqp is not None:
+            self._sqp = Recorded(self._sqp)
+
+    monkeypatch.setattr(osqp.OSQP, "solve", osqp_solve)
+    monkeypatch.setattr(TeamNLP, "_memories", recorded_memories)
+    problem = parse_problem(TINY_TOML, "tiny.toml")
+    simulate(problem, schedule="planned", agents=2, steps=60, progress=False)
+    whole = len(calls["osqp"])
+    simulate(problem, schedule="planned", split=True, agents=2, steps=60, progress=False)
+    simulate(problem, schedule="greedy", motion="mpc", agents=2, steps=8, progress=False)
+    assert whole > 0 and len(calls["osqp"]) > whole and calls["sqp"]
+    assert all(calls["osqp"]) and all(calls["sqp"])
+    assert signal.SIGINT not in signal.pthread_sigmask(signal.SIG_BLOCK, [])   # and let go after each
 
 
 def test_interrupted_writes_leave_nothing(tmp_path, monkeypatch):

@@ -20,6 +20,7 @@ import math
 import numpy as np
 
 from .base import Departure
+from .plan.solver import solve_osqp
 
 
 def assign_first_holes(means: np.ndarray, weights: np.ndarray, starts: np.ndarray) -> np.ndarray:
@@ -159,7 +160,7 @@ class AllocationQP:
         """r (m,): the relaxed allocation for deposits ``Z`` now, window ``T`` steps, ``M_T`` deposits at its end."""
         P, q = self._objective(np.asarray(Z, dtype=float), float(T), float(M_T))
         self.solver.update(Px=P.data, q=q)
-        res = self.solver.solve(raise_error=False)
+        res = solve_osqp(self.solver)
         self.solves += 1
         r = res.x if res.x is not None and np.all(np.isfinite(res.x)) else np.full(len(self.t), self.N / len(self.t))
         return np.clip(r, 0.0, self.N)

@@ -27,6 +27,7 @@ import math
 import casadi as ca
 import numpy as np
 
+from ...io import sigint_held
 from .config import MPCConfig
 
 #: ipopt statuses taken as an answer (the point is then checked for feasibility).
@@ -326,14 +327,15 @@ class TeamNLP:
         """One solve: (w, lam_x, lam_g, ok, status)."""
         args = (w0, p, self.lbx, self.ubx, self.lbg, self.ubg, lam_x0, lam_g0)
         if self._sqp is not None:
-            x, _, _, lam_x, lam_g, _ = self._sqp(*args)
+            with sigint_held():   # its QPs are OSQP's, which would take a Ctrl-C itself and fail the call
+                x, _, _, lam_x, lam_g, _ = self._sqp(*args)
             try:
                 status = "sqp:" + str(self._sqp.stats().get("return_status", ""))
             except RuntimeError:   # casadi 3.8: stats() fails when sqpmethod stopped without a status
                 status = "sqp:no_status"
             if status in ("sqp:Solve_Succeeded", "sqp:Maximum_Iterations_Exceeded"):
                 return x, lam_x, lam_g, True, status
-        x, _, _, lam_x, lam_g, _ = self._ipopt(*args)
+        x, _, _, lam_x, lam_g, _ = self._ipopt(*args)   # Ipopt leaves SIGINT to Python
         status = self._ipopt.stats().get("return_status", "")
         return x, lam_x, lam_g, status in _IPOPT_OK, status
 

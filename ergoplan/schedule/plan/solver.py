@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ...errors import SolverError
+from ...io import sigint_held, solver_took_sigint
 from ..tours import tour_length
 from . import qp
 from .model import Decoded, PlanInputs, Slots, decode, make_slots
@@ -71,7 +72,7 @@ class PlanSolver:
                     entry[2] = eps
             if x0 is not None:
                 entry[1].warm_start(x=x0)
-            res = entry[1].solve(raise_error=False)
+            res = solve_osqp(entry[1])
         except (ValueError, TypeError, RuntimeError) as exc:
             raise SolverError(f"OSQP failed on the plan QP ({size} visits, {self.m} holes): {exc}; hint: "
                               f"check the problem's transit times and targets are finite, or lower "
@@ -129,6 +130,19 @@ class PlanSolver:
                 if best is None:        # nothing feasible yet: follow the QP anyway
                     D = D_qp
         return Outcome(best, D, status, it, n_visits, inputs)
+
+
+def solve_osqp(solver):
+    """``solver.solve()`` of an ``osqp.OSQP``, its result returned, with a Ctrl-C during it held for
+    Python's handler: OSQP takes SIGINT itself while it solves and stops as "interrupted"
+    (``io.sigint_held``). A solve that reports that status anyway is an interrupt (``io.solver_took_sigint``)."""
+    import osqp
+
+    with sigint_held():
+        res = solver.solve(raise_error=False)
+    if res.info.status_val == osqp.SolverStatus.OSQP_SIGINT:
+        solver_took_sigint("OSQP")
+    return res
 
 
 def _fit(D0: np.ndarray, slots: Slots) -> np.ndarray:
