@@ -19,7 +19,6 @@ from ergoplan.problem import load_problem, parse_problem
 from ergoplan.sim import simulate
 from ergoplan.trace import max_step
 
-DATA = Path(__file__).resolve().parent / "data"
 
 
 def _blobs(rows=40, cols=40, centres=((10, 10), (30, 28)), sigma=3.0) -> np.ndarray:
@@ -245,8 +244,9 @@ steps = 200
 
 # ---------------------------------------------------------------------------------------------
 def test_mixture_problems_unchanged_by_masks():
-    """Holes of a mixture are still the ellipses (independent oracle) and a run's V is bit-identical to
-    the code before hole masks (tests/data/mixture_before_maps.json)."""
+    """Holes of a mixture are still the ellipses (independent oracle), and a run's V_k is the oracle's V_k of
+    its positions. (The run's V was once pinned to the code's value before hole masks, but that pin held
+    only on the machine that recorded it: the same code gives another chaotic trajectory on another CPU.)"""
     problem = parse_problem(TINY_TOML, "tiny.toml")
     grid = Grid.from_problem(problem)
     oracle = Oracle(problem)
@@ -258,10 +258,9 @@ def test_mixture_problems_unchanged_by_masks():
         d = pts - np.array(c.mean)
         q = np.einsum("ni,ij,nj->n", d, np.linalg.inv(np.array(c.cov)), d)
         assert np.array_equal(grid.in_hole(pts, i), q <= 9.0)
-    before = json.loads((DATA / "mixture_before_maps.json").read_text())
     for schedule in ("greedy", "planned"):
         trace = simulate(problem, schedule=schedule, look_ahead=False, steps=400)
-        assert float(trace.V.sum()) == before[schedule], schedule
+        np.testing.assert_allclose(trace.V, oracle.V_series(trace.positions), rtol=0, atol=1e-9, err_msg=schedule)
 
 
 def test_too_fine_a_map_grid_is_refused_before_the_raster_is_read(tmp_path, capsys):

@@ -160,7 +160,12 @@ def test_smc_run_on_the_ledger_scores_and_reports_its_metric(tiny):
     assert s["visits"] == [] and s["first_hole"] is None and not trace.target.any()
     steps = np.linalg.norm(np.diff(trace.positions, axis=0), axis=2)
     assert steps.max() <= tiny.agents.v_max
-    assert steps.min() > 0.9 * tiny.agents.v_max  # at v_max except where a wall folds the step
+    # at v_max except where a wall folds the step, which it can only if the step starts within v_max of it
+    # (how short a fold leaves the step depends on where the agent meets the wall: 0.36·v_max has been seen)
+    start = trace.positions[:-1]
+    to_wall = np.minimum(start - np.array(tiny.domain.lower), np.array(tiny.domain.upper) - start).min(axis=2)
+    short = steps < tiny.agents.v_max * (1 - 1e-9)
+    assert np.all(to_wall[short] < tiny.agents.v_max) and short.mean() < 0.05
     assert np.all(trace.positions >= 0.0) and np.all(trace.positions[..., 0] <= 60.0)
     assert np.all(trace.positions[..., 1] <= 50.0)
     # Φ over positions[0..K] (the start and the last step included), recomputed term by term

@@ -163,10 +163,13 @@ def test_split_with_smc_is_a_flag_error(problem_file, capsys):
     assert not (problem_file().parent / "o").exists()
 
 
-def test_whole_team_unchanged_and_outputs_repeat_its_target(tiny_problem):
-    before = json.loads((ROOT / "tests" / "data" / "mixture_before_maps.json").read_text())
+def test_whole_team_unchanged_and_outputs_repeat_its_target(tiny_problem, oracle_for):
+    """The whole team's run (the default) is the one ``split=False`` names, its V_k the oracle's of its
+    positions, and its per-agent outputs repeat the team's target and phase."""
     tr = simulate(tiny_problem, schedule="greedy", steps=400, progress=False)
-    assert float(tr.V.sum()) == before["greedy"] and not tr.split
+    off = simulate(tiny_problem, schedule="greedy", steps=400, split=False, progress=False)
+    assert not tr.split and tr.V.tobytes() == off.V.tobytes() and tr.positions.tobytes() == off.positions.tobytes()
+    np.testing.assert_allclose(tr.V, oracle_for(tiny_problem).V_series(tr.positions), rtol=0, atol=1e-9)
     np.testing.assert_array_equal(tr.agent_target, np.repeat(tr.target[:, None], tr.agents, axis=1))
     np.testing.assert_array_equal(tr.agent_phase, np.repeat(tr.phase[:, None], tr.agents, axis=1))
     assert all(v.agent == list(range(tr.agents)) for v in tr.visits)
