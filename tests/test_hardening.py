@@ -410,14 +410,14 @@ def test_a_signal_during_the_last_step_is_not_lost(tiny_problem, monkeypatch):
     assert len(calls) == 5
 
 
-# An OSQP solve of ~1–2 s (no termination check: it runs all its iterations), a SIGINT sent to the process
+# An OSQP solve of ~3 s (no termination check: it runs all its iterations), a SIGINT sent to the process
 # from outside 0.3 s into it, and a handler that only notes when it ran. "alone": this thread is the only one
 # that can take the signal; "thread": another thread is alive that does not hold SIGINT.
 _OSQP_UNDER_SIGINT = """
 import os, subprocess, sys, threading, time, signal
 import numpy as np, scipy.sparse as sp, osqp
 from ergoplan.schedule.plan.solver import solve_osqp
-n, iters = 500, 8000
+n, iters = 500, 16000
 rng = np.random.default_rng(0)
 M = sp.random(n, n, density=0.01, random_state=0, format="csc")
 A = sp.vstack([sp.eye(n), sp.random(n, n, density=0.01, random_state=1)]).tocsc()
@@ -456,7 +456,7 @@ def test_a_ctrl_c_during_an_osqp_solve_is_not_taken_by_osqp(threads):
     assert handled == "1"
     if threads == "alone":
         status, iterations = outcome.split("|")
-        assert status != "interrupted" and iterations == "8000"
+        assert status != "interrupted" and iterations == "16000"
     else:
         assert outcome == "KeyboardInterrupt"
 
