@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import re
 import shlex
 import sys
@@ -426,7 +427,14 @@ def main(argv: list[str] | None = None, final: bool = False) -> int:
 
 
 def console() -> int:
-    """The ``ergoplan`` executable and ``python -m ergoplan``: ``main`` as the process's last act."""
+    """The ``ergoplan`` executable and ``python -m ergoplan``: ``main`` as the process's last act.
+
+    Its BLAS (numpy's and CasADi's OpenBLAS) runs in the calling thread only, unless
+    OPENBLAS_NUM_THREADS is set. While a solve holds SIGINT (``io.sigint_held``), a BLAS worker thread
+    that does not hold it could take a Ctrl-C into OSQP's own handler, and in CasADi's sqpmethod the
+    solve would then fail over to Ipopt with the Ctrl-C lost. The matrices here are small, and Dask's
+    workers already run with one BLAS thread."""
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")   # read when numpy or CasADi loads OpenBLAS: not yet
     return main(final=True)
 
 

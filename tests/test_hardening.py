@@ -390,6 +390,30 @@ def test_a_signal_after_the_command_has_finished_changes_nothing(tmp_path):
     assert json.loads(out.read_text())["status"] == "solved"
 
 
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="counts the threads in /proc/self/task")
+@pytest.mark.parametrize("blas_threads", [None, "2"])
+def test_the_command_line_runs_its_blas_in_its_own_thread(tmp_path, blas_threads):
+    """The executable's process has no BLAS worker threads unless OPENBLAS_NUM_THREADS asks for them
+    (``cli.console``): a thread that does not hold SIGINT while a solve holds it could take a Ctrl-C into
+    OSQP's handler — in an MPC run this session, one that CasADi's sqpmethod then lost. Counted after an MPC
+    run, which loads numpy's and CasADi's OpenBLAS; with the variable set to 2 they are there (the count works)."""
+    problem = tmp_path / "tiny.toml"
+    problem.write_text(TINY_TOML)
+    probe = ("import atexit, os, sys\n"
+             "atexit.register(lambda: print('threads', len(os.listdir('/proc/self/task'))))\n"
+             "from ergoplan.cli import console\n"
+             "sys.exit(console())\n")
+    env = {k: v for k, v in os.environ.items() if k not in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")}
+    if blas_threads is not None:
+        env["OPENBLAS_NUM_THREADS"] = blas_threads
+    done = subprocess.run([sys.executable, "-c", probe, "run", str(problem), "--motion", "mpc", "--steps", "5",
+                           "--quiet", "--out", str(tmp_path / "run")], capture_output=True, text=True, timeout=300,
+                          env=env, cwd=ROOT)
+    assert done.returncode == 0, done.stderr
+    threads = int(done.stdout.strip().splitlines()[-1].split()[1])
+    assert threads == 1 if blas_threads is None else threads > 1
+
+
 def test_a_signal_during_the_last_step_is_not_lost(tiny_problem, monkeypatch):
     """SIGINT while the last step runs (the loop reads its flag only between steps): the run still
     ends in KeyboardInterrupt, not in a finished trace — which is how a sweep once exited 0 after a
