@@ -451,14 +451,20 @@ def signals_deferred():
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    old = signal.pthread_sigmask(signal.SIG_BLOCK, set(HELD))
+    with _masked(HELD):
+        yield
+
+
+@contextmanager
+def _masked(signals):
+    """``signals`` held in this thread's signal mask for the block; then the mask as it was."""
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, set(signals))
     try:
         yield
     finally:
         signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
-@contextmanager
 def sigint_held():
     """Around a call into a native solver that installs its own SIGINT handler while it solves (OSQP,
     also the OSQP inside CasADi's sqpmethod). Such a solver takes a Ctrl-C itself and returns early as
@@ -467,12 +473,9 @@ def sigint_held():
     stays pending and reaches Python's handler as the solver returns (it puts back the handler it
     replaced), and the solve is the one it would have been. A solve of this project lasts milliseconds,
     so the Ctrl-C waits that long. A process-directed SIGINT can still reach the solver's handler
-    through another thread that does not hold it: ``solver_took_sigint`` is for that case."""
-    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
-    try:
-        yield
-    finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+    through another thread that does not hold it: ``solver_took_sigint`` is for that case. Unlike
+    ``signals_deferred`` it holds in any thread (a Dask worker solves in one) and leaves SIGTERM alone."""
+    return _masked((signal.SIGINT,))
 
 
 def solver_took_sigint(solver: str):
