@@ -280,10 +280,13 @@ def alive(pid: int) -> bool:
 
 
 #: long enough that the signal lands mid-work: (argv, output kind, seconds to wait, children to wait
-#: for); a sweep waits instead until its first run is written, so the signal lands in the second, longer one
+#: for); a sweep waits instead until its first run is written, so the signal lands in the second, longer one.
+#: Each command lasts several times its wait on the slowest machine seen (run 12,000 steps: 30 s there;
+#: compare 8,000: 35 s), since a faster CPU shortens it: 3,000 planned steps took 8.9 s there and under
+#: 6 s on a CI machine, which then signalled a finished command and saw exit 0
 SIGNALLED = {
-    "run": (["run", PAPER, "--schedule", "planned", "--steps", 3000, "--quiet"], "folder", 6.0, 0),
-    "compare": (["compare", PAPER, "--steps", 3000, "--quiet"], "folder", 8.0, 0),
+    "run": (["run", PAPER, "--schedule", "planned", "--steps", 12000, "--quiet"], "folder", 6.0, 0),
+    "compare": (["compare", PAPER, "--steps", 8000, "--quiet"], "folder", 8.0, 0),
     "report": (["report", PAPER, "--steps", 3000, "--workers", 2], ".pdf", 3.0, 2),
     "animate": (["animate", PAPER, "--steps", 400000, "--agents", 1, "--quiet"], ".gif", 4.0, 0),
     "sweep": (["sweep", "{sweep}", "--quiet"], "folder", "first run", 0),
@@ -316,11 +319,14 @@ def _signal_case(tmp_path, case, sig, group=False):
             assert time.monotonic() - t0 < 60, "the workers never started"
             time.sleep(0.2)
         kids = descendants(proc.pid)
+        sent = time.monotonic() - t0
         (os.killpg if group else os.kill)(proc.pid, sig)
         _, err = proc.communicate(timeout=30)
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
+    assert proc.returncode != 0 or not out.exists(), \
+        f"the command had finished its work when signalled at {sent:.1f} s: lengthen it in SIGNALLED"
     assert proc.returncode == 130, err
     assert err.strip() == INTERRUPTED, err
     deadline = time.monotonic() + 2.0
