@@ -30,6 +30,7 @@ from typing import Callable
 
 import numpy as np
 
+from . import libm
 from .errors import FlagError, ProblemError
 
 KINDS = ("uniform", "jitter")
@@ -185,7 +186,7 @@ def _jitter_set(rng, free, starts: np.ndarray, radius: float, source: str) -> np
             # Uniform in the disc: r = R·√u (area element), θ uniform.
             r = radius * np.sqrt(rng.uniform(size=JITTER_BATCH))
             theta = rng.uniform(0.0, 2.0 * math.pi, size=JITTER_BATCH)
-            candidates = start + np.stack([r * np.cos(theta), r * np.sin(theta)], axis=-1)
+            candidates = start + np.stack([r * libm.cos(theta), r * libm.sin(theta)], axis=-1)
             good = np.flatnonzero(free(candidates))
             if len(good):
                 out[j] = candidates[good[0]]

@@ -262,3 +262,23 @@ def assert_one_line_error(code: int, err: str, *needles: str, exit_code: int = 2
     for needle in needles:
         assert needle in lines[0], (needle, lines[0])
     return lines[0]
+
+
+def pytest_terminal_summary(terminalreporter):
+    """Two lines for whoever compares machines (not a test: nothing here can fail the run): whether this
+    CPU's numpy exp differs from the C library's (it does where numpy runs SVML, on AVX-512), and the paper
+    scenario's greedy V_integral here. ergoplan's runs use the C library's (ergoplan.libm), so the value
+    should be the same on every x86-64 machine: 4978.875972290891 on an AVX2 machine (AMD EPYC, 2026-12-22)."""
+    try:
+        from numpy._core._multiarray_umath import __cpu_features__ as features
+        from ergoplan import libm, load_problem, simulate
+
+        x = np.random.default_rng(0).uniform(-50.0, 0.0, 100_000)
+        differ = int(np.count_nonzero(np.exp(x) != libm.exp(x)))
+        V = float(simulate(load_problem(PROBLEMS / "paper_4holes.toml"), progress=False).V.sum())
+    except Exception as e:   # a diagnostic only
+        terminalreporter.write_line(f"this CPU: not read ({type(e).__name__}: {e})")
+        return
+    terminalreporter.write_line(f"this CPU: AVX-512 {'yes' if features.get('AVX512F') else 'no'}; numpy's exp differs "
+                                f"from the C library's at {differ:,} of 100,000 values")
+    terminalreporter.write_line(f"paper scenario, greedy: V_integral = {V!r}")

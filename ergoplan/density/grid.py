@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .. import libm
 from ..errors import ProblemError
 from ..problem import Problem
 
@@ -30,7 +31,7 @@ def gaussian_at(points: np.ndarray, mean, cov) -> np.ndarray:
     inv = np.linalg.inv(cov)
     d = points - np.asarray(mean, dtype=float)
     q = np.einsum("...i,ij,...j->...", d, inv, d)
-    return np.exp(-0.5 * q) / (2.0 * math.pi * math.sqrt(np.linalg.det(cov)))
+    return libm.exp(-0.5 * q) / (2.0 * math.pi * math.sqrt(np.linalg.det(cov)))
 
 
 def mahalanobis2(points: np.ndarray, mean, cov) -> np.ndarray:

@@ -55,6 +55,8 @@ import math
 
 import numpy as np
 
+from .. import libm
+
 #: folds off no-go zones tried per blocked step before it is shortened instead
 _BOUNCES = 4
 
@@ -80,7 +82,7 @@ class CosineBasis:
         e = np.where(k == 0, 1.0, 0.5)
         self.h = np.sqrt(self.length[0] * self.length[1] * np.outer(e, e))   # (K, K)
         self.inv_h = 1.0 / self.h
-        self.weights = (1.0 + k[:, None] ** 2 + k[None, :] ** 2) ** -1.5    # Λ_k, (K, K)
+        self.weights = libm.power(1.0 + k[:, None] ** 2 + k[None, :] ** 2, -1.5)    # Λ_k, (K, K)
 
     # -- per-axis factors ---------------------------------------------------------------------------
     def _phase(self, points: np.ndarray, axis: int) -> np.ndarray:
@@ -90,20 +92,20 @@ class CosineBasis:
     def values(self, points) -> np.ndarray:
         """f_k at ``points`` (n, 2): (n, K, K)."""
         pts = np.atleast_2d(np.asarray(points, dtype=float))
-        cx, cy = np.cos(self._phase(pts, 0)), np.cos(self._phase(pts, 1))
+        cx, cy = libm.cos(self._phase(pts, 0)), libm.cos(self._phase(pts, 1))
         return np.einsum("ja,jb->jab", cx, cy) * self.inv_h
 
     def sum_values(self, points) -> np.ndarray:
         """Σ_j f_k(x_j) over ``points`` (n, 2): (K, K)."""
         pts = np.atleast_2d(np.asarray(points, dtype=float))
-        cx, cy = np.cos(self._phase(pts, 0)), np.cos(self._phase(pts, 1))
+        cx, cy = libm.cos(self._phase(pts, 0)), libm.cos(self._phase(pts, 1))
         return np.einsum("ja,jb->ab", cx, cy) * self.inv_h
 
     def weighted_gradient(self, W: np.ndarray, points) -> np.ndarray:
         """Σ_k W_k ∇f_k(x_j) for each point (n, 2) → (n, 2); W is (K, K)."""
         pts = np.atleast_2d(np.asarray(points, dtype=float))
         px, py = self._phase(pts, 0), self._phase(pts, 1)
-        cx, cy, sx, sy = np.cos(px), np.cos(py), np.sin(px), np.sin(py)
+        cx, cy, sx, sy = libm.cos(px), libm.cos(py), libm.sin(px), libm.sin(py)
         Wh = W * self.inv_h
         gx = -np.einsum("ja,ab,jb->j", sx * self.omega[0], Wh, cy)
         gy = -np.einsum("ja,ab,jb->j", cx, Wh, sy * self.omega[1])
@@ -112,8 +114,8 @@ class CosineBasis:
     # -- coefficients of a density on a grid ------------------------------------------------------
     def grid_coefficients(self, values: np.ndarray, xs: np.ndarray, ys: np.ndarray, cell_area: float) -> np.ndarray:
         """⟨g, f_k⟩ ≈ Σ_c g(x_c) f_k(x_c) dA for ``values`` (nx, ny) at cell centres ``xs`` × ``ys``: (K, K)."""
-        cx = np.cos(np.multiply.outer(np.asarray(xs, dtype=float) - self.lower[0], self.omega[0]))   # (nx, K)
-        cy = np.cos(np.multiply.outer(np.asarray(ys, dtype=float) - self.lower[1], self.omega[1]))   # (ny, K)
+        cx = libm.cos(np.multiply.outer(np.asarray(xs, dtype=float) - self.lower[0], self.omega[0]))   # (nx, K)
+        cy = libm.cos(np.multiply.outer(np.asarray(ys, dtype=float) - self.lower[1], self.omega[1]))   # (ny, K)
         return np.einsum("xa,xy,yb->ab", cx, np.asarray(values, dtype=float), cy) * self.inv_h * cell_area
 
     def metric(self, c: np.ndarray, phi: np.ndarray) -> float:

@@ -10,6 +10,8 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
+from ... import libm
+
 
 def deposit_peak(grid) -> float:
     """f_max: the ledger's deposit f at its own centre cell (grid units⁻²), Σ f·dA = 1."""
@@ -18,7 +20,7 @@ def deposit_peak(grid) -> float:
     ox, oy = np.meshgrid(np.arange(-wx, wx + 1) * res, np.arange(-wy, wy + 1) * res, indexing="ij")
     inv = grid.mass_inv_cov
     q = inv[0, 0] * ox * ox + (inv[0, 1] + inv[1, 0]) * ox * oy + inv[1, 1] * oy * oy
-    return float(1.0 / (np.exp(-0.5 * q).sum() * grid.cell_area))
+    return float(1.0 / (libm.exp(-0.5 * q).sum() * grid.cell_area))
 
 
 def classify(S: np.ndarray, rho_star: np.ndarray, M: float, f_max: float) -> tuple[np.ndarray, np.ndarray]:
@@ -293,8 +295,8 @@ class LocalModels:
                              indexing="ij")
         d = np.stack([ox, oy], axis=-1)
         #: the two kernels on the deposit window's offsets, times dA (for convolutions on cell centres)
-        self.kernel_c = self.norm_c * np.exp(-0.5 * np.einsum("...i,ij,...j->...", d, self.inv_c, d))
-        self.kernel_w = self.norm_w * np.exp(-0.5 * np.einsum("...i,ij,...j->...", d, self.inv_w, d))
+        self.kernel_c = self.norm_c * libm.exp(-0.5 * np.einsum("...i,ij,...j->...", d, self.inv_c, d))
+        self.kernel_w = self.norm_w * libm.exp(-0.5 * np.einsum("...i,ij,...j->...", d, self.inv_w, d))
 
     def __call__(self, ledger, points: np.ndarray, counts=None, weights=None) -> np.ndarray:
         """(n, 12) rows [c̃, c̃_x, c̃_y, c̃_xx, c̃_xy, c̃_yy, W, W_x, …, W_yy] at ``points`` (n, 2).

@@ -14,6 +14,7 @@ import time
 
 import numpy as np
 
+from ... import libm
 from ...options import SHAVES_BEFORE_DOUBLING
 from ..paper import PaperMotion
 from .config import MPCConfig
@@ -277,7 +278,7 @@ class MPCMotion:
                 W = np.concatenate([[here[r, 6]], vals[r, :m, 1]])
                 for p, Wp in chosen:
                     dd = P - p
-                    score += n2_0 * np.exp(-0.5 * np.einsum("pi,ij,pj->p", dd, n2_inv, dd)) * (W + Wp)
+                    score += n2_0 * libm.exp(-0.5 * np.einsum("pi,ij,pj->p", dd, n2_inv, dd)) * (W + Wp)
                 i = int(np.argmin(score))
                 first[j] = P[i]
                 chosen.append((P[i], W[i]))
@@ -354,6 +355,6 @@ class MPCMotion:
             if stay:                                      # the overlap terms of this agent's stay at tgt
                 dd = pts - tgt
                 q = np.einsum("pi,ij,pj->p", dd, n2_inv, dd)
-                per_step += stay * n2_0 * np.exp(-0.5 * q) * (W + W[i])
+                per_step += stay * n2_0 * libm.exp(-0.5 * q) * (W + W[i])
         u = x - np.concatenate([x0[None], x[:-1]])
         return u, x

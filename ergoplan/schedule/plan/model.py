@@ -23,6 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ... import libm
+
 
 # ---------------------------------------------------------------------------------------------
 # inputs
@@ -175,7 +177,7 @@ def transit_rates(inputs: PlanInputs, previous: np.ndarray) -> np.ndarray:
 def overfill_price(inputs: PlanInputs, depart) -> np.ndarray:
     """c·ln((K+1)/(k+1)) per team-step unit of overfill at departure step(s) k (objective units)."""
     k1 = np.asarray(depart, dtype=float) + 1.0
-    return inputs.overfill_weight * np.log(np.maximum((inputs.horizon + 1.0) / k1, 1.0))
+    return inputs.overfill_weight * libm.log(np.maximum((inputs.horizon + 1.0) / k1, 1.0))
 
 
 def overfill_penalty(inputs: PlanInputs, holes, transit, depart) -> float:

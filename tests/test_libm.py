@@ -1,0 +1,97 @@
+"""Every CPU gives the same numbers: the run's transcendental functions are the C library's (ergoplan.libm),
+never numpy's, whose SIMD code differs by CPU (Intel's SVML on AVX-512)."""
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from ergoplan import libm
+
+from conftest import PROBLEMS, ROOT
+
+CASES = [
+    (libm.exp, math.exp, (-745.0, 30.0)),
+    (libm.cos, math.cos, (-300.0, 300.0)),
+    (libm.sin, math.sin, (-300.0, 300.0)),
+    (libm.log, math.log, (1e-300, 1e6)),
+]
+
+
+@pytest.mark.parametrize("ours, theirs, span", CASES, ids=["exp", "cos", "sin", "log"])
+def test_each_function_is_the_c_librarys_to_the_bit(ours, theirs, span, rng):
+    """CPython's math module calls the C library: the oracle, value by value."""
+    x = rng.uniform(*span, size=(200, 150))
+    got = ours(x)
+    assert got.shape == x.shape and got.dtype == np.float64
+    want = np.array([theirs(v) for v in x.ravel()]).reshape(x.shape)
+    assert np.array_equal(got.view(np.int64), want.view(np.int64))
+
+
+def test_power_is_the_c_librarys_pow_and_keeps_the_shape(rng):
+    x = rng.uniform(1.0, 400.0, size=(7, 9)).T                  # not contiguous
+    got = libm.power(x, -1.5)
+    assert got.shape == (9, 7)
+    assert np.array_equal(got, np.array([[math.pow(v, -1.5) for v in row] for row in x]))
+    assert libm.exp(0.0).shape == () and float(libm.exp(0.0)) == 1.0
+    assert np.isneginf(libm.log(0.0)) and np.isnan(libm.log(-1.0))
+
+
+#: runs with numpy's exp, cos, sin, log and power nudged one ulp up at 30 % of their float64 values
+NUDGED = """
+import hashlib, json, sys
+import numpy as np
+
+class Nudged:
+    def __init__(self, f):
+        self._f = f
+    def __getattr__(self, name):
+        return getattr(self._f, name)
+    def __call__(self, *a, **k):
+        y = self._f(*a, **k)
+        if isinstance(y, np.ndarray) and y.dtype == np.float64:
+            up = np.random.default_rng(y.size).random(y.shape) < 0.3
+            y = np.where(up, np.nextafter(y, np.inf), y)
+        return y
+
+if sys.argv[1] == "nudged":
+    for name in ("exp", "cos", "sin", "log", "power"):
+        setattr(np, name, Nudged(getattr(np, name)))
+from ergoplan import load_problem, simulate
+from ergoplan.density import Grid
+from ergoplan.compare import start_region
+from ergoplan.ensemble import draw_start_sets
+from ergoplan.motion.mpc.cost import LocalModels
+from ergoplan.motion.smc import CosineBasis
+problem = load_problem(sys.argv[2])
+grid = Grid.from_problem(problem)
+models = LocalModels(grid, np.asarray(problem.agents.mass_cov))
+basis = CosineBasis(grid.lower, grid.upper, 12)
+points = np.random.default_rng(0).uniform(grid.lower, grid.upper, (50, 2))
+arrays = [grid.rho_star, models.kernel_c, models.kernel_w, basis.weights, basis.values(points),
+          basis.weighted_gradient(basis.weights, points), draw_start_sets(start_region(problem), 3, 4, 0, kind="jitter", radius=5.0)]
+out = {"arrays": hashlib.sha256(b"".join(np.ascontiguousarray(a).tobytes() for a in arrays)).hexdigest()}
+for key, kw in [("greedy", {}), ("split", {"split": True}), ("smc", {"motion": "smc"}),
+                ("planned", {"schedule": "planned", "steps": 1500}), ("mpc", {"motion": "mpc", "steps": 100})]:
+    out[key] = float(simulate(problem, progress=False, **kw).V.sum())
+print(json.dumps(out))
+"""
+
+
+def test_a_runs_numbers_do_not_read_numpys_transcendental_functions():
+    """Another CPU's numpy rounds exp & co. differently in the last bit; the runs are chaotic in such bits
+    (one ulp in ρ*'s exp moves the paper greedy V_integral by 2.4 %). With numpy's functions nudged by an
+    ulp, a greedy, planned, split, SMC and MPC run must give the same V_integral to the last digit. With
+    ρ* from numpy's exp (or the SMC's basis from its cos) the nudged runs differ."""
+    path = PROBLEMS / "paper_4holes.toml"
+    values = {}
+    for mode in ("plain", "nudged"):
+        done = subprocess.run([sys.executable, "-c", NUDGED, mode, str(path)], capture_output=True, text=True,
+                              cwd=ROOT, timeout=300)
+        assert done.returncode == 0, done.stderr
+        values[mode] = json.loads(done.stdout.strip().splitlines()[-1])
+    assert values["nudged"] == values["plain"]
