@@ -389,7 +389,10 @@ def interrupt_policy(final: bool = False):
     command's outputs are committed or taken back, and what happened inside decides its exit code, so
     a later signal can change nothing true. Given back, a Ctrl-C in the interpreter's teardown (a
     quarter of a second after numba, CasADi and the rest) killed the process by SIGINT. A shell reads
-    that as 130, "interrupted", though the outputs were kept; once in 30 probes it crashed instead."""
+    that as 130, "interrupted", though the outputs were kept; once in 30 probes it crashed instead.
+    They are also held in the main thread's mask from then on: once in some 60 group Ctrl-Cs to a sweep,
+    an interrupted sweep printed its line and was then killed by SIGINT all the same (−2, not 130), so
+    something in the teardown had given SIGINT its default disposition again (not found which)."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
@@ -405,6 +408,8 @@ def interrupt_policy(final: bool = False):
         _Signals.installed = False
         for s, handler in previous.items():
             signal.signal(s, signal.SIG_IGN if final else handler if handler is not None else signal.SIG_DFL)
+        if final:   # and held: no library's teardown that gives them a default disposition again can end us
+            signal.pthread_sigmask(signal.SIG_BLOCK, set(HELD))
 
 
 # the main thread as this process knew it: in a child forked from another thread, threading.main_thread()

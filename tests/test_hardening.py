@@ -369,13 +369,19 @@ def test_a_signal_a_library_swallows_is_still_exit_130_and_takes_back_the_output
     assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == []
 
 
-def test_a_signal_after_the_command_has_finished_changes_nothing(tmp_path):
+@pytest.mark.parametrize("teardown", ["as left", "reset to default"])
+def test_a_signal_after_the_command_has_finished_changes_nothing(tmp_path, teardown):
     """A Ctrl-C after the command has finished (its output committed; here in the interpreter's teardown) is
     ignored: the exit is the command's 0, its output is kept, and nothing is printed. Before, the signal met
     the handler the policy gave back, and in the teardown's last part killed the process by SIGINT — a
-    shell's 130, "interrupted", with the output kept."""
+    shell's 130, "interrupted", with the output kept. "reset to default": something in the teardown gives
+    both signals their default disposition first (an interrupted sweep was once killed by SIGINT after
+    printing its line); they are held, so still nothing happens."""
+    reset = teardown == "reset to default"
     probe = ("import atexit, os, signal, sys, time\n"
              "def late():\n"
+             + ("    signal.signal(signal.SIGINT, signal.SIG_DFL)\n"
+                "    signal.signal(signal.SIGTERM, signal.SIG_DFL)\n" if reset else "") +
              "    os.kill(os.getpid(), signal.SIGINT)\n"
              "    time.sleep(0.3)\n"
              "    os.kill(os.getpid(), signal.SIGTERM)\n"
