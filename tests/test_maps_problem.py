@@ -20,7 +20,6 @@ from ergoplan.sim import simulate
 from ergoplan.trace import max_step
 
 
-
 def _blobs(rows=40, cols=40, centres=((10, 10), (30, 28)), sigma=3.0) -> np.ndarray:
     """A raster (row 0 = top) with Gaussian blobs at (col, row_from_bottom) raster cells."""
     r, c = np.mgrid[0:rows, 0:cols]
