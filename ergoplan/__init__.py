@@ -37,15 +37,44 @@ def _numba_cache_dir() -> str:
     numba keys a cached function on its own file only, so a kernel calling one from another module
     (``motion.paper.paper_steps`` → ``density.kernels.deposit_step``) would keep running a stale copy after
     that module changed; a folder per source hash cannot. In the package's ``__pycache__`` when writable,
-    else the user's cache folder."""
+    else the user's cache folder, else (a home this user cannot write: a service account, another
+    user's install) a folder of this user's in the temporary directory: numba refuses to compile a
+    ``cache=True`` kernel it has nowhere to cache."""
     here = _Path(__file__).resolve().parent
     digest = _hashlib.sha256()
     for name in KERNEL_SOURCES:
         digest.update((here / name).read_bytes())
-    base = here / "__pycache__"
-    if not _os.access(base if base.exists() else here, _os.W_OK):
-        base = _Path(_os.environ.get("XDG_CACHE_HOME") or _Path.home() / ".cache") / "ergoplan"
+    for base in (here / "__pycache__",
+                 _Path(_os.environ.get("XDG_CACHE_HOME") or _Path.home() / ".cache") / "ergoplan"):
+        probe = base
+        while not _os.path.exists(probe) and probe != probe.parent:   # the nearest existing folder: writable?
+            probe = probe.parent
+        if _os.access(probe, _os.W_OK | _os.X_OK):
+            break
+    else:
+        base = _private_temp_folder()
     return str(base / f"numba-{digest.hexdigest()[:16]}")
+
+
+def _private_temp_folder() -> _Path:
+    """``ergoplan-<uid>`` in the temporary directory, created 0700 — or, if it exists, used only when this
+    user owns it and no one else may write it (numba's cache is loaded as code: a folder another user
+    made in a shared /tmp must not be trusted). Falls back to a new private folder of its own."""
+    import stat
+    import tempfile
+
+    uid = _os.getuid() if hasattr(_os, "getuid") else None
+    path = _Path(tempfile.gettempdir()) / f"ergoplan-{uid if uid is not None else 'user'}"
+    try:
+        _os.mkdir(path, 0o700)
+        return path
+    except FileExistsError:
+        st = _os.lstat(path)
+        if stat.S_ISDIR(st.st_mode) and (uid is None or st.st_uid == uid) and not st.st_mode & 0o022:
+            return path
+    except OSError:
+        pass
+    return _Path(tempfile.mkdtemp(prefix="ergoplan-"))
 
 
 _os.environ.setdefault("NUMBA_CACHE_DIR", _numba_cache_dir())   # before numba is imported

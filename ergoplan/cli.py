@@ -50,6 +50,21 @@ def _int_at_least(minimum: int):
 _positive_int = _int_at_least(1)
 _nonnegative_int = _int_at_least(0)
 
+#: Worker processes a local cluster may have per core: more only compete for the cores, and each
+#: holds a run's grid and ledger (``--workers 1000`` on two cores started a thousand interpreters).
+WORKERS_PER_CORE = 4
+
+
+def _workers(text: str) -> int:
+    """--workers N: an integer from 1 to WORKERS_PER_CORE per core of this machine (at least 8)."""
+    value = _positive_int(text)
+    most = max(8, WORKERS_PER_CORE * (os.cpu_count() or 1))
+    if value > most:
+        raise argparse.ArgumentTypeError(f"found {value}, expected at most {most} on this machine's "
+                                         f"{os.cpu_count() or 1} cores (a request too large: more worker "
+                                         f"processes only compete for the cores)")
+    return value
+
 
 def _choice(choices):
     def parse(text: str) -> str:
@@ -140,7 +155,7 @@ def build_parser() -> argparse.ArgumentParser:
                 "with --ensemble: the planned schedule with the paper's laws chooses each departure by "
                 "simulating candidates (default on; off follows the plan, far faster)")
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--workers", type=_positive_int, metavar="N",
+    g.add_argument("--workers", type=_workers, metavar="N",
                    help="with --ensemble: run on a local Dask cluster of N worker processes (default: serially)")
     g.add_argument("--scheduler", metavar="ADDRESS", help="with --ensemble: address of an existing Dask scheduler")
     p.add_argument("--quiet", action="store_true")
@@ -149,7 +164,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("report", help="the paper report PDF")
     p.add_argument("problem")
     p.add_argument("--steps", type=_positive_int, metavar="K", help="horizon K (default: the problem's run.steps)")
-    p.add_argument("--workers", type=_positive_int, default=None, metavar="N",
+    p.add_argument("--workers", type=_workers, default=None, metavar="N",
                    help="parallel processes for the report's runs (default: the cores)")
     _add_choice(p, "--split", ("on", "off"), "off",
                 "on: Fig. 4 also shows split teams (each agent its own hole schedule) against the whole team; "
@@ -170,7 +185,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("sweep", help="a parameter sweep on Dask")
     p.add_argument("sweep")
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--workers", type=_positive_int, metavar="N", help="start a local cluster of N workers")
+    g.add_argument("--workers", type=_workers, metavar="N", help="start a local cluster of N workers")
     g.add_argument("--scheduler", help="address of an existing Dask scheduler")
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--out", required=True, help="output folder")
@@ -395,6 +410,7 @@ def main(argv: list[str] | None = None, final: bool = False) -> int:
     (``io.interrupt_policy``)."""
     from .io import interrupt_policy, interrupted, output_transaction
 
+    args = None
     try:
         with interrupt_policy(final), output_transaction():
             # numpy and the rest are imported from here on, under the policy: a Ctrl-C during them is exit 130
@@ -413,7 +429,7 @@ def main(argv: list[str] | None = None, final: bool = False) -> int:
     except ErgoplanError as exc:
         if interrupted():
             return _interrupted()
-        print(f"ergoplan: {one_line(exc)}", file=sys.stderr)
+        print(f"ergoplan: {one_line(_steps_named(args, exc))}", file=sys.stderr)
         return exc.exit_code
     except BrokenPipeError:
         return 1
@@ -436,6 +452,19 @@ def console() -> int:
     workers already run with one BLAS thread."""
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")   # read when numpy or CasADi loads OpenBLAS: not yet
     return main(final=True)
+
+
+def _steps_named(args, exc: Exception) -> Exception:
+    """A run too large for memory because of ``--steps``: the guard names the problem file's run.steps,
+    the horizon it checks; the user gave the flag, so the message names the flag."""
+    from .errors import ResourceError
+
+    steps = getattr(args, "steps", None)
+    marker = ": run.steps: "
+    if steps is None or not isinstance(exc, ResourceError) or marker not in str(exc):
+        return exc
+    return ResourceError(f"--steps (the horizon, run.steps in the file): found {steps:,}: "
+                         f"{str(exc).split(marker, 1)[1]}")
 
 
 def _interrupted() -> int:

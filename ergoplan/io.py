@@ -90,6 +90,8 @@ def check_writable(path: str | Path, *, folder: bool, flag: str = "--out", names
         if not folder and not stat.S_ISREG(st.st_mode):
             raise FlagError(flag, f"{_shown(path)} exists and is {_kind(st.st_mode)}, "
                                   f"expected a regular file (an earlier output) or nothing")
+        if not folder:
+            _check_not_input(path, st)
         if folder:
             if not os.access(path, os.W_OK | os.X_OK):
                 raise FlagError(flag, f"{_shown(path)}: the folder is not writable")
@@ -98,6 +100,8 @@ def check_writable(path: str | Path, *, folder: bool, flag: str = "--out", names
                 if inner is not None and not stat.S_ISREG(inner.st_mode):
                     raise FlagError(flag, f"{_shown(path / name)} exists and is {_kind(inner.st_mode)}, "
                                           f"expected a regular file or nothing")
+                if inner is not None:
+                    _check_not_input(path / name, inner)
             return
     probe = path.parent if st is None or not folder else path
     while _lstat(probe) is None and probe != probe.parent:
@@ -143,6 +147,28 @@ def _check_replace(final: Path) -> None:
     if st is not None and not stat.S_ISREG(st.st_mode):
         raise FlagError("--out", f"{_shown(final)} is {_kind(st.st_mode)}, not replaced (expected a regular "
                                  f"file or nothing)")
+    _check_not_input(final, st)
+
+
+# ---------------------------------------------------------------------------------------------
+# the invocation's input files: an output never replaces one
+# ---------------------------------------------------------------------------------------------
+_INPUTS: dict[tuple[int, int], str] = {}   # (st_dev, st_ino) of each file this process read as input → its name
+
+
+def note_input(st: os.stat_result, shown: str) -> None:
+    """Record a file the command read as its input (a problem, sweep or raster map file; ``st`` its
+    stat): no output of this process may replace it."""
+    _INPUTS[(st.st_dev, st.st_ino)] = shown
+
+
+def _check_not_input(path: Path, st=None) -> None:
+    """FlagError naming --out if ``path`` is one of this command's input files (``note_input``)."""
+    st = _lstat(path) if st is None else st
+    name = None if st is None else _INPUTS.get((st.st_dev, st.st_ino))
+    if name is not None:
+        raise FlagError("--out", f"{_shown(path)} is this command's input {name}, expected another path "
+                                 f"(an output never replaces an input)")
 
 
 # ---------------------------------------------------------------------------------------------

@@ -155,9 +155,12 @@ def run_jobs(fn, jobs: list[Job], done, *, workers: int | None = None, scheduler
         for i, job in enumerate(jobs):
             done(i, fn(*job.args))
         return
+    import dask
     from distributed import LocalCluster, as_completed
 
     with ExitStack() as stack:
+        # the local cluster's workers come from a fork server started with SIGINT ignored (_starting_workers)
+        stack.enter_context(dask.config.set({"distributed.worker.multiprocessing-method": "forkserver"}))
         if workers is not None:
             with _starting_workers() as started:
                 cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
@@ -252,18 +255,31 @@ def _kill_children() -> None:
 
 @contextmanager
 def _starting_workers():
-    """While a local cluster starts: SIGINT ignored (its worker processes inherit that, so a Ctrl-C to
-    the process group is the parent's alone; a Ctrl-C during the start is lost) and SIGTERM only
-    noted; a noted SIGTERM then kills the cluster (appended by the caller to the yielded list) and is
-    raised as the command's interrupt."""
+    """While a local cluster starts: SIGINT and SIGTERM only noted; a noted one then kills the cluster
+    (appended by the caller to the yielded list) and is raised as the command's interrupt.
+
+    Its worker processes must ignore SIGINT, so that a Ctrl-C to the process group is the parent's
+    alone (a worker would print a KeyboardInterrupt traceback). They are forked by multiprocessing's
+    fork server (run_jobs sets Dask's multiprocessing-method), which is started here first with SIGINT
+    ignored; it and every process it forks then ignore SIGINT, whatever this process does meanwhile —
+    so a Ctrl-C while the cluster starts is noted, not lost (with spawned workers SIGINT had to stay
+    ignored for the whole start, a second or two, and that Ctrl-C was lost). A Ctrl-C during the fork
+    server's own start, a fork and exec, is lost."""
     started: list = []
     if threading.current_thread() is not threading.main_thread():
         yield started
         return
     noted = []
+
+    def note(signum, frame):
+        noted.append(signum)
+
     previous_int = signal.signal(signal.SIGINT, signal.SIG_IGN)
-    previous_term = signal.signal(signal.SIGTERM, lambda signum, frame: noted.append(signum))
+    previous_term = signal.signal(signal.SIGTERM, note)
     try:
+        _start_fork_server()
+        if previous_int is not signal.SIG_IGN:
+            signal.signal(signal.SIGINT, note)
         yield started
     finally:
         signal.signal(signal.SIGINT, previous_int if previous_int is not None else signal.SIG_DFL)
@@ -273,7 +289,18 @@ def _starting_workers():
             _kill_children()
             for cluster in started:
                 _close(cluster)
-            if callable(previous_term):
-                previous_term(signal.SIGTERM, None)
-            elif previous_term is not signal.SIG_IGN:
+            previous = previous_int if noted[0] == signal.SIGINT else previous_term
+            if callable(previous):
+                previous(noted[0], None)
+            elif previous is not signal.SIG_IGN:
                 raise KeyboardInterrupt
+
+
+def _start_fork_server() -> None:
+    """Start multiprocessing's fork server now, if Dask's context uses one and it is not running: it
+    inherits this moment's signal dispositions (SIGINT ignored, in ``_starting_workers``)."""
+    from distributed.utils import get_mp_context
+
+    if get_mp_context().get_start_method() == "forkserver":
+        from multiprocessing import forkserver
+        forkserver.ensure_running()

@@ -333,6 +333,9 @@ _TOP = {"name", "domain", "components", "reference", "agents", "holes", "greedy"
         "nogo"}
 
 
+#: Largest ``[mpc] control_weight`` (dimensionless; the default is 1e-3).
+MAX_CONTROL_WEIGHT = 1e6
+
 #: Largest problem or sweep file read (bytes): far above any real one, and a device or a huge file
 #: given by mistake is refused instead of read into memory.
 MAX_FILE_BYTES = 1 << 20
@@ -361,6 +364,8 @@ def read_file(path: str | Path, what: str = "TOML problem file") -> bytes:
         if st.st_size > MAX_FILE_BYTES:
             raise ProblemError(source, "", f"is {st.st_size:,} bytes, expected a {what} of at most "
                                            f"{MAX_FILE_BYTES:,} bytes (1 MiB)")
+        from .io import note_input
+        note_input(st, f"{what} {source}")
         os.set_blocking(fd, True)
         with os.fdopen(fd, "rb", closefd=False) as fh:
             data = fh.read(MAX_FILE_BYTES + 1)
@@ -540,12 +545,17 @@ def problem_from_dict(doc: dict, source: str = "<dict>", *, max_cells: int = MAX
     smc = SMCSettings(modes=ck.integer(s.get("modes", SMCSettings.modes), "smc.modes", 1))
 
     m = ck.table(doc, "mpc", "mpc", required=False)
+    diagonal = math.hypot(*(u - lo for lo, u in zip(domain.lower, domain.upper)))
     ck.known(m, {"horizon", "separation", "control_weight", "window"}, "mpc")
     mpc = MPCSettings(
         horizon=ck.integer(m.get("horizon", MPCSettings.horizon), "mpc.horizon", 1),
-        separation=_nonnegative(ck, m.get("separation", MPCSettings.separation), "mpc.separation"),
-        control_weight=_nonnegative(ck, m.get("control_weight", MPCSettings.control_weight), "mpc.control_weight"),
-        window=_nonnegative(ck, m.get("window", MPCSettings.window), "mpc.window"),
+        separation=_nonnegative(ck, m.get("separation", MPCSettings.separation), "mpc.separation",
+                                diagonal, "the domain diagonal: no two agents could keep it"),
+        control_weight=_nonnegative(ck, m.get("control_weight", MPCSettings.control_weight), "mpc.control_weight",
+                                    MAX_CONTROL_WEIGHT, "the ledger cost is of order 1: a weight above this "
+                                    "only holds the agents still, and overflows the solver's cost"),
+        window=_nonnegative(ck, m.get("window", MPCSettings.window), "mpc.window",
+                            diagonal, "the domain diagonal: the cost map would be the whole grid"),
     )
     if reference is not None or zones:
         nx, ny = domain.shape
@@ -661,8 +671,11 @@ def _ensemble_settings(ck: _Checker, doc: dict) -> EnsembleSettings:
     return EnsembleSettings(starts, ck.positive(e["radius"], "ensemble.radius"))
 
 
-def _nonnegative(ck: _Checker, value: Any, name: str) -> float:
+def _nonnegative(ck: _Checker, value: Any, name: str, most: float | None = None, why: str = "") -> float:
+    """A number ≥ 0 (and ≤ ``most``, ``why`` saying what the bound is)."""
     x = ck.number(value, name)
     if x < 0:
         raise ck.fail(name, f"found {_fmt(x)}, expected a number >= 0")
+    if most is not None and x > most:
+        raise ck.fail(name, f"found {_fmt(x)}, expected at most {_fmt(most)} ({why})")
     return x

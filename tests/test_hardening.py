@@ -286,7 +286,8 @@ def test_too_many_smc_modes_says_when_the_count_is_the_default():
 def test_cli_refuses_a_huge_horizon(tmp_path, capsys):
     code = main(["run", str(PROBLEMS / "fig2_3holes.toml"), "--steps", str(10**12), "--out", str(tmp_path / "o")])
     err = capsys.readouterr().err
-    assert_one_line_error(code, err, "run.steps", "GiB")
+    assert_one_line_error(code, err, "--steps (the horizon, run.steps in the file): found 1,000,000,000,000",
+                          "GiB")   # the flag the user gave, and the field it stands for
     assert not (tmp_path / "o").exists()
 
 
@@ -640,3 +641,124 @@ def test_sigint_during_the_planned_look_ahead_exits_130_promptly(tmp_path):
     assert time.monotonic() - t0 < 5.0
     assert len(err.strip().splitlines()) == 1 and "interrupted" in err
     assert not out.exists() or not any(out.iterdir())
+
+
+# ---------------------------------------------------------------------------------------------
+# an output never replaces one of the command's inputs
+# ---------------------------------------------------------------------------------------------
+def test_plan_refuses_to_write_over_its_own_problem_file(tmp_path, capsys):
+    problem = tmp_path / "p.toml"
+    problem.write_text(TINY_TOML)
+    code = main(["plan", str(problem), "--steps", "20", "--out", str(problem)])
+    assert_one_line_error(code, capsys.readouterr().err, "--out", "input TOML problem file")
+    assert problem.read_text() == TINY_TOML
+
+
+def test_run_refuses_a_folder_whose_output_name_is_its_problem_file(tmp_path, capsys):
+    """The problem file kept as DIR/summary.json (a hard link counts too): ``run … --out DIR`` would
+    replace it with the summary."""
+    out = tmp_path / "d"
+    out.mkdir()
+    (out / "summary.json").write_text(TINY_TOML)
+    os.link(out / "summary.json", tmp_path / "p.toml")
+    code = main(["run", str(tmp_path / "p.toml"), "--steps", "5", "--out", str(out)])
+    assert_one_line_error(code, capsys.readouterr().err, "--out", "summary.json", "input TOML problem file")
+    assert (out / "summary.json").read_text() == TINY_TOML
+    assert sorted(p.name for p in out.iterdir()) == ["summary.json"]
+
+
+@pytest.mark.parametrize("command", ["sweep", "compare", "report"])
+def test_more_workers_than_the_machine_can_use_is_a_request_too_large(command, tmp_path, capsys):
+    from ergoplan.cli import WORKERS_PER_CORE
+    most = max(8, WORKERS_PER_CORE * (os.cpu_count() or 1))
+    argv = {"sweep": ["sweep", str(tmp_path / "s.toml")],
+            "compare": ["compare", str(PROBLEMS / "fig2_3holes.toml"), "--ensemble", "2"],
+            "report": ["report", str(PROBLEMS / "fig2_3holes.toml")]}[command]
+    out = tmp_path / ("r.pdf" if command == "report" else "o")
+    code = main([*argv, "--workers", str(most + 1), "--out", str(out)])
+    assert_one_line_error(code, capsys.readouterr().err, "--workers", f"found {most + 1}", f"at most {most}")
+    assert not out.exists()
+
+
+# ---------------------------------------------------------------------------------------------
+# a local Dask cluster: a Ctrl-C while it starts is taken, and its workers ignore SIGINT
+# ---------------------------------------------------------------------------------------------
+CLUSTER_START_PROBE = r"""
+import os, signal, sys
+import distributed
+from ergoplan import cli
+
+start = distributed.LocalCluster.__init__
+def ctrl_c_then_start(self, *args, **kwargs):   # a Ctrl-C just as the cluster begins to start
+    os.kill(os.getpid(), signal.SIGINT)
+    start(self, *args, **kwargs)
+
+if __name__ == "__main__":   # the fork server imports this file as its main module
+    distributed.LocalCluster.__init__ = ctrl_c_then_start
+    sys.exit(cli.main(sys.argv[1:], final=True))
+"""
+
+WORKER_SIGNALS_PROBE = r"""
+import signal, sys
+from ergoplan.parallel import Job, run_jobs
+
+def sigint_ignored():   # read in the worker process: SIGINT's bit in the kernel's set of ignored signals
+    status = open("/proc/self/status").read()
+    line = next(l for l in status.splitlines() if l.startswith("SigIgn:"))
+    return bool(int(line.split()[1], 16) & (1 << (signal.SIGINT - 1)))
+
+if __name__ == "__main__":   # the fork server imports this file as its main module
+    got = {}
+    run_jobs(sigint_ignored, [Job((), "probe-0"), Job((), "probe-1")], lambda i, r: got.__setitem__(i, r), workers=2)
+    print(got[0], got[1])
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_a_ctrl_c_while_the_local_cluster_starts_is_exit_130_and_leaves_nothing(tmp_path):
+    """Before, SIGINT was ignored while the cluster started (its workers had to inherit that): this
+    Ctrl-C was lost, and the ensemble ran to its end with exit 0 and its outputs written."""
+    script = tmp_path / "probe.py"
+    script.write_text(CLUSTER_START_PROBE)
+    out = tmp_path / "o"
+    argv = [sys.executable, str(script), "compare", str(PROBLEMS / "fig2_3holes.toml"), "--steps", "3000",
+            "--ensemble", "2", "--workers", "2", "--quiet", "--out", str(out)]
+    r = subprocess.run(argv, capture_output=True, text=True, timeout=300, cwd=tmp_path, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    assert r.returncode == 130, r.stderr[-2000:]
+    assert r.stderr.strip() == "ergoplan: interrupted; no partial output was kept"
+    assert not out.exists()
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_the_local_clusters_workers_ignore_sigint(tmp_path):
+    """A Ctrl-C to the process group is the parent's alone: a worker that took it would print a
+    KeyboardInterrupt traceback."""
+    script = tmp_path / "probe.py"
+    script.write_text(WORKER_SIGNALS_PROBE)
+    r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300, cwd=tmp_path,
+                       preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.split() == ["True", "True"]
+
+
+@pytest.mark.parametrize("line, field, bound", [
+    ("control_weight = 1e300", "mpc.control_weight", "at most 1e+06"),
+    ("separation = 1e9", "mpc.separation", "the domain diagonal"),
+    ("window = 1e9", "mpc.window", "the domain diagonal"),
+])
+def test_mpc_settings_beyond_any_use_are_refused(line, field, bound, problem_file, capsys):
+    """Before, ``control_weight = 1e300`` passed check and the MPC's cost overflowed to inf: the run
+    ended with exit 0, CasADi's warnings on stderr and agents that never moved."""
+    path = problem_file(edits={"[run]": f"[mpc]\n{line}\n[run]"})
+    code = main(["check", str(path)])
+    assert_one_line_error(code, capsys.readouterr().err, str(path), field, bound)
+
+
+def test_a_gaussian_narrower_than_the_grid_can_hold_is_refused(problem_file, capsys):
+    """σ = 0.1 cells centred on a cell centre: sampled there it holds 1/(2π·0.01) ≈ 15.9 of its mass, so
+    before, check passed and ρ* gave the 0.4-weight hole ~91 % of the mass (15.9·0.4 against 0.6)."""
+    path = problem_file(edits={"mean = [45.0, 15.0]\ncov = [[6.0, 0.0], [0.0, 8.0]]":
+                               "mean = [45.5, 15.5]\ncov = [[0.01, 0.0], [0.0, 0.01]]"})
+    code = main(["check", str(path)])
+    line = assert_one_line_error(code, capsys.readouterr().err, str(path), "components[2].cov", "narrower")
+    assert "holds 15.9 of its mass" in line   # 1 / (2π · 0.01) = 15.92

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import PROBLEMS, TINY_TOML, Oracle
+from conftest import PROBLEMS, TINY_TOML, Oracle, assert_one_line_error
 from test_zones_motion import assert_clear_of
 from ergoplan import cli
 from ergoplan.density import Grid
@@ -291,3 +291,22 @@ def test_every_run_of_a_map_report_stays_clear_of_the_zones(tmp_path):
     assert len(traces) >= 8 and motions == {"paper", "mpc", "smc"}, (len(traces), motions)
     for t in traces:
         _assert_no_step_in_or_across(SimpleNamespace(positions=np.load(t)["positions"]), zones)
+
+
+def test_an_output_never_replaces_the_raster_map_it_read(tmp_path, capsys):
+    """``plan --out map.npy`` names the problem's own map: refused (exit 2 naming --out), the map as it was."""
+    path = _write(tmp_path, _blobs())
+    before = (tmp_path / "map.npy").read_bytes()
+    code = cli.main(["plan", str(path), "--steps", "20", "--out", str(tmp_path / "map.npy")])
+    assert_one_line_error(code, capsys.readouterr().err, "--out", "input raster map map.npy")
+    assert (tmp_path / "map.npy").read_bytes() == before
+
+
+def test_a_pickle_named_npy_is_said_to_be_no_npy_array(tmp_path, capsys):
+    """numpy's word for a file that is no .npy array is "pickled data … allow_pickle": the message says
+    what the file is not, not how to load it unsafely."""
+    import pickle
+    path = _write(tmp_path, pickle.dumps({"not": "an array"}))
+    code, out, err = _check(path, capsys)
+    line = assert_one_line_error(code, err, "reference.file", "not a numeric .npy array")
+    assert "allow_pickle" not in line

@@ -41,6 +41,11 @@ def mahalanobis2(points: np.ndarray, mean, cov) -> np.ndarray:
     return np.einsum("...i,ij,...j->...", d, inv, d)
 
 
+#: How far above 1 a component's mass, sampled at the cell centres, may lie (clipping to the domain only
+#: lowers it; sampling a Gaussian narrower than about half a cell raises it, and its weight with it).
+MASS_SAMPLING_TOLERANCE = 0.01
+
+
 @dataclass(frozen=True, eq=False)
 class Grid:
     """Everything about the domain that never changes during a run (arrays are read-only)."""
@@ -91,6 +96,13 @@ class Grid:
                                    f"the Gaussian holds {mass:.3g} of its mass on the grid's cell centres, "
                                    f"expected at least 1e-3 (is it narrower than the resolution "
                                    f"{dom.resolution:g}, or outside the domain?)")
+            if mass > 1.0 + MASS_SAMPLING_TOLERANCE:   # clipping to the domain only lowers it: this is undersampling
+                raise ProblemError(problem.source, f"components[{i + 1}].cov",
+                                   f"the Gaussian sampled at the grid's cell centres holds {mass:.3g} of its "
+                                   f"mass, expected at most {1.0 + MASS_SAMPLING_TOLERANCE:g}: it is narrower "
+                                   f"than the resolution {dom.resolution:g} can represent, and its weight "
+                                   f"in rho* would be {mass:.3g} times too large; widen the cov or refine "
+                                   f"domain.resolution")
             rho_star += comp.weight * density
         rho_star /= rho_star.sum() * dom.cell_area
         if zones is not None:

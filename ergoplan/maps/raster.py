@@ -70,7 +70,10 @@ def read_raster(path, *, source: str | None = None, field: str = "reference.file
         raise fail(f"found {path.name!r}, expected a raster ending in {' | '.join(FORMATS)}")
     if not path.is_file():
         raise fail(f"found no file {str(path)!r}, expected a readable {suffix} raster")
-    size = path.stat().st_size
+    st = path.stat()
+    size = st.st_size
+    from ..io import note_input
+    note_input(st, f"raster map {path.name}")
     if size > max_bytes:
         raise fail(f"found {path.name!r} of {size / 2**20:.0f} MiB, expected at most {max_bytes / 2**20:.0f} MiB")
 
@@ -95,7 +98,13 @@ def read_raster(path, *, source: str | None = None, field: str = "reference.file
 
 
 def _read_npy(path: Path, fail, max_cells: int) -> np.ndarray:
-    arr = np.load(path, mmap_mode="r", allow_pickle=False)
+    try:
+        arr = np.load(path, mmap_mode="r", allow_pickle=False)
+    except ValueError as exc:   # numpy's word for any file that is not an .npy array: "pickled data"
+        if "pickle" not in str(exc):
+            raise
+        raise fail(f"could not read {path.name!r} (not a numeric .npy array: an object array, a pickle, "
+                   f"or another format renamed), expected a .npy raster") from None
     _check_shape(arr.shape, fail, max_cells, path.name)
     if not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)
             or arr.dtype == bool):
