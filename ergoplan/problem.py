@@ -11,6 +11,7 @@ import math
 import os
 import stat
 import tomllib
+import unicodedata
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -333,6 +334,9 @@ _TOP = {"name", "domain", "components", "reference", "agents", "holes", "greedy"
         "nogo"}
 
 
+#: Longest problem ``name`` (characters).
+MAX_NAME_CHARS = 200
+
 #: Largest ``[mpc] control_weight`` (dimensionless; the default is 1e-3).
 MAX_CONTROL_WEIGHT = 1e6
 
@@ -418,6 +422,11 @@ def problem_from_dict(doc: dict, source: str = "<dict>", *, max_cells: int = MAX
     name = doc.get("name", Path(source).stem)
     if not isinstance(name, str) or not name.strip():
         raise ck.fail("name", f"found {_show(name)}, expected a non-empty string")
+    if len(name) > MAX_NAME_CHARS:
+        raise ck.fail("name", f"found a string of {len(name):,} characters, expected at most {MAX_NAME_CHARS} "
+                              f"(it heads every output and the report's pages)")
+    if any(unicodedata.category(c) in ("Cc", "Cs") for c in name):
+        raise ck.fail("name", f"found {_show(name)} with a control character, expected printable text")
 
     d = ck.table(doc, "domain", "domain")
     ck.known(d, {"lower", "upper", "resolution"}, "domain")

@@ -762,3 +762,19 @@ def test_a_gaussian_narrower_than_the_grid_can_hold_is_refused(problem_file, cap
     code = main(["check", str(path)])
     line = assert_one_line_error(code, capsys.readouterr().err, str(path), "components[2].cov", "narrower")
     assert "holds 15.9 of its mass" in line   # 1 / (2π · 0.01) = 15.92
+
+
+@pytest.mark.parametrize("name, needle", [("x" * 201, "201 characters"), ("a\\u0000b", "control character"),
+                                          ("tab\\there", "control character")])
+def test_a_problem_name_too_long_or_with_control_characters_is_refused(name, needle, problem_file, capsys):
+    """A 100,000-character name passed check and took a report minutes to lay out; a NUL in it went into
+    every output's header."""
+    path = problem_file(edits={'name = "tiny"': f'name = "{name}"'})
+    code = main(["check", str(path)])
+    assert_one_line_error(code, capsys.readouterr().err, str(path), "name", needle)
+
+
+def test_a_problem_name_of_printable_unicode_is_kept(problem_file, capsys):
+    path = problem_file(edits={'name = "tiny"': 'name = "Überflutung — Sektor ✓"'})
+    assert main(["check", str(path)]) == 0
+    assert "Überflutung — Sektor ✓" in capsys.readouterr().out
