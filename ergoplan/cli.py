@@ -84,12 +84,16 @@ def _team_flags(p) -> None:
                    help="team size N: the first N starts (default: the problem's agents.team, else all)")
 
 
+#: The run flags that apply only to some runs, with their defaults (None in the parser: given or not).
+RUN_DEFAULTS = {"schedule": "greedy", "mode": "theorem1", "law": "combined", "look_ahead": "on"}
+
+
 def _run_flags(p: argparse.ArgumentParser) -> None:
-    _add_choice(p, "--schedule", SCHEDULES[:2], "greedy", "greedy Algorithm 1 (default) or the planned schedule")
-    _add_choice(p, "--mode", MODES, "theorem1", "planned schedule: enforce Theorem 1 (default) or not")
+    _add_choice(p, "--schedule", SCHEDULES[:2], None, "greedy Algorithm 1 (default) or the planned schedule")
+    _add_choice(p, "--mode", MODES, None, "planned schedule: enforce Theorem 1 (default) or not")
     _add_choice(p, "--motion", MOTIONS, "paper", "paper laws (default), CasADi MPC, or the SMC peer (no schedule)")
-    _add_choice(p, "--law", LAWS, "combined", "in-hole law of the paper (default combined, eqs. 13-14)")
-    _add_choice(p, "--look-ahead", ("on", "off"), "on",
+    _add_choice(p, "--law", LAWS, None, "in-hole law of the paper (default combined, eqs. 13-14)")
+    _add_choice(p, "--look-ahead", ("on", "off"), None,
                 "planned schedule with the paper's laws: choose the order and each departure by simulating "
                 "candidates (with --split on: whether each planned move is made now or held); default on, "
                 "off follows the plan")
@@ -106,9 +110,27 @@ def _split_flag(p) -> None:
 
 
 def _spec(args) -> RunSpec:
-    """The run the flags ask for."""
-    return RunSpec(args.schedule, args.motion, args.law, args.mode, args.look_ahead == "on", args.agents, args.steps,
-                   split=args.split == "on")
+    """The run the flags ask for. A flag given for a run it does not apply to is a FlagError, not ignored:
+    the SMC peer has no schedule and no in-hole law, ``--mode`` and ``--look-ahead`` are the planned
+    schedule's, and the look-ahead runs only with the paper's laws (with the MPC, ``--law`` is its
+    fallback's)."""
+    given = {flag for flag in RUN_DEFAULTS if getattr(args, flag) is not None}
+    schedule = args.schedule or RUN_DEFAULTS["schedule"]
+    if args.motion == "smc" and given:
+        flag = "--" + sorted(given)[0].replace("_", "-")
+        raise FlagError(flag, "applies only to the schedules' motions (paper | mpc): the SMC peer (--motion smc) "
+                              "has no holes, no schedule and no in-hole law")
+    if schedule != "planned":
+        for flag in ("mode", "look_ahead"):
+            if flag in given:
+                raise FlagError("--" + flag.replace("_", "-"), "applies only with --schedule planned")
+    if args.motion == "mpc" and args.look_ahead == "on":
+        raise FlagError("--look-ahead", "found 'on' with --motion mpc, expected off: the planned schedule looks "
+                                        "ahead by simulating the paper's laws, and the MPC's warm starts cannot "
+                                        "be cloned")
+    value = {flag: getattr(args, flag) or default for flag, default in RUN_DEFAULTS.items()}
+    return RunSpec(schedule, args.motion, value["law"], value["mode"], value["look_ahead"] == "on", args.agents,
+                   args.steps, split=args.split == "on")
 
 
 def build_parser() -> argparse.ArgumentParser:

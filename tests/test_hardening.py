@@ -778,3 +778,32 @@ def test_a_problem_name_of_printable_unicode_is_kept(problem_file, capsys):
     path = problem_file(edits={'name = "tiny"': 'name = "Überflutung — Sektor ✓"'})
     assert main(["check", str(path)]) == 0
     assert "Überflutung — Sektor ✓" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("flags, flag", [
+    (["--motion", "smc", "--schedule", "planned"], "--schedule"),
+    (["--motion", "smc", "--law", "nearest"], "--law"),
+    (["--mode", "free"], "--mode"),
+    (["--schedule", "greedy", "--look-ahead", "off"], "--look-ahead"),
+    (["--schedule", "planned", "--motion", "mpc", "--look-ahead", "on"], "--look-ahead"),
+])
+@pytest.mark.parametrize("command", ["run", "animate"])
+def test_a_run_flag_for_a_run_it_does_not_apply_to_is_refused(command, flags, flag, tmp_path, capsys):
+    """Before, each was ignored: ``run --motion smc --schedule planned`` ran the SMC peer and recorded
+    schedule "none"; ``--mode free`` with greedy ran greedy."""
+    out = tmp_path / ("a.gif" if command == "animate" else "o")
+    code = main([command, str(PROBLEMS / "fig2_3holes.toml"), *flags, "--steps", "5", "--out", str(out)])
+    assert_one_line_error(code, capsys.readouterr().err, flag)
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("flags, schedule, law", [
+    (["--motion", "mpc", "--law", "nearest"], "greedy", "nearest"),   # the MPC's fallback law
+    (["--schedule", "planned", "--mode", "free", "--look-ahead", "off"], "planned", "combined"),
+    (["--motion", "smc"], "none", None),
+])
+def test_the_run_flags_that_apply_are_taken(flags, schedule, law, tmp_path, capsys):
+    out = tmp_path / "o"
+    assert main(["run", str(PROBLEMS / "fig2_3holes.toml"), *flags, "--steps", "5", "--quiet", "--out", str(out)]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert (summary["schedule"], summary["law"]) == (schedule, law)
