@@ -391,6 +391,7 @@ def toml_document(raw: bytes | str, source: str, expected: str) -> dict:
             raw = raw.decode("utf-8")
         except UnicodeDecodeError as exc:
             raise ProblemError(source, "", f"not UTF-8 text (byte {exc.start}), expected a TOML file") from None
+    raw = raw.removeprefix("\ufeff")   # a byte-order mark (some editors write one): not part of the text
     if not raw.strip():
         raise ProblemError(source, "", f"empty file, expected {expected}")
     try:

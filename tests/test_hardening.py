@@ -807,3 +807,12 @@ def test_the_run_flags_that_apply_are_taken(flags, schedule, law, tmp_path, caps
     assert main(["run", str(PROBLEMS / "fig2_3holes.toml"), *flags, "--steps", "5", "--quiet", "--out", str(out)]) == 0
     summary = json.loads((out / "summary.json").read_text())
     assert (summary["schedule"], summary["law"]) == (schedule, law)
+
+
+def test_a_problem_file_with_a_byte_order_mark_is_read(tmp_path, capsys):
+    """Some editors begin UTF-8 files with a byte-order mark; before, it gave "not valid TOML (Invalid
+    statement (at line 1, column 1))"."""
+    path = tmp_path / "bom.toml"
+    path.write_bytes(b"\xef\xbb\xbf" + TINY_TOML.encode())
+    assert main(["check", str(path)]) == 0
+    assert "problem 'tiny' is valid" in capsys.readouterr().out
