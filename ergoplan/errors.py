@@ -45,6 +45,14 @@ class ResourceError(ErgoplanError, MemoryError):
     exit_code = 2
 
 
+class OutputError(ErgoplanError):
+    """The file system refused an output the ``--out`` checks had let through (a full disk, a quota, a
+    file-size limit, a read-only or failing device): one line naming the output, exit 1, and the
+    invocation's outputs are taken back like after any failure."""
+
+    exit_code = 1
+
+
 class SolverError(ErgoplanError, RuntimeError):
     """A solver failed and no fallback applies; the message carries a hint."""
 

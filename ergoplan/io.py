@@ -9,6 +9,7 @@ nothing but run folders with a summary.json or error.json). Never over a device,
 symbolic link."""
 from __future__ import annotations
 
+import errno
 import json
 import os
 import shutil
@@ -20,7 +21,7 @@ import threading
 from contextlib import contextmanager
 from pathlib import Path
 
-from .errors import FlagError
+from .errors import FlagError, OutputError
 
 def _umask() -> int:
     mask = os.umask(0)
@@ -61,12 +62,27 @@ def _lstat(path: Path):
         raise FlagError("--out", f"{_shown(path)}: cannot be examined ({exc.strerror})") from None
 
 
+def _refuses_files(folder: Path) -> str | None:
+    """Why a file cannot be created in ``folder``, or None: a temporary file is made and removed at once.
+    ``os.access`` asks only the permission bits, and some refusals come from elsewhere: a pseudo file
+    system (/proc, /sys), a mount that squashes root, an access-control list."""
+    try:
+        with signals_deferred():
+            fd, tmp = tempfile.mkstemp(prefix=".ergoplan-probe.", dir=folder)
+            os.close(fd)
+            os.unlink(tmp)
+    except OSError as exc:
+        return exc.strerror or type(exc).__name__
+    return None
+
+
 # ---------------------------------------------------------------------------------------------
 # --out checks (before any work) and the replacement rule (at every final rename)
 # ---------------------------------------------------------------------------------------------
 def check_writable(path: str | Path, *, folder: bool, flag: str = "--out", names=()) -> None:
     """Refuse (FlagError naming ``flag``) an output ``path`` that cannot be written, before any work is
-    done and without creating anything.
+    done and leaving nothing behind (a probe file is created in the folder that will hold the output
+    and removed at once).
 
     ``folder`` False: ``path`` is a file output: nothing there, or a regular file (an earlier output,
     which the command will replace); never a folder, device, FIFO, socket or symbolic link.
@@ -95,6 +111,9 @@ def check_writable(path: str | Path, *, folder: bool, flag: str = "--out", names
         if folder:
             if not os.access(path, os.W_OK | os.X_OK):
                 raise FlagError(flag, f"{_shown(path)}: the folder is not writable")
+            reason = _refuses_files(path)
+            if reason is not None:
+                raise FlagError(flag, f"{_shown(path)}: no file can be created in the folder ({reason})")
             for name in names:
                 inner = _lstat(path / name)
                 if inner is not None and not stat.S_ISREG(inner.st_mode):
@@ -110,6 +129,9 @@ def check_writable(path: str | Path, *, folder: bool, flag: str = "--out", names
         raise FlagError(flag, f"{_shown(path)}: {_shown(probe)} is not a folder")
     if not os.access(probe, os.W_OK | os.X_OK):
         raise FlagError(flag, f"{_shown(path)}: {_shown(probe)} is not writable")
+    reason = _refuses_files(probe)
+    if reason is not None:
+        raise FlagError(flag, f"{_shown(path)}: no file can be created in {_shown(probe)} ({reason})")
 
 
 def check_folder_replaceable(path: str | Path, flag: str = "--out") -> None:
@@ -128,6 +150,9 @@ def check_folder_replaceable(path: str | Path, flag: str = "--out") -> None:
                               f"expected a folder ergoplan wrote, or nothing; move it away")
     if not os.access(path.parent, os.W_OK | os.X_OK):
         raise FlagError(flag, f"{_shown(path)}: {_shown(path.parent)} is not writable")
+    reason = _refuses_files(path.parent)
+    if reason is not None:
+        raise FlagError(flag, f"{_shown(path)}: no file can be created in {_shown(path.parent)} ({reason})")
 
 
 def _written_by_ergoplan(path: Path) -> bool:
@@ -267,14 +292,34 @@ def output_transaction():
         _LOGS.remove(log)
 
 
+#: What a file system answers when it refuses a write it had let the ``--out`` checks through.
+STORAGE_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS, errno.EIO})
+
+
+@contextmanager
+def _writing(path: Path, *, only_storage: bool = False):
+    """An OSError in the block becomes OutputError naming ``path``. ``only_storage``: the block also
+    computes (a writer that draws as it writes), so only the file system's refusals (STORAGE_ERRNOS) are
+    taken as the output's; any other OSError stays what it is."""
+    try:
+        yield
+    except OutputError:
+        raise
+    except OSError as exc:
+        if only_storage and exc.errno not in STORAGE_ERRNOS:
+            raise
+        raise OutputError(f"--out: cannot write {_shown(path)}: {exc.strerror or type(exc).__name__}") from exc
+
+
 def make_dirs(path: str | Path) -> Path:
     """``mkdir -p`` that the output log can take back."""
     path = Path(path)
     log = _log()
-    if log is None:
-        path.mkdir(parents=True, exist_ok=True)
-    else:
-        log.created_dirs(path)
+    with _writing(path):
+        if log is None:
+            path.mkdir(parents=True, exist_ok=True)
+        else:
+            log.created_dirs(path)
     return path
 
 
@@ -312,10 +357,13 @@ def staged_folder(final: str | Path):
     ``final`` (replace_folder); on any exception it is removed."""
     final = Path(final)
     make_dirs(final.parent)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".part", dir=final.parent))
+    with _writing(final):
+        tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".part", dir=final.parent))
     try:
-        yield tmp
-        replace_folder(tmp, final)
+        with _writing(final, only_storage=True):
+            yield tmp
+        with _writing(final):
+            replace_folder(tmp, final)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
@@ -327,12 +375,14 @@ def atomic_path(path: str | Path, suffix: str = ".part"):
     regular file), else remove it."""
     path = Path(path)
     make_dirs(path.parent)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=path.parent)
-    os.fchmod(fd, FILE_MODE)
-    os.close(fd)
+    with _writing(path):
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=path.parent)
+        os.fchmod(fd, FILE_MODE)
+        os.close(fd)
     try:
-        yield Path(tmp)
-        with signals_deferred():
+        with _writing(path, only_storage=True):
+            yield Path(tmp)
+        with signals_deferred(), _writing(path):
             _replace(tmp, path)
     except BaseException:
         try:
@@ -343,7 +393,7 @@ def atomic_path(path: str | Path, suffix: str = ".part"):
 
 
 def write_bytes_atomic(path: str | Path, data: bytes) -> None:
-    with atomic_path(path) as tmp:
+    with atomic_path(path) as tmp, _writing(Path(path)):
         tmp.write_bytes(data)
 
 
@@ -364,14 +414,16 @@ def write_files_atomic(out_dir: str | Path, payload: dict[str, bytes]) -> None:
     try:
         for name, data in payload.items():
             _check_replace(out_dir / name)
-            fd, tmp = tempfile.mkstemp(prefix=f".{name}.", suffix=".part", dir=out_dir)
-            staged.append((tmp, out_dir / name))
-            os.fchmod(fd, FILE_MODE)
-            with os.fdopen(fd, "wb") as fh:
-                fh.write(data)
+            with _writing(out_dir / name):
+                fd, tmp = tempfile.mkstemp(prefix=f".{name}.", suffix=".part", dir=out_dir)
+                staged.append((tmp, out_dir / name))
+                os.fchmod(fd, FILE_MODE)
+                with os.fdopen(fd, "wb") as fh:
+                    fh.write(data)
         with signals_deferred():
             for tmp, final in staged:
-                _replace(tmp, final)
+                with _writing(final):
+                    _replace(tmp, final)
             staged = []
     finally:
         for tmp, _ in staged:

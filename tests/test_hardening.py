@@ -816,3 +816,51 @@ def test_a_problem_file_with_a_byte_order_mark_is_read(tmp_path, capsys):
     path.write_bytes(b"\xef\xbb\xbf" + TINY_TOML.encode())
     assert main(["check", str(path)]) == 0
     assert "problem 'tiny' is valid" in capsys.readouterr().out
+
+
+# ---------------------------------------------------------------------------------------------
+# a file system that refuses an output: before any work where it can be seen, else one line
+# ---------------------------------------------------------------------------------------------
+@pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="needs Linux's /proc")
+@pytest.mark.parametrize("command, name", [("run", "o"), ("plan", "p.json"), ("animate", "a.gif")])
+def test_an_out_in_a_folder_that_refuses_files_is_a_flag_error(command, name, capsys):
+    """/proc passes ``os.access`` for root (its permission bits allow writing) yet creates no file: before,
+    the run did its work and failed at the write with "internal error: FileNotFoundError" (exit 1)."""
+    out = f"/proc/ergoplan-test-{os.getpid()}/{name}"
+    code = main([command, str(PROBLEMS / "fig2_3holes.toml"), "--steps", "5", "--out", out])
+    line = assert_one_line_error(code, capsys.readouterr().err, "--out")
+    # root passes os.access and meets the probe; another user is stopped by os.access
+    assert "no file can be created in /proc" in line or "/proc is not writable" in line, line
+
+
+LIMITED_FILE_SIZE = """
+import resource, signal, sys
+signal.signal(signal.SIGXFSZ, signal.SIG_IGN)   # a write past the limit then fails with EFBIG
+resource.setrlimit(resource.RLIMIT_FSIZE, (200, resource.RLIM_INFINITY))
+from ergoplan.cli import console
+sys.argv = ["ergoplan", *sys.argv[1:]]
+sys.exit(console())
+"""
+
+
+@pytest.mark.skipif(not hasattr(signal, "SIGXFSZ"), reason="needs RLIMIT_FSIZE")
+@pytest.mark.parametrize("command, name", [("run", "o"), ("plan", "p.json")])
+def test_a_write_the_file_system_refuses_is_one_line_and_keeps_the_earlier_output(command, name, tmp_path):
+    """A file-size limit of 200 bytes (as a full disk or a quota would, at the write): exit 1, one line
+    naming the output, and what was there before is back. Before: "internal error: OSError"."""
+    out = tmp_path / name
+    if command == "run":
+        out.mkdir()
+        (out / "summary.json").write_text("{}\n")
+        earlier = out / "summary.json"
+    else:
+        out.write_text("{}\n")
+        earlier = out
+    quiet = ["--quiet"] if command == "run" else []
+    done = subprocess.run([sys.executable, "-c", LIMITED_FILE_SIZE, command, str(PROBLEMS / "fig2_3holes.toml"),
+                           "--steps", "40", *quiet, "--out", str(out)],
+                          capture_output=True, text=True, cwd=ROOT, timeout=300)
+    line = assert_one_line_error(done.returncode, done.stderr, "--out: cannot write", "File too large", exit_code=1)
+    assert "internal error" not in line
+    assert earlier.read_text() == "{}\n"
+    assert sorted(p.name for p in tmp_path.rglob("*")) == (["o", "summary.json"] if command == "run" else ["p.json"])
