@@ -10,6 +10,7 @@ import signal
 import subprocess
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -282,6 +283,35 @@ def test_report_fonts_embedded_and_no_leftovers(tiny_report):
     assert oct(tiny_report.path.stat().st_mode & 0o077) != "0o0"   # not owner-only like a mkstemp file
     leftovers = [p.name for p in tiny_report.path.parent.iterdir() if p.name.startswith(".")]
     assert leftovers == []
+
+
+def test_a_character_the_font_cannot_draw_is_spelled_out():
+    """DejaVu Sans, the report's font, has ✓ (U+2713) and Ω but no helicopter (U+1F681): before, the page
+    showed an empty box and matplotlib warned on stderr at every page."""
+    fig = F.new_figure((4, 3))
+    kept = fig.text(0.1, 0.5, "Ω₂ ✓ ρ*")
+    spelled = fig.text(0.1, 0.3, "survey \N{HELICOPTER}\nnext line")
+    maths = fig.text(0.1, 0.1, r"$\rho_k$")
+    F.spell_missing_glyphs(fig)
+    assert kept.get_text() == "Ω₂ ✓ ρ*"
+    assert spelled.get_text() == "survey U+1F681\nnext line"
+    assert maths.get_text() == r"$\rho_k$"
+    with warnings.catch_warnings():
+        warnings.filterwarnings("error", message="Glyph")
+        fig.canvas.draw()
+
+
+def test_a_report_for_a_name_with_an_emoji_draws_it_without_warnings(tmp_path):
+    path = tmp_path / "emoji.toml"
+    assert 'name = "tiny-report"' in TINY
+    path.write_text(TINY.replace('name = "tiny-report"', 'name = "survey \N{HELICOPTER}"'))
+    with warnings.catch_warnings():
+        warnings.filterwarnings("error", message="Glyph")
+        info = build_report(path, tmp_path / "e.pdf", steps=60, workers=1, command="pytest", methods=("greedy",),
+                            log=None)
+    first = pypdf.PdfReader(info.path).pages[0].extract_text()
+    assert "survey U+1F681" in first
+    assert pypdf.PdfReader(info.path).metadata["/Title"] == "ergoplan report: survey \N{HELICOPTER}"
 
 
 # ---------------------------------------------------------------------------------------------

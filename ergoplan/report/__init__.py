@@ -139,6 +139,7 @@ def write_pdf(path: Path, problem: Problem, grid: Grid, plan: ReportPlan, result
         with PdfPages(path, metadata=meta) as pdf:
             for n, fig in enumerate(pages, start=1):
                 F.page_footer(fig, f"{footer} - page {n} of {len(pages)}")
+                F.spell_missing_glyphs(fig)
                 pdf.savefig(fig)
             count = pdf.get_pagecount()
     return count

@@ -51,6 +51,33 @@ def page_footer(fig: Figure, text: str) -> None:
     fig.text(0.5, 0.015, text, fontsize=7, ha="center", color="0.45")
 
 
+_CHARMAPS: dict[str, frozenset[int]] = {}   # font file → the code points it draws
+
+
+def _charmap(font_file: str) -> frozenset[int]:
+    if font_file not in _CHARMAPS:
+        from matplotlib.ft2font import FT2Font
+        _CHARMAPS[font_file] = frozenset(FT2Font(font_file).get_charmap())
+    return _CHARMAPS[font_file]
+
+
+def spell_missing_glyphs(fig: Figure) -> None:
+    """Every text of ``fig`` with each character its font cannot draw written as ``U+XXXX`` (an emoji in
+    a problem's name or path, say): the page says what was there instead of an empty box, and matplotlib
+    has no missing-glyph warning to print. Mathtext (``$…$``) is left to matplotlib."""
+    from matplotlib.font_manager import findfont
+    from matplotlib.text import Text
+
+    for text in fig.findobj(Text):
+        s = text.get_text()
+        if not s or "$" in s:
+            continue
+        drawn = _charmap(findfont(text.get_fontproperties()))
+        if all(ord(c) in drawn or c.isspace() for c in s):
+            continue
+        text.set_text("".join(c if ord(c) in drawn or c.isspace() else f"U+{ord(c):04X}" for c in s))
+
+
 def fmt(x, digits: int) -> str:
     return "-" if x is None or (isinstance(x, float) and not math.isfinite(x)) else f"{x:.{digits}f}"
 
