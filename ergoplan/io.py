@@ -308,7 +308,7 @@ def _writing(path: Path, *, only_storage: bool = False):
     except OSError as exc:
         if only_storage and exc.errno not in STORAGE_ERRNOS:
             raise
-        raise OutputError(f"--out: cannot write {_shown(path)}: {exc.strerror or type(exc).__name__}") from exc
+        raise OutputError(_shown(path), exc.strerror or type(exc).__name__) from exc
 
 
 def make_dirs(path: str | Path) -> Path:
@@ -360,8 +360,13 @@ def staged_folder(final: str | Path):
     with _writing(final):
         tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".part", dir=final.parent))
     try:
-        with _writing(final, only_storage=True):
-            yield tmp
+        try:
+            with _writing(final, only_storage=True):
+                yield tmp
+        except OutputError as exc:   # a file inside the stage: named where it was going
+            if not exc.path.startswith(f"{tmp}{os.sep}"):
+                raise
+            raise OutputError(_shown(final / exc.path[len(f"{tmp}{os.sep}"):]), exc.reason) from exc.__cause__
         with _writing(final):
             replace_folder(tmp, final)
     finally:

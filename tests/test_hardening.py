@@ -864,3 +864,17 @@ def test_a_write_the_file_system_refuses_is_one_line_and_keeps_the_earlier_outpu
     assert "internal error" not in line
     assert earlier.read_text() == "{}\n"
     assert sorted(p.name for p in tmp_path.rglob("*")) == (["o", "summary.json"] if command == "run" else ["p.json"])
+
+
+@pytest.mark.skipif(not hasattr(signal, "SIGXFSZ"), reason="needs RLIMIT_FSIZE")
+def test_a_refused_write_inside_a_staged_folder_names_where_the_file_was_going(tmp_path):
+    """A sweep writes its runs into a hidden stage (``.runs.*.part``) renamed at the end: the one line
+    names ``OUT/runs/<run>/…``, the path the user asked for, and nothing is left."""
+    (tmp_path / "fig2.sweep.toml").write_text(f'problem = "{PROBLEMS / "fig2_3holes.toml"}"\nsteps = 40\n'
+                                              '[grid]\nagents = [1]\nschedule = ["greedy"]\n')
+    out = tmp_path / "sw"
+    done = subprocess.run([sys.executable, "-c", LIMITED_FILE_SIZE, "sweep", str(tmp_path / "fig2.sweep.toml"),
+                           "--quiet", "--out", str(out)], capture_output=True, text=True, cwd=ROOT, timeout=300)
+    line = assert_one_line_error(done.returncode, done.stderr, "File too large", exit_code=1)
+    assert f"--out: cannot write {out}{os.sep}runs{os.sep}fig2_3holes-N1-greedy" in line, line
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["fig2.sweep.toml"]
