@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
-from conftest import PROBLEMS, ROOT, TINY_TOML, assert_one_line_error
+from conftest import PROBLEMS, REPORT_TOML, ROOT, TINY_TOML, assert_one_line_error
 from ergoplan.cli import main
 from ergoplan.errors import ProblemError, ResourceError
 from ergoplan.problem import parse_problem, problem_from_dict
@@ -878,3 +878,15 @@ def test_a_refused_write_inside_a_staged_folder_names_where_the_file_was_going(t
     line = assert_one_line_error(done.returncode, done.stderr, "File too large", exit_code=1)
     assert f"--out: cannot write {out}{os.sep}runs{os.sep}fig2_3holes-N1-greedy" in line, line
     assert sorted(p.name for p in tmp_path.iterdir()) == ["fig2.sweep.toml"]
+
+
+@pytest.mark.skipif(not hasattr(signal, "SIGXFSZ"), reason="needs RLIMIT_FSIZE")
+def test_a_refused_write_in_a_report_run_stops_the_report_in_one_line(tmp_path):
+    """The report's runs write in their own processes: before, each refused run printed a traceback, the
+    report drew its pages with every run "not available" and failed only at its own last write."""
+    (tmp_path / "r.toml").write_text(REPORT_TOML)
+    done = subprocess.run([sys.executable, "-c", LIMITED_FILE_SIZE, "report", str(tmp_path / "r.toml"), "--steps", "40",
+                           "--out", str(tmp_path / "r.pdf")], capture_output=True, text=True, cwd=ROOT, timeout=300)
+    line = assert_one_line_error(done.returncode, done.stderr, "File too large", exit_code=1)
+    assert f"--out: cannot write {tmp_path / 'r_runs'}{os.sep}" in line, line
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["r.toml"]

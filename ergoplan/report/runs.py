@@ -25,13 +25,16 @@ from pathlib import Path
 import numpy as np
 
 from ..density import DensityLedger, Grid
-from ..errors import one_line
+from ..errors import OutputError, one_line
 from ..options import RunSpec
 from ..problem import Problem
 from ..io import child_signals, signals_deferred, write_json_atomic
 
 #: The paper's horizon and its Fig. 3 snapshot steps (Section VI).
 PAPER_K = 10_000
+#: A run's process that the file system refused a write ends with this code, after sending the
+#: OutputError's path and reason to the parent, which ends the report with it.
+OUTPUT_REFUSED = 3
 PAPER_SNAPSHOTS = (20, 2000, 5000, 7500, 10_000)
 #: The team sizes of the paper's Fig. 4 (its Section VI team, 3, is paper_4holes.toml's agents.team).
 FIG4_TEAMS = (1, 3, 5, 8)
@@ -204,7 +207,7 @@ def load_result(spec: RunSpec, runs_dir: str | Path, elapsed: float = 0.0, exitc
                      elapsed=elapsed)
 
 
-def _worker(problem: Problem, spec: RunSpec, runs_dir: str, parent: int) -> None:
+def _worker(problem: Problem, spec: RunSpec, runs_dir: str, parent: int, refused) -> None:
     # The parent takes SIGINT and SIGTERM and ends this process with SIGTERM, which kills it at once
     # (default action; simulate() leaves a default SIGTERM alone); it dies with the parent too.
     child_signals(parent)
@@ -212,6 +215,9 @@ def _worker(problem: Problem, spec: RunSpec, runs_dir: str, parent: int) -> None
         run_one(problem, spec, runs_dir)
     except KeyboardInterrupt:
         os._exit(130)
+    except OutputError as exc:   # not the run's failure but the report's: the parent stops it
+        refused.put((exc.path, exc.reason))
+        os._exit(OUTPUT_REFUSED)
 
 
 def default_budgets(steps: int) -> tuple[float, float]:
@@ -252,6 +258,7 @@ def run_all(problem: Problem, specs, runs_dir: str | Path, *, workers: int | Non
     queue = list(specs)
     running: dict = {}   # sentinel -> (process, spec, start time)
     results: dict[str, RunResult] = {}
+    refused = ctx.SimpleQueue()   # a worker's OutputError, (path, reason)
 
     def finish(spec: RunSpec, result: RunResult) -> None:
         results[spec.key] = result
@@ -268,8 +275,8 @@ def run_all(problem: Problem, specs, runs_dir: str | Path, *, workers: int | Non
                     finish(spec, RunResult(spec, error=f"not started: the report's budget of "
                                                         f"{total_budget:.0f} s for all runs ran out"))
                     continue
-                proc = ctx.Process(target=_worker, args=(problem, spec, str(runs_dir), os.getpid()), daemon=True,
-                                   name=f"ergoplan-report-{spec.key}")
+                proc = ctx.Process(target=_worker, args=(problem, spec, str(runs_dir), os.getpid(), refused),
+                                   daemon=True, name=f"ergoplan-report-{spec.key}")
                 with signals_deferred():   # held in the worker until its child_signals; here until it is listed
                     proc.start()
                     running[proc.sentinel] = (proc, spec, time.monotonic())
@@ -282,6 +289,8 @@ def run_all(problem: Problem, specs, runs_dir: str | Path, *, workers: int | Non
                 if sentinel in ready:
                     proc.join()
                     del running[sentinel]
+                    if proc.exitcode == OUTPUT_REFUSED and not refused.empty():
+                        raise OutputError(*refused.get())
                     finish(spec, load_result(spec, runs_dir, now - t0, proc.exitcode))
                     continue
                 over_run = run_budget is not None and now - t0 > run_budget
