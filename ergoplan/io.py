@@ -132,6 +132,33 @@ def check_writable(path: str | Path, *, folder: bool, flag: str = "--out", names
     reason = _refuses_files(probe)
     if reason is not None:
         raise FlagError(flag, f"{_shown(path)}: no file can be created in {_shown(probe)} ({reason})")
+    _check_name_lengths(path, probe, folder=folder, flag=flag)
+
+
+#: Bytes an output's temporary name adds to its own (".NAME." + 8 random characters + ".part.gif"; a
+#: report's runs folder, "<stem>_runs", staged as ".<stem>_runs.XXXXXXXX.part").
+TEMP_NAME_EXTRA = 24
+
+
+def _check_name_lengths(path: Path, probe: Path, *, folder: bool, flag: str) -> None:
+    """The folders to be created below ``probe`` (the nearest existing one) and, for a file output, the
+    temporary name it is written under must fit the file system's limits on a name and a path: else the
+    command would fail at its first write, after the work."""
+    try:
+        name_max, path_max = os.pathconf(probe, "PC_NAME_MAX"), os.pathconf(probe, "PC_PATH_MAX")
+    except (OSError, ValueError):   # the system does not say
+        return
+    for part in path.relative_to(probe).parts:
+        if len(os.fsencode(part)) > name_max:
+            raise FlagError(flag, f"{_shown(path)}: the name {_shown(part)} is {len(os.fsencode(part))} bytes, "
+                                  f"expected at most {name_max}")
+    if not folder and len(os.fsencode(path.name)) + TEMP_NAME_EXTRA > name_max:
+        raise FlagError(flag, f"{_shown(path)}: the file name is {len(os.fsencode(path.name))} bytes, expected at "
+                              f"most {name_max - TEMP_NAME_EXTRA} (it is written under a temporary name "
+                              f"{TEMP_NAME_EXTRA} bytes longer, at most {name_max})")
+    if len(os.fsencode(str(path))) + TEMP_NAME_EXTRA > path_max:
+        raise FlagError(flag, f"{_shown(path)}: the path is {len(os.fsencode(str(path)))} bytes, expected at most "
+                              f"{path_max - TEMP_NAME_EXTRA}")
 
 
 def check_folder_replaceable(path: str | Path, flag: str = "--out") -> None:
@@ -214,8 +241,9 @@ class OutputLog:
         while _lstat(p) is None and p != p.parent:
             missing.append(p)
             p = p.parent
-        path.mkdir(parents=True, exist_ok=True)
-        self.entries += [("dir", d, None) for d in reversed(missing)]
+        for d in reversed(missing):   # one at a time, each noted once made: a failure takes back the rest
+            d.mkdir(exist_ok=True)
+            self.entries.append(("dir", d, None))
 
     def before_replace(self, final: Path) -> None:
         st = _lstat(final)

@@ -890,3 +890,26 @@ def test_a_refused_write_in_a_report_run_stops_the_report_in_one_line(tmp_path):
     line = assert_one_line_error(done.returncode, done.stderr, "File too large", exit_code=1)
     assert f"--out: cannot write {tmp_path / 'r_runs'}{os.sep}" in line, line
     assert sorted(p.name for p in tmp_path.iterdir()) == ["r.toml"]
+
+
+@pytest.mark.parametrize("tail, needle", [(("a" * 300, "p.json"), "is 300 bytes, expected at most"),
+                                          (("b" * 240 + ".json",), "written under a temporary name")])
+def test_an_out_whose_names_the_file_system_cannot_hold_is_a_flag_error(tail, needle, tmp_path, capsys):
+    """Before, a 300-byte folder name passed the check, the plan was solved, the write failed with "internal
+    error: OSError" (exit 1) and the folder above it was left behind; a 240-byte file name fits the file
+    system (255) but its temporary name does not."""
+    name_max = os.pathconf(tmp_path, "PC_NAME_MAX")
+    assert name_max < 264, name_max   # the cases are built for the usual 255
+    out = tmp_path.joinpath("x", *tail)
+    code = main(["plan", str(PROBLEMS / "fig2_3holes.toml"), "--steps", "5", "--out", str(out)])
+    assert_one_line_error(code, capsys.readouterr().err, "--out", needle)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_folders_made_before_a_failing_one_are_taken_back(tmp_path):
+    from ergoplan.errors import OutputError
+    from ergoplan.io import make_dirs, output_transaction
+    with pytest.raises(OutputError, match="cannot write"):
+        with output_transaction():
+            make_dirs(tmp_path / "a" / "b" / ("c" * 300) / "d")
+    assert list(tmp_path.iterdir()) == []
