@@ -44,7 +44,8 @@ def _shown(path) -> str:
     return text if len(text) <= SHOWN else text[:SHOWN - 1] + "…"
 
 
-def _kind(mode: int) -> str:
+def file_kind(mode: int) -> str:
+    """What a stat mode is, in words ("a FIFO", "a folder", …), for messages."""
     for test, name in ((stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
                        (stat.S_ISFIFO, "a FIFO"), (stat.S_ISSOCK, "a socket"), (stat.S_ISLNK, "a symbolic link"),
                        (stat.S_ISDIR, "a folder"), (stat.S_ISREG, "a regular file")):
@@ -102,9 +103,9 @@ def check_writable(path: str | Path, *, folder: bool, flag: str = "--out", names
             except OSError:
                 raise FlagError(flag, f"{_shown(path)} is a broken symbolic link, expected {want}") from None
         if folder and not stat.S_ISDIR(st.st_mode):
-            raise FlagError(flag, f"{_shown(path)} exists and is {_kind(st.st_mode)}, expected a folder or nothing")
+            raise FlagError(flag, f"{_shown(path)} exists and is {file_kind(st.st_mode)}, expected a folder or nothing")
         if not folder and not stat.S_ISREG(st.st_mode):
-            raise FlagError(flag, f"{_shown(path)} exists and is {_kind(st.st_mode)}, "
+            raise FlagError(flag, f"{_shown(path)} exists and is {file_kind(st.st_mode)}, "
                                   f"expected a regular file (an earlier output) or nothing")
         if not folder:
             _check_not_input(path, st)
@@ -117,7 +118,7 @@ def check_writable(path: str | Path, *, folder: bool, flag: str = "--out", names
             for name in names:
                 inner = _lstat(path / name)
                 if inner is not None and not stat.S_ISREG(inner.st_mode):
-                    raise FlagError(flag, f"{_shown(path / name)} exists and is {_kind(inner.st_mode)}, "
+                    raise FlagError(flag, f"{_shown(path / name)} exists and is {file_kind(inner.st_mode)}, "
                                           f"expected a regular file or nothing")
                 if inner is not None:
                     _check_not_input(path / name, inner)
@@ -170,7 +171,7 @@ def check_folder_replaceable(path: str | Path, flag: str = "--out") -> None:
         check_writable(path, folder=True, flag=flag)
         return
     if not stat.S_ISDIR(st.st_mode):
-        raise FlagError(flag, f"{_shown(path)} exists and is {_kind(st.st_mode)}, "
+        raise FlagError(flag, f"{_shown(path)} exists and is {file_kind(st.st_mode)}, "
                               f"expected a folder ergoplan wrote, or nothing")
     if not _written_by_ergoplan(path):
         raise FlagError(flag, f"{_shown(path)} exists and was not written by ergoplan (no {MARKER} file), "
@@ -197,7 +198,7 @@ def _written_by_ergoplan(path: Path) -> bool:
 def _check_replace(final: Path) -> None:
     st = _lstat(final)
     if st is not None and not stat.S_ISREG(st.st_mode):
-        raise FlagError("--out", f"{_shown(final)} is {_kind(st.st_mode)}, not replaced (expected a regular "
+        raise FlagError("--out", f"{_shown(final)} is {file_kind(st.st_mode)}, not replaced (expected a regular "
                                  f"file or nothing)")
     _check_not_input(final, st)
 

@@ -4,6 +4,7 @@ shortest path around a wall."""
 from __future__ import annotations
 
 import math
+import os
 import warnings
 
 import numpy as np
@@ -155,6 +156,8 @@ def _error(fn, *args, **kw) -> ProblemError:
 
 @pytest.mark.parametrize("make,needle", [
     (lambda p: None, "found no file"),
+    (lambda p: os.mkfifo(p), "a FIFO, expected a .npy raster (a regular file)"),   # before: "found no file"
+    (lambda p: p.mkdir(), "a folder, expected a .npy raster (a regular file)"),
     (lambda p: p.write_bytes(b"not a numpy file"), "could not read"),
     (lambda p: np.save(p, np.ones(5)), "2-D"),
     (lambda p: np.save(p, np.ones((2, 2, 2))), "2-D"),

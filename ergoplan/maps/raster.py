@@ -69,6 +69,10 @@ def read_raster(path, *, source: str | None = None, field: str = "reference.file
     if suffix not in FORMATS:
         raise fail(f"found {path.name!r}, expected a raster ending in {' | '.join(FORMATS)}")
     if not path.is_file():
+        if path.exists():   # a FIFO would block the read, a device never end it
+            from ..io import file_kind
+            raise fail(f"found {str(path)!r}, {file_kind(path.stat().st_mode)}, expected a {suffix} raster "
+                       f"(a regular file)")
         raise fail(f"found no file {str(path)!r}, expected a readable {suffix} raster")
     st = path.stat()
     size = st.st_size
