@@ -427,7 +427,7 @@ def _command_line() -> str:
 
 def main(argv: list[str] | None = None, final: bool = False) -> int:
     """Run one command. Every file it writes goes through ``io``'s output log, so a failure or an
-    interrupt (SIGINT or SIGTERM: exit 130) takes back what this invocation wrote. ``final``: this is the
+    interrupt (SIGINT, SIGTERM or SIGHUP: exit 130) takes back what this invocation wrote. ``final``: this is the
     process's last act (``console``), and a signal after the command ends is ignored
     (``io.interrupt_policy``)."""
     from .io import interrupt_policy, interrupted, output_transaction

@@ -1,7 +1,7 @@
 """Everything a command does to the file system and the terminal besides computing: the ``--out``
 checks, atomic writes (temporary name, then rename) recorded in the invocation's output log so that a
-failed or interrupted command can take them back, the one JSON encoding, the signal policy (SIGINT and
-SIGTERM alike), and the progress bar on stderr.
+failed or interrupted command can take them back, the one JSON encoding, the signal policy (SIGINT,
+SIGTERM and SIGHUP alike), and the progress bar on stderr.
 
 Replacement rule: a final rename goes only over nothing, a regular file, or a folder that carries
 ergoplan's marker file ``.ergoplan`` (or, for folders written before the marker existed, holds
@@ -468,9 +468,13 @@ def write_files_atomic(out_dir: str | Path, payload: dict[str, bytes]) -> None:
 
 
 # ---------------------------------------------------------------------------------------------
-# signals: SIGINT and SIGTERM are one interrupt (exit 130), taken once
+# signals: SIGINT, SIGTERM and SIGHUP are one interrupt (exit 130), taken once
 # ---------------------------------------------------------------------------------------------
-HELD = (signal.SIGINT, signal.SIGTERM)
+#: The signals a command takes as its interrupt (exit 130): Ctrl-C, a kill, and the hangup of a closed
+#: terminal or dropped ssh session (a command started under ``nohup`` ignores it, and keeps ignoring it).
+HELD = (signal.SIGINT, signal.SIGTERM) + ((signal.SIGHUP,) if hasattr(signal, "SIGHUP") else ())
+#: In a worker: the parent's to take for the process group (it ends its workers itself).
+LEFT_TO_PARENT = tuple(s for s in HELD if s != signal.SIGTERM)
 
 
 class _Signals:
@@ -486,13 +490,13 @@ def _on_signal(signum, frame):
 
 
 def interrupted() -> bool:
-    """Whether SIGINT or SIGTERM arrived during the current interrupt_policy."""
+    """Whether SIGINT, SIGTERM or SIGHUP arrived during the current interrupt_policy."""
     return _Signals.fired
 
 
 @contextmanager
 def interrupt_policy(final: bool = False):
-    """The commands' policy: SIGINT and SIGTERM both raise KeyboardInterrupt (main thread; exit 130),
+    """The commands' policy: SIGINT, SIGTERM and SIGHUP (HELD) raise KeyboardInterrupt (main thread; exit 130),
     once — a second signal while the command cleans up (ends its workers, removes what it wrote) is
     ignored. A signal the caller ignores stays ignored.
 
@@ -536,8 +540,8 @@ def forked_off_main_thread() -> bool:
 
 
 def child_signals(parent: int | None = None) -> None:
-    """In a worker process this process forked: SIGINT ignored (the parent takes Ctrl-C for the
-    group), SIGTERM back to its default (the parent ends workers with it), and on Linux SIGTERM
+    """In a worker process this process forked: SIGINT and SIGHUP ignored (the parent takes a Ctrl-C
+    or a hangup for the group), SIGTERM back to its default (the parent ends workers with it), and on Linux SIGTERM
     from the kernel if the parent dies (PR_SET_PDEATHSIG), so no worker outlives it. The parent forks
     inside ``signals_deferred``: the worker starts with both signals held, and takes them only now,
     under these dispositions — not under the parent's handlers it inherited, which would raise
@@ -545,7 +549,8 @@ def child_signals(parent: int | None = None) -> None:
     the main one (a pool's worker-handler thread replacing a dead worker) gets no PR_SET_PDEATHSIG: the
     kernel sends it when the forking *thread* ends, which the handler does at the pool's terminate —
     the worker would die inside the pool's task-queue lock and that terminate would wait for ever."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    for s in LEFT_TO_PARENT:
+        signal.signal(s, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
     signal.pthread_sigmask(signal.SIG_UNBLOCK, set(HELD))
     _Signals.installed = False
@@ -563,7 +568,7 @@ def child_signals(parent: int | None = None) -> None:
 
 @contextmanager
 def signals_deferred():
-    """Hold SIGINT/SIGTERM back while a group of renames completes, or while worker processes are
+    """Hold SIGINT/SIGTERM/SIGHUP back while a group of renames completes, or while worker processes are
     forked (they start with both held, until their ``child_signals``); main thread only."""
     if threading.current_thread() is not threading.main_thread():
         yield
@@ -615,7 +620,7 @@ class _Interrupt:
 
 @contextmanager
 def interrupts_deferred():
-    """While the loop runs, SIGINT (and SIGTERM, under interrupt_policy) only set a flag that the
+    """While the loop runs, SIGINT (and SIGTERM and SIGHUP, under interrupt_policy) only set a flag that the
     loop reads between steps: a KeyboardInterrupt raised inside a compiled kernel would surface as a
     SystemError. A flag still set when the block ends normally raises KeyboardInterrupt there, so a
     signal during the last steps is not lost. A signal the caller ignores, or a SIGTERM left at its
@@ -632,8 +637,7 @@ def interrupts_deferred():
             _Signals.fired = True
 
     taken = [signal.SIGINT] if signal.getsignal(signal.SIGINT) is not signal.SIG_IGN else []
-    if signal.getsignal(signal.SIGTERM) is _on_signal:
-        taken.append(signal.SIGTERM)
+    taken += [s for s in HELD if s != signal.SIGINT and signal.getsignal(s) is _on_signal]
     previous = {s: signal.signal(s, handler) for s in taken}
     try:
         yield flag

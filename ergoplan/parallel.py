@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 from .errors import FlagError, one_line
 # at import, in the main thread: io keeps that thread to tell a worker forked off another thread
-from .io import child_signals, forked_off_main_thread, signals_deferred
+from .io import HELD, LEFT_TO_PARENT, child_signals, forked_off_main_thread, signals_deferred
 
 _FORKED: list = []   # the tasks of the current run_tasks call, inherited by its forked workers
 
@@ -255,16 +255,17 @@ def _kill_children() -> None:
 
 @contextmanager
 def _starting_workers():
-    """While a local cluster starts: SIGINT and SIGTERM only noted; a noted one then kills the cluster
-    (appended by the caller to the yielded list) and is raised as the command's interrupt.
+    """While a local cluster starts: SIGINT, SIGTERM and SIGHUP (``io.HELD``) only noted; a noted one then
+    kills the cluster (appended by the caller to the yielded list) and is raised as the command's interrupt.
 
-    Its worker processes must ignore SIGINT, so that a Ctrl-C to the process group is the parent's
-    alone (a worker would print a KeyboardInterrupt traceback). They are forked by multiprocessing's
-    fork server (run_jobs sets Dask's multiprocessing-method), which is started here first with SIGINT
-    ignored; it and every process it forks then ignore SIGINT, whatever this process does meanwhile —
-    so a Ctrl-C while the cluster starts is noted, not lost (with spawned workers SIGINT had to stay
-    ignored for the whole start, a second or two, and that Ctrl-C was lost). A Ctrl-C during the fork
-    server's own start, a fork and exec, is lost."""
+    Its worker processes must ignore SIGINT and SIGHUP (``io.LEFT_TO_PARENT``), so that a Ctrl-C or a
+    hangup to the process group is the parent's alone (a worker would print a KeyboardInterrupt
+    traceback, or die and be taken for a failure). They are forked by multiprocessing's fork server
+    (run_jobs sets Dask's multiprocessing-method), which is started here first with those ignored; it and
+    every process it forks then ignore them, whatever this process does meanwhile — so a Ctrl-C while
+    the cluster starts is noted, not lost (with spawned workers SIGINT had to stay ignored for the whole
+    start, a second or two, and that Ctrl-C was lost). A Ctrl-C during the fork server's own start, a
+    fork and exec, is lost."""
     started: list = []
     if threading.current_thread() is not threading.main_thread():
         yield started
@@ -274,31 +275,33 @@ def _starting_workers():
     def note(signum, frame):
         noted.append(signum)
 
-    previous_int = signal.signal(signal.SIGINT, signal.SIG_IGN)
-    previous_term = signal.signal(signal.SIGTERM, note)
+    previous = {s: signal.getsignal(s) for s in HELD}
+    for s in HELD:
+        signal.signal(s, signal.SIG_IGN if s in LEFT_TO_PARENT else note)
     try:
         _start_fork_server()
-        if previous_int is not signal.SIG_IGN:
-            signal.signal(signal.SIGINT, note)
+        for s in LEFT_TO_PARENT:
+            if previous[s] is not signal.SIG_IGN:
+                signal.signal(s, note)
         yield started
     finally:
-        signal.signal(signal.SIGINT, previous_int if previous_int is not None else signal.SIG_DFL)
-        signal.signal(signal.SIGTERM, previous_term if previous_term is not None else signal.SIG_DFL)
+        for s, handler in previous.items():
+            signal.signal(s, handler if handler is not None else signal.SIG_DFL)
         if noted:
             logging.disable(logging.CRITICAL)
             _kill_children()
             for cluster in started:
                 _close(cluster)
-            previous = previous_int if noted[0] == signal.SIGINT else previous_term
-            if callable(previous):
-                previous(noted[0], None)
-            elif previous is not signal.SIG_IGN:
+            handler = previous[noted[0]]
+            if callable(handler):
+                handler(noted[0], None)
+            elif handler is not signal.SIG_IGN:
                 raise KeyboardInterrupt
 
 
 def _start_fork_server() -> None:
     """Start multiprocessing's fork server now, if Dask's context uses one and it is not running: it
-    inherits this moment's signal dispositions (SIGINT ignored, in ``_starting_workers``)."""
+    inherits this moment's signal dispositions (SIGINT and SIGHUP ignored, in ``_starting_workers``)."""
     from distributed.utils import get_mp_context
 
     if get_mp_context().get_start_method() == "forkserver":

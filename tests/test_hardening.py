@@ -331,18 +331,35 @@ def test_the_command_line_takes_its_interrupt_policy_before_the_heavy_imports():
     assert done.stdout.strip().splitlines()[-1] == "[] [False]"
 
 
-def test_sigint_exits_130_and_leaves_no_partial_output(tmp_path):
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM, signal.SIGHUP], ids=["int", "term", "hangup"])
+def test_sigint_exits_130_and_leaves_no_partial_output(signum, tmp_path):
     out = tmp_path / "out"
     proc = subprocess.Popen([sys.executable, "-m", "ergoplan", "run", str(PROBLEMS / "paper_4holes.toml"),
                              "--steps", "2000000", "--agents", "1", "--quiet", "--out", str(out)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
     time.sleep(4.0)  # imports, compiled-kernel load, then well into the loop
     assert proc.poll() is None, proc.communicate()
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(signum)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err
     assert len(err.strip().splitlines()) == 1 and "interrupted" in err
     assert not out.exists() or not any(out.iterdir())
+
+
+def test_a_command_started_under_nohup_ignores_the_hangup(tmp_path):
+    """``nohup ergoplan run …`` ignores SIGHUP before ergoplan starts: the policy leaves it ignored, and
+    the run ends as if nothing had come."""
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "ergoplan", "run", str(PROBLEMS / "paper_4holes.toml"),
+                             "--steps", "300000", "--agents", "1", "--quiet", "--out", str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
+                            preexec_fn=lambda: signal.signal(signal.SIGHUP, signal.SIG_IGN))
+    time.sleep(2.5)   # into the loop (which takes ~6 s at 50,000 steps/s)
+    assert proc.poll() is None, proc.communicate()   # still in its loop: the hangup below reaches the run
+    proc.send_signal(signal.SIGHUP)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err
+    assert json.loads((out / "summary.json").read_text())["steps"] == 300000
 
 
 def test_a_signal_a_library_swallows_is_still_exit_130_and_takes_back_the_outputs(tmp_path, monkeypatch, capsys):

@@ -345,7 +345,10 @@ def _processes_mentioning(text: str) -> list[int]:
 
 
 @pytest.mark.skipif(not Path("/proc").exists(), reason="needs /proc to find leftover workers")
-def test_interrupted_report_leaves_no_file(tiny_file, tmp_path):
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGHUP], ids=["ctrl-c", "hangup"])
+def test_interrupted_report_leaves_no_file(signum, tiny_file, tmp_path):
+    """Ctrl-C, or the hangup of a closed terminal (before, the hangup killed the report on the spot and
+    left its hidden stages, the PDF's and the runs folder's)."""
     out = tmp_path / "interrupted.pdf"
     proc = subprocess.Popen([PYTHON, "-m", "ergoplan", "report", str(tiny_file), "--steps", "20000",
                              "--workers", "2", "--out", str(out)], cwd=ROOT, start_new_session=True,
@@ -361,7 +364,7 @@ def test_interrupted_report_leaves_no_file(tiny_file, tmp_path):
         pytest.fail("the report never started its runs")
     time.sleep(1.5)                      # the run processes are going, the temp PDF exists
     assert any(p.suffix == ".part" for p in tmp_path.iterdir())
-    os.killpg(proc.pid, signal.SIGINT)   # as Ctrl-C does: the whole process group
+    os.killpg(proc.pid, signum)          # as Ctrl-C and a hangup do: the whole process group
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err
     assert "interrupted" in err and "Traceback" not in err

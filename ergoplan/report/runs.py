@@ -8,8 +8,8 @@ whose summary.json and trace.npz are written into the report's runs folder. A me
 Each run is its own process (at most ``workers`` at a time), which writes its folder and
 is read back from it, so the report's numbers are literally those of the runs' summary.json. A run
 over its time budget is ended and shown as not available, so one slow method cannot stall the report.
-Workers ignore SIGINT and die of SIGTERM, and of their parent's death (PR_SET_PDEATHSIG): an
-interrupt (SIGINT or SIGTERM) reaches the parent, which ends the processes it started.
+Workers ignore SIGINT and SIGHUP and die of SIGTERM, and of their parent's death (PR_SET_PDEATHSIG): an
+interrupt (SIGINT, SIGTERM or SIGHUP) reaches the parent, which ends the processes it started.
 """
 from __future__ import annotations
 
