@@ -430,11 +430,11 @@ def main(argv: list[str] | None = None, final: bool = False) -> int:
     interrupt (SIGINT, SIGTERM or SIGHUP: exit 130) takes back what this invocation wrote. ``final``: this is the
     process's last act (``console``), and a signal after the command ends is ignored
     (``io.interrupt_policy``)."""
-    from .io import interrupt_policy, interrupted, output_transaction
+    from .io import guarded_stdout, interrupt_policy, interrupted, output_transaction
 
     args = None
     try:
-        with interrupt_policy(final), output_transaction():
+        with interrupt_policy(final), output_transaction(), guarded_stdout():
             # numpy and the rest are imported from here on, under the policy: a Ctrl-C during them is exit 130
             from .resources import map_large_allocations
             map_large_allocations()   # a grid's arrays: returned when freed, resident only where written

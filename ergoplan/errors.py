@@ -49,16 +49,17 @@ class OutputError(ErgoplanError):
     """The file system refused an output the ``--out`` checks had let through (a full disk, a quota, a
     file-size limit, a read-only or failing device): one line naming the output, exit 1, and the
     invocation's outputs are taken back like after any failure. ``path`` the output as the user will
-    know it (``str``), ``reason`` the system's words."""
+    know it (``str``), ``reason`` the system's words, ``flag`` the flag that named it (None: the
+    command's standard output)."""
 
     exit_code = 1
 
-    def __init__(self, path: str, reason: str):
-        self.path, self.reason = path, reason
-        super().__init__(f"--out: cannot write {path}: {reason}")
+    def __init__(self, path: str, reason: str, flag: str | None = "--out"):
+        self.path, self.reason, self.flag = path, reason, flag
+        super().__init__(f"{flag + ': ' if flag else ''}cannot write {path}: {reason}")
 
     def __reduce__(self):   # across a process boundary (a worker's write)
-        return type(self), (self.path, self.reason)
+        return type(self), (self.path, self.reason, self.flag)
 
 
 class SolverError(ErgoplanError, RuntimeError):

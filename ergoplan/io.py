@@ -340,6 +340,52 @@ def _writing(path: Path, *, only_storage: bool = False):
         raise OutputError(_shown(path), exc.strerror or type(exc).__name__) from exc
 
 
+class _GuardedStdout:
+    """The command's standard output (``guarded_stdout``): a write or flush the system refuses (stdout
+    sent to a full disk, say) is an OutputError naming standard output."""
+
+    def __init__(self, stream):
+        self._stream = stream
+
+    def _refused(self, exc: OSError) -> OutputError:
+        return OutputError("standard output", exc.strerror or type(exc).__name__, flag=None)
+
+    def write(self, text):
+        try:
+            return self._stream.write(text)
+        except BrokenPipeError:   # the reader went away (``| head``): the command's own exit path
+            raise
+        except OSError as exc:
+            raise self._refused(exc) from exc
+
+    def flush(self):
+        try:
+            self._stream.flush()
+        except BrokenPipeError:
+            raise
+        except OSError as exc:
+            raise self._refused(exc) from exc
+
+    def __getattr__(self, name):
+        return getattr(self._stream, name)
+
+
+@contextmanager
+def guarded_stdout():
+    """For one command: ``sys.stdout`` wrapped (``_GuardedStdout``) and flushed at the end of the block,
+    inside it, so that a refused write is the command's failure (its outputs taken back, one line)."""
+    stream = sys.stdout
+    if stream is None:   # started with its stdout closed: print() writes nothing
+        yield
+        return
+    sys.stdout = _GuardedStdout(stream)
+    try:
+        yield
+        sys.stdout.flush()
+    finally:
+        sys.stdout = stream
+
+
 def make_dirs(path: str | Path) -> Path:
     """``mkdir -p`` that the output log can take back."""
     path = Path(path)

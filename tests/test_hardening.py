@@ -930,3 +930,16 @@ def test_folders_made_before_a_failing_one_are_taken_back(tmp_path):
         with output_transaction():
             make_dirs(tmp_path / "a" / "b" / ("c" * 300) / "d")
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.skipif(not os.path.exists("/dev/full"), reason="needs /dev/full")
+def test_a_standard_output_the_system_refuses_is_one_line_and_keeps_nothing(tmp_path):
+    """``ergoplan run … > file`` on a full disk: before, "internal error: OSError"."""
+    out = tmp_path / "o"
+    with open("/dev/full", "w") as full:
+        done = subprocess.run([sys.executable, "-m", "ergoplan", "run", str(PROBLEMS / "fig2_3holes.toml"),
+                               "--steps", "20", "--quiet", "--out", str(out)],
+                              stdout=full, stderr=subprocess.PIPE, text=True, cwd=ROOT, timeout=300)
+    assert_one_line_error(done.returncode, done.stderr, "cannot write standard output: No space left on device",
+                          exit_code=1)
+    assert list(tmp_path.iterdir()) == []
