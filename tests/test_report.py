@@ -301,6 +301,21 @@ def test_a_character_the_font_cannot_draw_is_spelled_out():
         fig.canvas.draw()
 
 
+def test_a_panel_whose_runs_are_all_unavailable_says_so_without_a_warning():
+    """Before: an empty legend and matplotlib's "No artists with labels found" on stderr."""
+    gone = [RunResult(make_spec("greedy", "paper", "combined", 3, 10), error="over its budget")]
+    ok = _fake("greedy N3", 3, "combined", [1.0, 0.5, 0.25])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        empty = F.plot_V(gone)
+        sums = F.plot_sum_vs_team([("whole", gone)], [3])
+        drawn = F.plot_V([ok])
+    for fig in (empty, sums):
+        texts = [t.get_text() for t in fig.axes[0].texts]
+        assert texts == ["no run available"] and fig.axes[0].get_legend() is None
+    assert drawn.axes[0].get_legend() is not None and len(drawn.axes[0].texts) == 0
+
+
 def test_a_report_for_a_name_with_an_emoji_draws_it_without_warnings(tmp_path):
     path = tmp_path / "emoji.toml"
     assert 'name = "tiny-report"' in TINY

@@ -228,8 +228,18 @@ def plot_V(results: list[RunResult], ax=None, title: str = "V_k", cumulative: bo
     ax.set_title(title, fontsize=10)
     ax.grid(True, which="both", lw=0.3, alpha=0.5)
     ax.tick_params(labelsize=7)
-    ax.legend(fontsize=7)
+    _legend_or_none(ax)
     return fig
+
+
+def _legend_or_none(ax) -> None:
+    """The legend, or, when every run of the panel is not available (over its budget, say), a word
+    saying so instead of matplotlib's warning about an empty legend."""
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=7)
+    else:
+        ax.text(0.5, 0.5, "no run available", transform=ax.transAxes, ha="center", va="center", fontsize=9,
+                color="0.4")
 
 
 def figure4_page(results: list[RunResult], skipped, note: str = "") -> Figure:
@@ -544,7 +554,7 @@ def plot_sum_vs_team(series: list[tuple[str, list[RunResult]]], teams, ax=None):
     ax.set_title("(c) Σ V_k against N: the whole team vs split teams", fontsize=10)
     ax.grid(True, lw=0.3, alpha=0.5)
     ax.tick_params(labelsize=7)
-    ax.legend(fontsize=7)
+    _legend_or_none(ax)
     return fig
 
 
