@@ -134,7 +134,10 @@ def _spec(args) -> RunSpec:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from . import __version__
+
     parser = _Parser(prog="ergoplan", description="Offline planning of multi-agent ergodic exploration missions.")
+    parser.add_argument("--version", action="version", version=f"ergoplan {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     p = sub.add_parser("check", help="validate a problem file and summarise it")

@@ -85,6 +85,14 @@ def test_console_script_is_installed():
     assert r.returncode == 0 and "fig2-3holes" in r.stdout
 
 
+def test_version_is_the_installed_distributions():
+    """``ergoplan --version`` (before: "command: missing, it is required", exit 2) says the version the
+    package was installed as, which its metadata (pyproject.toml) records."""
+    from importlib.metadata import version
+    r = ergoplan("--version")
+    assert r.returncode == 0 and r.stdout == f"ergoplan {version('ergoplan')}\n" and r.stderr == ""
+
+
 def test_run_planned_look_ahead_flag(tmp_path, tiny_toml):
     """`--look-ahead off` follows the plan's dwell times without simulating candidates; on (the
     default) simulates them, and its run is never worse than greedy's on the same problem."""
