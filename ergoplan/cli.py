@@ -485,11 +485,9 @@ def _steps_named(args, exc: Exception) -> Exception:
     from .errors import ResourceError
 
     steps = getattr(args, "steps", None)
-    marker = ": run.steps: "
-    if steps is None or not isinstance(exc, ResourceError) or marker not in str(exc):
+    if steps is None or not isinstance(exc, ResourceError) or exc.field != "run.steps":
         return exc
-    return ResourceError(f"--steps (the horizon, run.steps in the file): found {steps:,}: "
-                         f"{str(exc).split(marker, 1)[1]}")
+    return ResourceError(f"--steps (the horizon, run.steps in the file): found {steps:,}: {exc.detail}")
 
 
 def _interrupted() -> int:

@@ -40,9 +40,17 @@ class FlagError(ErgoplanError, ValueError):
 
 
 class ResourceError(ErgoplanError, MemoryError):
-    """A grid, horizon or team too large for the configured limits (refused before allocating)."""
+    """A grid, horizon or team too large for the configured limits (refused before allocating).
+
+    ``field`` the problem field that makes it large and ``detail`` what is wrong with it, when the guard
+    knows them (its message is then "<source>: <field>: <detail>"): a caller that took the value from a
+    flag instead (``--steps`` for run.steps) can name the flag."""
 
     exit_code = 2
+
+    def __init__(self, message: str, *, field: str | None = None, detail: str | None = None):
+        super().__init__(message)
+        self.field, self.detail = field, detail
 
 
 class OutputError(ErgoplanError):

@@ -109,8 +109,9 @@ def check_resources(problem: Problem, steps: int, agents: int, *, max_cells: int
             detail += f", MPC {_gib(motion_need)} for horizon {problem.mpc.horizon} x {agents} agents"
         if copies > 1:
             detail += f"; {copies} at once"
-        raise ResourceError(f"{problem.source}: {field}: {what} needs ~{_gib(need)} ({detail}), over "
-                            f"{MEMORY_SHARE:.0%} of this machine's {memory / 2**30:.0f} GiB")
+        detail = (f"{what} needs ~{_gib(need)} ({detail}), over {MEMORY_SHARE:.0%} of this machine's "
+                  f"{memory / 2**30:.0f} GiB")
+        raise ResourceError(f"{problem.source}: {field}: {detail}", field=field, detail=detail)
 
 
 def check_runs(problem: Problem, specs, workers: int, *, memory: int | None = None, kept: int | None = None,
@@ -129,9 +130,10 @@ def check_runs(problem: Problem, specs, workers: int, *, memory: int | None = No
     memory = physical_memory() if memory is None else memory
     if memory and need > MEMORY_SHARE * memory:
         K = max(s.steps for s in specs)
-        raise ResourceError(f"{problem.source}: run.steps: {what} need ~{_gib(need)} ({len(specs)} runs of up to "
-                            f"{K:,} steps, {min(workers, len(specs))} at once, every trace kept), over "
-                            f"{MEMORY_SHARE:.0%} of this machine's {memory / 2**30:.0f} GiB")
+        detail = (f"{what} need ~{_gib(need)} ({len(specs)} runs of up to {K:,} steps, "
+                  f"{min(workers, len(specs))} at once, every trace kept), over {MEMORY_SHARE:.0%} of this "
+                  f"machine's {memory / 2**30:.0f} GiB")
+        raise ResourceError(f"{problem.source}: run.steps: {detail}", field="run.steps", detail=detail)
 
 
 def resolve_agents(problem: Problem, agents: int | None) -> int:
