@@ -63,18 +63,22 @@ def _lstat(path: Path):
         raise FlagError("--out", f"{_shown(path)}: cannot be examined ({exc.strerror})") from None
 
 
-def _refuses_files(folder: Path) -> str | None:
-    """Why a file cannot be created in ``folder``, or None: a temporary file is made and removed at once.
+def _check_takes_files(folder: Path, path: Path, flag: str) -> None:
+    """FlagError naming ``flag`` and the output ``path`` unless a file can be created in ``folder`` (the
+    one that will hold the output): its permission bits, then a temporary file made and removed at once.
     ``os.access`` asks only the permission bits, and some refusals come from elsewhere: a pseudo file
     system (/proc, /sys), a mount that squashes root, an access-control list."""
+    where = "the folder" if folder == path else _shown(folder)
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise FlagError(flag, f"{_shown(path)}: {where} is not writable")
     try:
         with signals_deferred():
             fd, tmp = tempfile.mkstemp(prefix=".ergoplan-probe.", dir=folder)
             os.close(fd)
             os.unlink(tmp)
     except OSError as exc:
-        return exc.strerror or type(exc).__name__
-    return None
+        raise FlagError(flag, f"{_shown(path)}: no file can be created in {where} "
+                              f"({exc.strerror or type(exc).__name__})") from None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -110,11 +114,7 @@ def check_writable(path: str | Path, *, folder: bool, flag: str = "--out", names
         if not folder:
             _check_not_input(path, st)
         if folder:
-            if not os.access(path, os.W_OK | os.X_OK):
-                raise FlagError(flag, f"{_shown(path)}: the folder is not writable")
-            reason = _refuses_files(path)
-            if reason is not None:
-                raise FlagError(flag, f"{_shown(path)}: no file can be created in the folder ({reason})")
+            _check_takes_files(path, path, flag)
             for name in names:
                 inner = _lstat(path / name)
                 if inner is not None and not stat.S_ISREG(inner.st_mode):
@@ -128,11 +128,7 @@ def check_writable(path: str | Path, *, folder: bool, flag: str = "--out", names
         probe = probe.parent
     if not probe.is_dir():
         raise FlagError(flag, f"{_shown(path)}: {_shown(probe)} is not a folder")
-    if not os.access(probe, os.W_OK | os.X_OK):
-        raise FlagError(flag, f"{_shown(path)}: {_shown(probe)} is not writable")
-    reason = _refuses_files(probe)
-    if reason is not None:
-        raise FlagError(flag, f"{_shown(path)}: no file can be created in {_shown(probe)} ({reason})")
+    _check_takes_files(probe, path, flag)
     _check_name_lengths(path, probe, folder=folder, flag=flag)
 
 
@@ -176,11 +172,7 @@ def check_folder_replaceable(path: str | Path, flag: str = "--out") -> None:
     if not _written_by_ergoplan(path):
         raise FlagError(flag, f"{_shown(path)} exists and was not written by ergoplan (no {MARKER} file), "
                               f"expected a folder ergoplan wrote, or nothing; move it away")
-    if not os.access(path.parent, os.W_OK | os.X_OK):
-        raise FlagError(flag, f"{_shown(path)}: {_shown(path.parent)} is not writable")
-    reason = _refuses_files(path.parent)
-    if reason is not None:
-        raise FlagError(flag, f"{_shown(path)}: no file can be created in {_shown(path.parent)} ({reason})")
+    _check_takes_files(path.parent, path, flag)
 
 
 def _written_by_ergoplan(path: Path) -> bool:
