@@ -860,6 +860,12 @@ sys.exit(console())
 """
 
 
+def _with_file_size_limit(*argv) -> subprocess.CompletedProcess:
+    """``ergoplan ARGV`` in a process whose files may not grow past 200 bytes."""
+    return subprocess.run([sys.executable, "-c", LIMITED_FILE_SIZE, *map(str, argv)], capture_output=True,
+                          text=True, cwd=ROOT, timeout=300)
+
+
 @pytest.mark.skipif(not hasattr(signal, "SIGXFSZ"), reason="needs RLIMIT_FSIZE")
 @pytest.mark.parametrize("command, name", [("run", "o"), ("plan", "p.json")])
 def test_a_write_the_file_system_refuses_is_one_line_and_keeps_the_earlier_output(command, name, tmp_path):
@@ -874,9 +880,7 @@ def test_a_write_the_file_system_refuses_is_one_line_and_keeps_the_earlier_outpu
         out.write_text("{}\n")
         earlier = out
     quiet = ["--quiet"] if command == "run" else []
-    done = subprocess.run([sys.executable, "-c", LIMITED_FILE_SIZE, command, str(PROBLEMS / "fig2_3holes.toml"),
-                           "--steps", "40", *quiet, "--out", str(out)],
-                          capture_output=True, text=True, cwd=ROOT, timeout=300)
+    done = _with_file_size_limit(command, PROBLEMS / "fig2_3holes.toml", "--steps", "40", *quiet, "--out", out)
     line = assert_one_line_error(done.returncode, done.stderr, "--out: cannot write", "File too large", exit_code=1)
     assert "internal error" not in line
     assert earlier.read_text() == "{}\n"
@@ -890,8 +894,7 @@ def test_a_refused_write_inside_a_staged_folder_names_where_the_file_was_going(t
     (tmp_path / "fig2.sweep.toml").write_text(f'problem = "{PROBLEMS / "fig2_3holes.toml"}"\nsteps = 40\n'
                                               '[grid]\nagents = [1]\nschedule = ["greedy"]\n')
     out = tmp_path / "sw"
-    done = subprocess.run([sys.executable, "-c", LIMITED_FILE_SIZE, "sweep", str(tmp_path / "fig2.sweep.toml"),
-                           "--quiet", "--out", str(out)], capture_output=True, text=True, cwd=ROOT, timeout=300)
+    done = _with_file_size_limit("sweep", tmp_path / "fig2.sweep.toml", "--quiet", "--out", out)
     line = assert_one_line_error(done.returncode, done.stderr, "File too large", exit_code=1)
     assert f"--out: cannot write {out}{os.sep}runs{os.sep}fig2_3holes-N1-greedy" in line, line
     assert sorted(p.name for p in tmp_path.iterdir()) == ["fig2.sweep.toml"]
@@ -902,8 +905,7 @@ def test_a_refused_write_in_a_report_run_stops_the_report_in_one_line(tmp_path):
     """The report's runs write in their own processes: before, each refused run printed a traceback, the
     report drew its pages with every run "not available" and failed only at its own last write."""
     (tmp_path / "r.toml").write_text(REPORT_TOML)
-    done = subprocess.run([sys.executable, "-c", LIMITED_FILE_SIZE, "report", str(tmp_path / "r.toml"), "--steps", "40",
-                           "--out", str(tmp_path / "r.pdf")], capture_output=True, text=True, cwd=ROOT, timeout=300)
+    done = _with_file_size_limit("report", tmp_path / "r.toml", "--steps", "40", "--out", tmp_path / "r.pdf")
     line = assert_one_line_error(done.returncode, done.stderr, "File too large", exit_code=1)
     assert f"--out: cannot write {tmp_path / 'r_runs'}{os.sep}" in line, line
     assert sorted(p.name for p in tmp_path.iterdir()) == ["r.toml"]
