@@ -15,10 +15,15 @@ import pytest
 matplotlib.use("Agg")
 os.environ.setdefault("MPLBACKEND", "Agg")
 
-# A suite started as a background job of a non-interactive shell (`make test &`) inherits SIGINT ignored, and
-# ergoplan rightly leaves an ignored SIGINT alone (nohup): the Ctrl-C probes would test nothing. They send it.
+# A suite started as a background job of a non-interactive shell (`make test &`) inherits SIGINT ignored, one
+# started under `nohup` SIGHUP, and ergoplan rightly leaves an ignored signal alone: the probes that send
+# these signals would then test nothing and fail. The suite takes them as a terminal gives them; the command
+# that starts ignoring SIGHUP has its own test (test_a_command_started_under_nohup_ignores_the_hangup).
 if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
     signal.signal(signal.SIGINT, signal.default_int_handler)
+for _held in (signal.SIGTERM, getattr(signal, "SIGHUP", None)):
+    if _held is not None and signal.getsignal(_held) is signal.SIG_IGN:
+        signal.signal(_held, signal.SIG_DFL)
 
 ROOT = Path(__file__).resolve().parent.parent
 PROBLEMS = ROOT / "problems"
