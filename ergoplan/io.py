@@ -339,24 +339,19 @@ class _GuardedStdout:
     def __init__(self, stream):
         self._stream = stream
 
-    def _refused(self, exc: OSError) -> OutputError:
-        return OutputError("standard output", exc.strerror or type(exc).__name__, flag=None)
-
-    def write(self, text):
+    def _guarded(self, call, *args):
         try:
-            return self._stream.write(text)
+            return call(*args)
         except BrokenPipeError:   # the reader went away (``| head``): the command's own exit path
             raise
         except OSError as exc:
-            raise self._refused(exc) from exc
+            raise OutputError("standard output", exc.strerror or type(exc).__name__, flag=None) from exc
+
+    def write(self, text):
+        return self._guarded(self._stream.write, text)
 
     def flush(self):
-        try:
-            self._stream.flush()
-        except BrokenPipeError:
-            raise
-        except OSError as exc:
-            raise self._refused(exc) from exc
+        return self._guarded(self._stream.flush)
 
     def __getattr__(self, name):
         return getattr(self._stream, name)
