@@ -12,6 +12,8 @@ import matplotlib
 import numpy as np
 import pytest
 
+from ergoplan.io import HELD   # the signals a command takes as its interrupt
+
 matplotlib.use("Agg")
 os.environ.setdefault("MPLBACKEND", "Agg")
 
@@ -19,11 +21,9 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 # started under `nohup` SIGHUP, and ergoplan rightly leaves an ignored signal alone: the probes that send
 # these signals would then test nothing and fail. The suite takes them as a terminal gives them; the command
 # that starts ignoring SIGHUP has its own test (test_a_command_started_under_nohup_ignores_the_hangup).
-if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
-    signal.signal(signal.SIGINT, signal.default_int_handler)
-for _held in (signal.SIGTERM, getattr(signal, "SIGHUP", None)):
-    if _held is not None and signal.getsignal(_held) is signal.SIG_IGN:
-        signal.signal(_held, signal.SIG_DFL)
+for _held in HELD:
+    if signal.getsignal(_held) is signal.SIG_IGN:
+        signal.signal(_held, signal.default_int_handler if _held == signal.SIGINT else signal.SIG_DFL)
 
 ROOT = Path(__file__).resolve().parent.parent
 PROBLEMS = ROOT / "problems"
