@@ -115,12 +115,12 @@ def _spec(args) -> RunSpec:
     schedule's, and the look-ahead runs only with the paper's laws (with the MPC, ``--law`` is its
     fallback's)."""
     given = {flag for flag in RUN_DEFAULTS if getattr(args, flag) is not None}
-    schedule = args.schedule or RUN_DEFAULTS["schedule"]
+    value = {flag: getattr(args, flag) or default for flag, default in RUN_DEFAULTS.items()}
     if args.motion == "smc" and given:
         flag = "--" + sorted(given)[0].replace("_", "-")
         raise FlagError(flag, "applies only to the schedules' motions (paper | mpc): the SMC peer (--motion smc) "
                               "has no holes, no schedule and no in-hole law")
-    if schedule != "planned":
+    if value["schedule"] != "planned":
         for flag in ("mode", "look_ahead"):
             if flag in given:
                 raise FlagError("--" + flag.replace("_", "-"), "applies only with --schedule planned")
@@ -128,9 +128,8 @@ def _spec(args) -> RunSpec:
         raise FlagError("--look-ahead", "found 'on' with --motion mpc, expected off: the planned schedule looks "
                                         "ahead by simulating the paper's laws, and the MPC's warm starts cannot "
                                         "be cloned")
-    value = {flag: getattr(args, flag) or default for flag, default in RUN_DEFAULTS.items()}
-    return RunSpec(schedule, args.motion, value["law"], value["mode"], value["look_ahead"] == "on", args.agents,
-                   args.steps, split=args.split == "on")
+    return RunSpec(value["schedule"], args.motion, value["law"], value["mode"], value["look_ahead"] == "on",
+                   args.agents, args.steps, split=args.split == "on")
 
 
 def build_parser() -> argparse.ArgumentParser:
