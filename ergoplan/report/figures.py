@@ -73,9 +73,9 @@ def spell_missing_glyphs(fig: Figure) -> None:
         if not s or "$" in s:
             continue
         drawn = _charmap(findfont(text.get_fontproperties()))
-        if all(ord(c) in drawn or c.isspace() for c in s):
-            continue
-        text.set_text("".join(c if ord(c) in drawn or c.isspace() else f"U+{ord(c):04X}" for c in s))
+        spelled = "".join(c if ord(c) in drawn or c.isspace() else f"U+{ord(c):04X}" for c in s)
+        if spelled != s:
+            text.set_text(spelled)
 
 
 def fmt(x, digits: int) -> str:
