@@ -256,8 +256,25 @@ class Problem:
 # ---------------------------------------------------------------------------------------------
 # loading
 # ---------------------------------------------------------------------------------------------
-_TOP = {"name", "domain", "components", "reference", "agents", "holes", "greedy", "run", "smc", "mpc", "ensemble",
-        "nogo", "geo"}
+#: The keys each table of a problem file accepts (``Checker.known``: any other key is an error, naming it).
+#: ``GEO_*``: accepted only in a problem with ``[geo]``; the ``[geo]`` table's own keys are ``geo.keys``'.
+TOP_KEYS = frozenset({"name", "domain", "components", "reference", "agents", "holes", "greedy", "run", "smc", "mpc",
+                      "ensemble", "nogo", "geo"})
+RUN_KEYS = frozenset({"steps", "seed", "step_seconds", "duration"})
+DOMAIN_KEYS = frozenset({"lower", "upper", "resolution"})
+COMPONENT_KEYS = frozenset({"weight", "mean", "cov"})
+GEO_COMPONENT_KEYS = frozenset({"lonlat"})
+AGENTS_KEYS = frozenset({"start", "v_max", "mass_cov", "team", "speed", "sweep_width", "altitude", "launch",
+                         *units.SORTIE_KEYS})
+GREEDY_KEYS = frozenset({"beta", "gamma", "max_dwell"})
+SMC_KEYS = frozenset({"modes"})
+MPC_KEYS = frozenset({"horizon", "separation", "control_weight", "window"})
+REFERENCE_KEYS = frozenset({"file", "smooth"})
+GEO_REFERENCE_KEYS = frozenset({"values", "band"})
+HOLES_KEYS = frozenset({"radius", "mass", "min_mass", "threshold"})
+NOGO_KEYS = frozenset({"points", "file"})
+GEO_NOGO_KEYS = frozenset({"buffer"})
+ENSEMBLE_KEYS = frozenset({"starts", "radius"})
 
 
 #: Longest problem ``name`` (characters).
@@ -283,7 +300,7 @@ def parse_problem(raw: bytes | str, source: str = "<string>", *, max_cells: int 
 def problem_from_dict(doc: dict, source: str = "<dict>", *, max_cells: int = MAX_CELLS) -> Problem:
     """Validate a TOML document (as a dict) into a Problem."""
     ck = Checker(source)
-    ck.known(doc, _TOP, "")
+    ck.known(doc, TOP_KEYS, "")
 
     name = doc.get("name", Path(source).stem)
     if not isinstance(name, str) or not name.strip():
@@ -295,7 +312,7 @@ def problem_from_dict(doc: dict, source: str = "<dict>", *, max_cells: int = MAX
         raise ck.fail("name", f"found {show(name)} with a control character, expected printable text")
 
     r = ck.table(doc, "run", "run", required=False)
-    ck.known(r, {"steps", "seed", "step_seconds", "duration"}, "run")
+    ck.known(r, RUN_KEYS, "run")
     step_s = units.step_seconds(ck, r)
     geo = None
     if "geo" in doc:                  # the frame, and a GeoTIFF map warped into it (which may set the domain)
@@ -303,7 +320,7 @@ def problem_from_dict(doc: dict, source: str = "<dict>", *, max_cells: int = MAX
         geo = read_geo(ck, doc, max_cells=max_cells)
 
     d = ck.table(doc, "domain", "domain")
-    ck.known(d, {"lower", "upper", "resolution"}, "domain")
+    ck.known(d, DOMAIN_KEYS, "domain")
     if geo is not None and geo.warped is not None and "lower" not in d and "upper" not in d:
         lower, upper = geo.warped.lower, geo.warped.upper   # the map's footprint, snapped to whole cells
     else:
@@ -348,7 +365,7 @@ def problem_from_dict(doc: dict, source: str = "<dict>", *, max_cells: int = MAX
     components = []
     for i, c in enumerate(comps_raw):
         where = f"components[{i + 1}]"
-        ck.known(c, {"weight", "mean", "cov"} | ({"lonlat"} if geo is not None else set()), where)
+        ck.known(c, COMPONENT_KEYS | (GEO_COMPONENT_KEYS if geo is not None else set()), where)
         if geo is not None and ("mean" in c) == ("lonlat" in c):
             raise ck.fail(f"{where}.lonlat", "expected exactly one of mean (frame metres) or lonlat (WGS84 degrees)")
         for key in ("weight", "cov") + (() if "lonlat" in c else ("mean",)):
@@ -370,8 +387,7 @@ def problem_from_dict(doc: dict, source: str = "<dict>", *, max_cells: int = MAX
         raise ck.fail("components.weight", f"weights sum to {total:.12g}, expected 1 (within 1e-9)")
 
     a = ck.table(doc, "agents", "agents")
-    ck.known(a, {"start", "v_max", "mass_cov", "team", "speed", "sweep_width", "altitude", "launch", *units.SORTIE_KEYS},
-             "agents")
+    ck.known(a, AGENTS_KEYS, "agents")
     launch = None
     if "launch" in a:
         if geo is None:
@@ -442,7 +458,7 @@ def problem_from_dict(doc: dict, source: str = "<dict>", *, max_cells: int = MAX
         agents = dataclasses.replace(agents, land=sorties.land)
 
     g = ck.table(doc, "greedy", "greedy", required=False)
-    ck.known(g, {"beta", "gamma", "max_dwell"}, "greedy")
+    ck.known(g, GREEDY_KEYS, "greedy")
     greedy = Greedy(
         beta=ck.positive(g.get("beta", Greedy.beta), "greedy.beta"),
         gamma=nonnegative(ck, g.get("gamma", Greedy.gamma), "greedy.gamma"),
@@ -453,12 +469,12 @@ def problem_from_dict(doc: dict, source: str = "<dict>", *, max_cells: int = MAX
     run = RunSettings(steps=K, seed=ck.integer(r.get("seed", RunSettings.seed), "run.seed", 0))
 
     s = ck.table(doc, "smc", "smc", required=False)
-    ck.known(s, {"modes"}, "smc")
+    ck.known(s, SMC_KEYS, "smc")
     smc = SMCSettings(modes=ck.integer(s.get("modes", SMCSettings.modes), "smc.modes", 1))
 
     m = ck.table(doc, "mpc", "mpc", required=False)
     diagonal = math.hypot(*(u - lo for lo, u in zip(domain.lower, domain.upper)))
-    ck.known(m, {"horizon", "separation", "control_weight", "window"}, "mpc")
+    ck.known(m, MPC_KEYS, "mpc")
     mpc = MPCSettings(
         horizon=ck.integer(m.get("horizon", MPCSettings.horizon), "mpc.horizon", 1),
         separation=nonnegative(ck, m.get("separation", MPCSettings.separation), "mpc.separation",
@@ -488,7 +504,7 @@ def _reference(ck: Checker, doc: dict, is_geo: bool) -> Reference | None:
     if "reference" not in doc:
         return None
     r = ck.table(doc, "reference", "reference")
-    ck.known(r, {"file", "smooth"} | ({"values", "band"} if is_geo else set()), "reference")
+    ck.known(r, REFERENCE_KEYS | (GEO_REFERENCE_KEYS if is_geo else set()), "reference")
     file, path = _map_file(ck, r, "reference.file", required=True)
     smooth = nonnegative(ck, r.get("smooth", 0.0), "reference.smooth")
     if not is_geo:
@@ -514,7 +530,7 @@ def _map_file(ck: Checker, table: dict, name: str, required: bool) -> tuple[str,
 def _holes(ck: Checker, doc: dict, is_map: bool) -> Holes:
     """[holes]: radius (ellipses); mass | threshold and min_mass (a [reference] map only)."""
     h = ck.table(doc, "holes", "holes", required=False)
-    ck.known(h, {"radius", "mass", "min_mass", "threshold"}, "holes")
+    ck.known(h, HOLES_KEYS, "holes")
     radius = ck.positive(h.get("radius", Holes.radius), "holes.radius")
     if not is_map:
         for key in ("mass", "min_mass", "threshold"):
@@ -554,7 +570,7 @@ def _nogo(ck: Checker, doc: dict, geo) -> tuple[NoGoZone, ...]:
     zones = []
     for i, z in enumerate(raw, start=1):
         where = f"nogo[{i}]"
-        ck.known(z, {"points", "file"} | ({"buffer"} if geo is not None else set()), where)
+        ck.known(z, NOGO_KEYS | (GEO_NOGO_KEYS if geo is not None else set()), where)
         if ("points" in z) == ("file" in z):
             raise ck.fail(where, "expected exactly one of points (a polygon) or file (a no-go raster mask"
                                  + (", a GeoJSON or a KML file)" if geo is not None else ")"))
@@ -597,7 +613,7 @@ def _build_map(domain: Domain, reference: Reference, holes: Holes, zones, starts
 def _ensemble_settings(ck: Checker, doc: dict) -> EnsembleSettings:
     """The optional [ensemble] table: starts = "uniform" | "jitter", radius > 0 (jitter only, required)."""
     e = ck.table(doc, "ensemble", "ensemble", required=False)
-    ck.known(e, {"starts", "radius"}, "ensemble")
+    ck.known(e, ENSEMBLE_KEYS, "ensemble")
     starts = e.get("starts", EnsembleSettings.starts)
     if starts not in ("uniform", "jitter"):
         raise ck.fail("ensemble.starts", f"found {show(starts)}, expected one of uniform, jitter")

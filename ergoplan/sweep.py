@@ -65,8 +65,9 @@ from .trace import write_run
 GRID_CHOICES = {"schedule": SCHEDULES[:2], "motion": MOTIONS, "law": LAWS, "mode": MODES, "split": ("off", "on")}
 GRID_DEFAULTS = {"schedule": ("greedy",), "motion": ("paper",), "law": ("combined",), "mode": ("theorem1",),
                  "split": ("off",)}
-_TOP = {"problem", "steps", "grid"}
-_GRID = {"problem", "agents", *GRID_CHOICES}
+#: The keys a sweep file accepts at its top and in a [grid] / [[grid]] block (any other key is an error).
+SWEEP_KEYS = frozenset({"problem", "steps", "grid"})
+GRID_KEYS = frozenset({"problem", "agents", *GRID_CHOICES})
 #: Identity columns, first in every row.
 RUN_FIELDS = ("name", "problem_file", "agents", "schedule", "motion", "law", "mode", "steps", "split")
 
@@ -117,7 +118,7 @@ def load_sweep(path: str | Path) -> Sweep:
 def sweep_from_dict(doc: dict, source: str, base: str | Path = ".") -> Sweep:
     """Validate a sweep document and expand its grids into runs (problem paths relative to ``base``)."""
     ck = Checker(source)
-    ck.known(doc, _TOP, "")
+    ck.known(doc, SWEEP_KEYS, "")
     base = Path(base)
     problems: dict[str, Problem] = {}
 
@@ -151,7 +152,7 @@ def sweep_from_dict(doc: dict, source: str, base: str | Path = ".") -> Sweep:
 
     runs: dict[tuple, SweepRun] = {}
     for where, block in blocks:
-        ck.known(block, _GRID, where)
+        ck.known(block, GRID_KEYS, where)
         files = ([problem_at(v, f"{where}.problem[{i}]") for i, v in
                   enumerate(_list(ck, block["problem"], f"{where}.problem"), start=1)]
                  if "problem" in block else [top_problem])
