@@ -1,10 +1,11 @@
 """The reference pages stay true to the code (issue 34).
 
-- docs/cli.md names every option of every command, in that command's section, as the parser built by
-  ``ergoplan.cli.build_parser`` accepts it; and every flag its flag tables list is one the command accepts.
-- docs/files.md documents every key the problem-file loader accepts (``problem.*_KEYS``, the sets its
-  ``Checker.known`` calls check; the ``[geo]`` table's read from the loader's own refusal), and every key of
-  the sweep file (``sweep.SWEEP_KEYS``, ``sweep.GRID_KEYS``).
+- docs/cli.md names every option of every command in a flag table of that command's section, as the
+  parser built by ``ergoplan.cli.build_parser`` accepts it; and every flag its tables list is one the
+  command accepts.
+- docs/files.md has a row for every key the problem-file loader accepts in the key table of that key's
+  section (``problem.*_KEYS``, the sets its ``Checker.known`` calls check; the ``[geo]`` table's read from
+  the loader's own refusal), and for every key of the sweep file (``sweep.SWEEP_KEYS``, ``sweep.GRID_KEYS``).
 - Every relative link of README.md and docs/*.md resolves to a file, and a ``#anchor`` to a heading of the
   target, slugged as GitHub does.
 """
@@ -124,9 +125,15 @@ def command_parsers() -> dict[str, argparse.ArgumentParser]:
 COMMANDS = sorted(command_parsers())
 
 
-def documented(text: str, flag: str) -> bool:
-    """``flag`` in backticks: `--flag`, `--flag VALUE`, `--flag on|off` (not a longer flag it begins)."""
-    return re.search(r"`" + re.escape(flag) + r"(?![\w-])[^`]*`", text) is not None
+def table_flags(text: str) -> set[str]:
+    """The flags the first column of the Markdown tables in ``text`` names, in backticks: `--flag`,
+    `--flag VALUE`, `--flag on\\|off` (one cell may name several)."""
+    flags = set()
+    for line in text.splitlines():
+        if line.startswith("|"):
+            first = re.split(r"(?<!\\)\|", line.strip().strip("|"))[0]
+            flags |= set(re.findall(r"`(--?[A-Za-z][\w-]*)", first))
+    return flags
 
 
 def command_section(command: str) -> str | None:
@@ -134,17 +141,19 @@ def command_section(command: str) -> str | None:
 
 
 def test_cli_md_names_the_top_level_options():
-    missing = [f for f in _options(build_parser()) if not documented(CLI_MD.read_text(), f)]
-    assert not missing, f"docs/cli.md: 'ergoplan' option(s) {missing} missing (write them as `--flag`)"
+    text = section(CLI_MD.read_text(), lambda h: h.strip().lower() == "synopsis")
+    assert text is not None, "docs/cli.md: no 'Synopsis' section for the options of 'ergoplan' itself"
+    missing = [f for f in _options(build_parser()) if f not in table_flags(text)]
+    assert not missing, f"docs/cli.md, 'Synopsis': 'ergoplan' option(s) {missing} missing from its flag table"
 
 
 @pytest.mark.parametrize("command", COMMANDS)
 def test_cli_md_names_every_option_of_the_command(command):
     text = command_section(command)
     assert text is not None, f"docs/cli.md: no section '## `ergoplan {command}`' for the command {command!r}"
-    missing = [f for f in _options(command_parsers()[command]) if not documented(text, f)]
+    missing = [f for f in _options(command_parsers()[command]) if f not in table_flags(text)]
     assert not missing, (f"docs/cli.md, section `ergoplan {command}`: option(s) {missing} of 'ergoplan {command}' "
-                         f"missing (write them as `--flag` in the section's flag table)")
+                         f"missing (a row `--flag …` in the section's flag table)")
 
 
 @pytest.mark.parametrize("command", COMMANDS)
@@ -152,13 +161,7 @@ def test_cli_md_flag_tables_list_only_accepted_options(command):
     """The reverse: a flag in the first column of the section's tables is one the command accepts."""
     text = command_section(command)
     assert text is not None, f"docs/cli.md: no section for {command!r}"
-    accepted = set(_options(command_parsers()[command]))
-    listed = set()
-    for line in text.splitlines():
-        if line.startswith("|"):
-            first = line.strip("|").split(" | ")[0]
-            listed |= set(re.findall(r"`(--[a-z][\w-]*)", first))
-    stale = sorted(listed - accepted)
+    stale = sorted(table_flags(text) - set(_options(command_parsers()[command])))
     assert not stale, f"docs/cli.md, section `ergoplan {command}`: {stale} listed but not accepted by 'ergoplan {command}'"
 
 
@@ -207,12 +210,10 @@ def rows(text: str) -> set[str]:
     return out
 
 
-def missing_keys(table: str, keys, text: str | None) -> list[str]:
-    """Keys neither a row of the table's section (`key` or `table.key`) nor `table.key` anywhere."""
-    whole = FILES_MD.read_text()
-    listed = rows(text) if text is not None else set()
-    return sorted(k for k in keys if k not in listed and f"{table}.{k}" not in listed
-                  and f"`{table}.{k}`" not in whole)
+def missing_keys(table: str, keys, text: str) -> list[str]:
+    """The keys that are not a row (`key` or `table.key`) of a table in the table's section."""
+    listed = rows(text)
+    return sorted(k for k in keys if k not in listed and f"{table}.{k}" not in listed)
 
 
 def test_every_top_level_table_is_known_to_this_test():
@@ -229,7 +230,7 @@ def test_files_md_documents_every_key_of_the_table(table):
     assert text is not None, f"docs/files.md: no section headed `[{table}]` (or `[[{table}]]`) for the problem table"
     missing = missing_keys(table, keys, text)
     assert not missing, (f"docs/files.md: key(s) {[f'{table}.{k}' for k in missing]} that the loader accepts are "
-                         f"not documented (a row `key` in the `[{table}]` section's table, or `{table}.key`)")
+                         f"not documented (a row `key` in the key table of the `[{table}]` section)")
 
 
 def test_files_md_documents_the_top_level_keys():
