@@ -21,6 +21,9 @@ from ..options import SHAVES_BEFORE_DOUBLING
 from . import compiled
 from .nogo import FreeSpace, NoGo, check_nogo, check_starts_free, string_pull, waypoints
 
+#: Walks ``Zones.transit_waypoints`` keeps (a few kB each); the cache starts over when full.
+LEG_CACHE_SIZE = 4096
+
 
 @dataclass(frozen=True, eq=False)
 class Zones:
@@ -38,6 +41,7 @@ class Zones:
     blocked: np.ndarray
     space: FreeSpace
     _reach: dict = field(default_factory=dict, repr=False)   # points' bytes → (P, m) reachable
+    _legs: dict = field(default_factory=dict, repr=False)    # (point's bytes, hole, v_max) → waypoints
 
     @classmethod
     def build(cls, nogo: NoGo | None, raster_blocked, lower, upper, shape) -> "Zones":
@@ -141,14 +145,26 @@ class Zones:
         return self.space.path(point, hole_mask, key=("hole", hole))
 
     def transit_waypoints(self, point, hole_mask, hole: int, v_max: float) -> np.ndarray | None:
-        """Positions after each transit step (h, 2) along the free path at ``v_max``; None if unreachable."""
-        path = self.free_path(point, hole_mask, hole)
+        """Positions after each transit step (h, 2) along the free path at ``v_max``; None if unreachable.
+        ``hole_mask``: hole ``hole``'s (nx, ny) mask, or a function giving it (called only when the walk
+        is not cached). A pure function of (point, hole, v_max), kept per Zones (read-only arrays): a
+        look-ahead's clones start the same walks from the same points again and again."""
+        key = (np.asarray(point, dtype=float).tobytes(), int(hole), float(v_max))
+        if key in self._legs:
+            return self._legs[key]
+        path = self.free_path(point, hole_mask() if callable(hole_mask) else hole_mask, hole)
         if path is None:
-            return None
-        # string-pulling tests every later vertex from every anchor: cheap against the exact polygons
-        # (bounding boxes first), slow against sampled raster cells, so a raster-only map walks the
-        # 8-grid path (at most 8 % longer than the pulled one)
-        return waypoints(path, v_max, self, pull=self.nogo is not None and self.raster_blocked is None)
+            wps = None
+        else:
+            # string-pulling tests every later vertex from every anchor: cheap against the exact polygons
+            # (bounding boxes first), slow against sampled raster cells, so a raster-only map walks the
+            # 8-grid path (at most 8 % longer than the pulled one)
+            wps = waypoints(path, v_max, self, pull=self.nogo is not None and self.raster_blocked is None)
+            wps.setflags(write=False)
+        if len(self._legs) >= LEG_CACHE_SIZE:
+            self._legs.clear()
+        self._legs[key] = wps
+        return wps
 
     def reachable(self, points, hole_masks) -> np.ndarray:
         """(P, m) bool: ``[j, i]`` whether a free path leads from ``points[j]`` to a free cell of hole
@@ -377,7 +393,7 @@ class TransitGuide:
             key = (t, int(visit) if whole else int(visit[j]))
             leg = self.legs.get(j)
             if leg is None or leg[0] != key:
-                wps = self.zones.transit_waypoints(pos[j], self.grid.hole_mask_2d(t), t, self.v_max)
+                wps = self.zones.transit_waypoints(pos[j], lambda t=t: self.grid.hole_mask_2d(t), t, self.v_max)
                 leg = (key, wps, 0)
             _, wps, i = leg
             if wps is None or i >= len(wps):
