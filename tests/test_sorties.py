@@ -216,3 +216,51 @@ def test_sar_geo_sorties_within_budget_and_exported(tmp_path, capsys):
         plans += len(starts)
     assert main(["export", str(out), "--out", str(tmp_path / "plans")]) == 0
     assert len(list((tmp_path / "plans").glob("*.plan"))) == plans
+
+
+def test_report_and_animate_replay_deposit_only_the_airborne():
+    # the report's Fig. 3 fields and animate's frames are replayed from the trace: with sorties an agent on
+    # the ground deposits nothing there too, so the replayed V_k are the run's (an all-agents replay is not)
+    from ergoplan.density import DensityLedger, Grid
+    from ergoplan.report.runs import replay, trace_deposits
+    p = problem(extra="endurance = 1.0\nturnaround = 0.2", start="[[2.0, 10.0], [18.0, 10.0]]", steps=90)
+    t = simulate(p, schedule="greedy", motion="paper")
+    assert (t.agent_phase == 3).any()
+    grid = Grid.from_problem(p)
+    ks = list(range(0, 91, 10))
+    _, Vs = replay(grid, t.positions, ks, t.agent_phase)
+    assert all(Vs[k] == t.V[k] for k in ks)
+    _, all_agents = replay(grid, t.positions, ks)
+    assert max(abs(all_agents[k] - t.V[k]) for k in ks) > 1e-3
+    ledger = DensityLedger(grid, 2, max_steps=90)
+    deposit = trace_deposits(ledger, t.positions, t.agent_phase)
+    for k in range(91):
+        deposit(k)
+        assert ledger.V == t.V[k]
+
+
+def test_report_sortie_pages_from_the_summary_and_the_phases():
+    # the report's sortie table: one row per summary.json sortie, minutes = steps × 2 s / 60, airborne =
+    # land − takeoff, "within" against endurance − reserve; the lanes' ground minutes from agent_phase
+    from ergoplan.options import RunSpec
+    from ergoplan.report import figures as F
+    from ergoplan.report.runs import RunResult
+    p = problem(extra="endurance = 1.0\nreserve = 0.1\nturnaround = 0.2", start="[[2.0, 10.0], [18.0, 10.0]]",
+                steps=90)
+    t = simulate(p, schedule="greedy", motion="paper")
+    r = RunResult(RunSpec(schedule="greedy", motion="paper", law="combined", agents=2, steps=90),
+                  summary=t.summary(), V=t.V, agent_phase=t.agent_phase)
+    rows = F.sortie_rows([r], 2.0, [0.9, 0.9])
+    sorties = t.summary()["sorties"]
+    assert rows[0] == r.label and len(rows) == 1 + len(sorties) >= 4
+    for row, s in zip(rows[1:], sorties):
+        assert row[1:3] == [str(s["agent"]), str(s["sortie"])]
+        assert float(row[3]) == pytest.approx(s["takeoff"] * 2.0 / 60, abs=0.05)
+        assert float(row[5]) == pytest.approx((s["land"] - s["takeoff"]) * 2.0 / 60, abs=0.005)
+        assert row[7] == "yes"                      # every sortie within 0.9 minutes
+    assert F.sortie_rows([r], 2.0, [0.5, 0.5])[1][7] == "NO"
+    figs = F.sortie_pages([r], 2.0, [0.9, 0.9])
+    assert len(figs) == 2
+    title = figs[0].axes[0].get_title(loc="left")
+    ground = [np.sum(t.agent_phase[1:, j] == 3) * 2.0 / 60 for j in range(2)]
+    assert title.endswith(", ".join(f"{g:.1f}" for g in ground) + " min") and min(ground) > 0

@@ -167,6 +167,11 @@ def make_pages(problem, grid, plan, results, *, command, workers, runs_seconds, 
     if MapFrame.from_problem(problem, grid) is not None:   # lengths in metres: each agent's flight
         speeds = problem.units.speed if problem.units is not None else None
         yield from F.flight_pages(compare, step_s, speeds)
+    sorties = getattr(problem, "sorties", None)
+    if sorties is not None:   # each agent's sorties and ground time, each sortie's airborne minutes and reserve
+        budget = [e - r for e, r in zip(sorties.endurance, sorties.reserve)]
+        keys = list(dict.fromkeys([*plan.compare, *(k for _, ks in plan.split for k in ks)]))
+        yield from F.sortie_pages([results[k] for k in keys], step_s, budget)
     if ensemble is not None:
         yield ensemble_page(ensemble)
     yield F.timelines_page(compare, grid.n_holes, problem.weights, step_s=step_s)
@@ -196,7 +201,7 @@ def fig3_page(problem, grid, plan, result: RunResult):
                        f"{result.label}: not available: {result.error}")
         F.plot_reference(grid, starts, extra, ax=fig.add_axes((0.1, 0.1, 0.5, 0.7)), frame=frame)
         return fig
-    phis, Vs = replay(grid, result.positions, plan.snapshots)
+    phis, Vs = replay(grid, result.positions, plan.snapshots, result.agent_phase)
     diff = max(abs(Vs[k] - float(result.V[k])) for k in Vs)
     check = (f"Fields replayed from the trace's positions; their V_k match the trace's (max |diff| {diff:.1e})."
              if diff <= 1e-9 else f"WARNING: replayed V_k differ from the trace's by {diff:.3e}.")

@@ -20,7 +20,8 @@ from ..resources import MAX_CELLS
 from ..sim import run
 from ..trace import Trace
 from . import figures as F
-from .runs import downsample
+from .geo import MapFrame, step_seconds, time_values
+from .runs import downsample, trace_deposits
 
 #: The GIF must stay under this size (bytes).
 MAX_GIF_BYTES = 20_000_000
@@ -64,8 +65,11 @@ def _blit_writer():
     return BlitPillowWriter(fps=FPS)
 
 
-def render_gif(grid: Grid, trace, out: Path, stride: int, progress: bool | None = None) -> int:
-    """Write the GIF of ``trace`` to ``out`` (temp file, then rename); returns the frame count."""
+def render_gif(grid: Grid, trace, out: Path, stride: int, progress: bool | None = None, frame=None,
+               step_s: float | None = None) -> int:
+    """Write the GIF of ``trace`` to ``out`` (temp file, then rename); returns the frame count. ``frame``
+    (``geo.MapFrame``, a problem in real units or a CRS): axes in km of the frame, a scale bar, the zones
+    as planned; ``step_s``: seconds per step (each frame's title gives the minutes too)."""
     import matplotlib
 
     K, N = trace.steps, trace.agents
@@ -77,7 +81,9 @@ def render_gif(grid: Grid, trace, out: Path, stride: int, progress: bool | None 
         vlim = float(grid.rho_star.max())
         im = F.field_image(ax, grid, -grid.rho_star, vlim, FIELD_CELLS)
         im.set_rasterized(False)
-        F.hole_outlines(ax, grid, numbers=True)
+        F.hole_outlines(ax, grid, numbers=True, frame=frame)
+        if frame is not None:
+            frame.decorate(ax)
         cax = fig.add_axes((0.84, 0.15, 0.025, 0.68))
         fig.colorbar(im, cax=cax).ax.tick_params(labelsize=6)
         cax.set_title("ρ_k - ρ*", fontsize=7)
@@ -100,18 +106,20 @@ def render_gif(grid: Grid, trace, out: Path, stride: int, progress: bool | None 
             with atomic_path(out, suffix=".part.gif") as tmp:
                 writer = _blit_writer()
                 ledger = DensityLedger(grid, N, max_steps=K)
+                deposit = trace_deposits(ledger, trace.positions, trace.agent_phase)
                 done = -1
                 with writer.saving(fig, str(tmp), DPI):
                     for k in ks:
                         for i in range(done + 1, k + 1):
-                            ledger.deposit(trace.positions[i])
+                            deposit(i)
                         done = k
                         im.set_data(downsample(ledger.phi(), FIELD_CELLS)[0].T)
                         lo = max(0, k - TRAIL)
                         for j, line in enumerate(trails):
                             line.set_data(trace.positions[lo:k + 1, j, 0], trace.positions[lo:k + 1, j, 1])
                         dots.set_offsets(trace.positions[k])
-                        title.set_text(f"{label}: k = {k}, V_k = {ledger.V:.3f}")
+                        when = "" if step_s is None else f" ({float(time_values(k, step_s)):.1f} min)"
+                        title.set_text(f"{label}: k = {k}{when}, V_k = {ledger.V:.3f}")
                         canvas.restore_region(background)
                         for artist in moving:
                             ax.draw_artist(artist)
@@ -144,5 +152,6 @@ def animate(problem: Problem, spec: RunSpec, out: str | Path, progress: bool | N
     grid = Grid.from_problem(problem)
     width, height = int(FIGSIZE[0] * DPI), int(FIGSIZE[1] * DPI)
     stride = frame_stride(trace.steps, width, height)
-    frames = render_gif(grid, trace, out, stride, progress)
+    frames = render_gif(grid, trace, out, stride, progress, MapFrame.from_problem(problem, grid),
+                        step_seconds(problem))
     return Animation(out, frames, stride, out.stat().st_size), trace

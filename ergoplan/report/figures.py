@@ -745,3 +745,92 @@ def flight_pages(results: list[RunResult], step_s: float | None, speeds=None,
                    fontsize=8.5, align=align)
         figs.append(fig)
     return figs
+
+
+# ---------------------------------------------------------------------------------------------
+# sorties (agents.endurance)
+# ---------------------------------------------------------------------------------------------
+#: agent_phase codes and their colours on the sortie timelines (0 transit, 1 in its hole, 2 returning, 3 ground)
+PHASE_STYLE = ((0, "#9ecae1", "to a hole"), (1, "#2171b5", "in its hole"), (2, "#fd8d3c", "returning"),
+               (3, "0.8", "on the ground"))
+SORTIE_HEADER = ["run", "agent", "sortie", "takeoff", "land", "airborne", "reserve left", "within"]
+
+
+def sortie_runs(results: list[RunResult]) -> list[RunResult]:
+    """The runs that flew sorties (summary.json ``sorties``)."""
+    return [r for r in results if r.ok and r.summary and r.summary.get("sorties")]
+
+
+def sortie_rows(results: list[RunResult], step_s: float, budget_minutes=None) -> list:
+    """One row per sortie of each run (summary.json ``sorties``): takeoff and landing in minutes, the
+    airborne minutes, the reserve left at landing, and whether it flew within endurance − reserve
+    (``budget_minutes``, per agent; the sortie's own airborne + reserve otherwise)."""
+    rows = []
+    for r in sortie_runs(results):
+        rows.append(r.label)
+        for s in r.summary["sorties"]:
+            j = int(s["agent"])
+            budget = None if budget_minutes is None else float(budget_minutes[j])
+            within = "—" if budget is None else ("yes" if s["airborne_minutes"] <= budget + 1e-9 else "NO")
+            rows.append(["", str(j), str(s["sortie"]), fmt(float(time_values(s["takeoff"], step_s)), 1),
+                         fmt(float(time_values(s["land"], step_s)), 1), fmt(s["airborne_minutes"], 2),
+                         fmt(s["reserve_minutes"], 2), within])
+    return rows
+
+
+def plot_sortie_lanes(result: RunResult, ax, step_s: float) -> None:
+    """One lane per agent of ``result``: its phase at every step from the trace's agent_phase."""
+    phase = np.asarray(result.agent_phase)
+    minutes = time_values(np.arange(phase.shape[0] + 1), step_s)
+    for j in range(phase.shape[1]):
+        for code, colour, _ in PHASE_STYLE:
+            on = np.concatenate(([False], phase[:, j] == code, [False]))
+            starts = np.flatnonzero(on[1:] & ~on[:-1])
+            ends = np.flatnonzero(~on[1:] & on[:-1])
+            ax.broken_barh([(minutes[a], minutes[b] - minutes[a]) for a, b in zip(starts, ends)],
+                           (j - 0.4, 0.8), color=colour, lw=0)
+    ax.set_yticks(range(phase.shape[1]), [f"agent {j}" for j in range(phase.shape[1])], fontsize=7)
+    ax.set_ylim(phase.shape[1] - 0.5, -0.5)
+    ax.set_xlim(0, minutes[-1])
+    ax.tick_params(labelsize=7)
+    n = len(result.summary["sorties"])
+    ground = np.sum(phase[1:] == 3, axis=0) * step_s / 60.0
+    ax.set_title(f"{result.label}: {n} sorties; on the ground " + ", ".join(f"{g:.1f}" for g in ground) + " min",
+                 fontsize=8, loc="left")
+
+
+def sortie_pages(results: list[RunResult], step_s: float, budget_minutes=None,
+                 rows_per_page: int = ROWS_PER_PAGE) -> list[Figure]:
+    """The sorties of each run: every agent's phase over the mission (one lane each), then a table of each
+    sortie's takeoff, landing, airborne minutes and reserve left (summary.json ``sorties``)."""
+    runs = sortie_runs(results)
+    if not runs:
+        return []
+    fig = new_figure()
+    page_heading(fig, "Sorties - who flies when",
+                 "Each agent's phase at every step (trace.npz agent_phase): to a hole, in its hole, returning to "
+                 "land, on the ground; the title gives each agent's minutes on the ground.")
+    top, bottom = 0.86, 0.1
+    h = (top - bottom) / len(runs)
+    for i, r in enumerate(runs):
+        ax = fig.add_axes((0.1, top - (i + 1) * h + 0.04, 0.87, h - 0.07))
+        plot_sortie_lanes(r, ax, step_s)
+        if i == len(runs) - 1:
+            ax.set_xlabel("minutes", fontsize=8)
+    fig.legend(handles=[Patch(color=c, label=label) for _, c, label in PHASE_STYLE], loc="upper right", ncol=4,
+               fontsize=8, bbox_to_anchor=(0.97, 0.975), frameon=False)
+    figs = [fig]
+    rows = sortie_rows(results, step_s, budget_minutes)
+    n_pages = math.ceil(len(rows) / rows_per_page)
+    col_x = [0.05, 0.36, 0.44, 0.54, 0.63, 0.73, 0.84, 0.93]
+    align = ["left"] + ["right"] * (len(col_x) - 1)
+    for p in range(n_pages):
+        fig = new_figure()
+        page_heading(fig, "Sorties - airborne time and reserve" + (
+            f" - page {p + 1} of {n_pages}" if n_pages > 1 else ""),
+            "Minutes from the mission's start (summary.json sorties). airborne = landing − takeoff; reserve left = "
+            "endurance − airborne; within: airborne ≤ endurance − reserve.")
+        draw_table(fig, 0.86, SORTIE_HEADER, rows[p * rows_per_page:(p + 1) * rows_per_page], col_x,
+                   fontsize=8.5, align=align)
+        figs.append(fig)
+    return figs

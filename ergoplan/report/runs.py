@@ -328,19 +328,33 @@ def _end(proc) -> None:
 
 
 # ---------------------------------------------------------------------------------------------
-def replay(grid: Grid, positions: np.ndarray, ks) -> tuple[dict[int, np.ndarray], dict[int, float]]:
+def replay(grid: Grid, positions: np.ndarray, ks, agent_phase: np.ndarray | None = None
+           ) -> tuple[dict[int, np.ndarray], dict[int, float]]:
     """φ_k = ρ_k − ρ* (eq. 5) and V_k at each k in ``ks``, by depositing ``positions[0..k]`` into a
-    fresh DensityLedger: the snapshot fields come from the trace's positions, not from a stored field."""
+    fresh DensityLedger: the snapshot fields come from the trace's positions, not from a stored field.
+    ``agent_phase`` (K+1, N): with sorties an agent on the ground (phase 3) deposits nothing."""
     ks = sorted(set(int(k) for k in ks))
     ledger = DensityLedger(grid, positions.shape[1], max_steps=ks[-1])
+    deposit = trace_deposits(ledger, positions, agent_phase)
     phis, Vs = {}, {}
     want = set(ks)
     for k in range(ks[-1] + 1):
-        ledger.deposit(positions[k])
+        deposit(k)
         if k in want:
             phis[k] = ledger.phi()
             Vs[k] = ledger.V
     return phis, Vs
+
+
+def trace_deposits(ledger: DensityLedger, positions: np.ndarray, agent_phase: np.ndarray | None):
+    """``deposit(k)``: step k of a trace into ``ledger`` as the run made it — every agent's deposit, or,
+    in a run with sorties (an ``agent_phase`` of 3, on the ground, anywhere), the airborne agents' only
+    (``DensityLedger.deposit_airborne``, as ``sim.mission`` does every step of such a run)."""
+    from ..sim.sorties import GROUND
+    if agent_phase is None or not (np.asarray(agent_phase) == GROUND).any():
+        return lambda k: ledger.deposit(positions[k])
+    airborne = np.asarray(agent_phase) != GROUND
+    return lambda k: ledger.deposit_airborne(positions[k], airborne[k])
 
 
 def downsample(field: np.ndarray, max_cells: int = 400) -> tuple[np.ndarray, int]:
