@@ -77,7 +77,11 @@ class Component:
 class Agents:
     """Every listed start (grid units), the speed limit v_max (grid units / step) and the deposit
     covariance Σ^R (grid units²). ``--agents N`` takes the first N starts; without it the team is the
-    first ``team`` starts (default: all of them)."""
+    first ``team`` starts (default: all of them).
+
+    A mixed team (unlike per-start values) also carries ``v_maxes`` and ``mass_covs``, one per listed start;
+    ``v_max`` is then the slowest start's (what a whole team moving together can keep) and ``mass_cov`` the
+    first start's. Read per agent through ``v_max_of`` / ``mass_cov_of``; None: every start has the team's."""
 
     start: tuple[Vec2, ...]
     v_max: float
@@ -85,6 +89,32 @@ class Agents:
     team: int | None = None
     launch: tuple[Vec2, ...] | None = None   # [geo]: the starts as given, WGS84 (lon, lat) degrees
     land: tuple[Vec2, ...] | None = None     # the landing points (agents.land, else the starts) with endurance
+    v_maxes: tuple[float, ...] | None = None  # a mixed team: v_max_j per listed start (grid units / step)
+    mass_covs: tuple[Mat22, ...] | None = None  # a mixed team: Σ^R_j per listed start (grid units²)
+
+    def v_max_of(self, n: int) -> np.ndarray:
+        """(n,) v_max_j of the first n agents (grid units / step)."""
+        if self.v_maxes is None:
+            return np.full(int(n), float(self.v_max))
+        return np.array(self.v_maxes[:int(n)], dtype=float)
+
+    def mass_cov_of(self, n: int) -> np.ndarray:
+        """(n, 2, 2) Σ^R_j of the first n agents (grid units²)."""
+        if self.mass_covs is None:
+            return np.repeat(np.array(self.mass_cov, dtype=float)[None], int(n), axis=0)
+        return np.array(self.mass_covs[:int(n)], dtype=float)
+
+    def mixed_speed(self, n: int) -> bool:
+        """Whether the first n agents have unlike speed limits."""
+        return self.v_maxes is not None and len(set(self.v_maxes[:int(n)])) > 1
+
+    def mixed_kernel(self, n: int) -> bool:
+        """Whether the first n agents have unlike deposit kernels."""
+        return self.mass_covs is not None and len(set(self.mass_covs[:int(n)])) > 1
+
+    def team_v_max(self, n: int) -> float:
+        """The slowest v_max of the first n agents: the whole team's when it moves together."""
+        return float(min(self.v_max_of(n)))
 
 
 @dataclass(frozen=True)
@@ -398,29 +428,39 @@ def problem_from_dict(doc: dict, source: str = "<dict>", *, max_cells: int = MAX
                                                f"{list(lower)}..{list(upper)}, expected a point inside it")
         starts.append(p)
     n = len(starts)
-    v_max, speeds = units.v_max(ck, a, n, step_s)
-    name_v = "agents.speed" if speeds is not None else "agents.v_max"
+    v_maxes, speeds = units.v_max(ck, a, n, step_s)
+    listed = isinstance(a.get("speed" if speeds is not None else "v_max"), list)
     diagonal = math.hypot(upper[0] - lower[0], upper[1] - lower[1])
-    if not (v_max <= MAX_V_MAX_DIAGONALS * diagonal and math.isfinite(v_max * v_max)):
-        raise ck.fail(name_v, f"found {fmt(v_max)} per step, expected at most {MAX_V_MAX_DIAGONALS:g} x the "
-                              f"domain diagonal {fmt(diagonal)} (a step is clipped to the domain)")
-    if not v_max >= MIN_V_MAX_DIAGONALS * diagonal:
-        raise ck.fail(name_v, f"found {fmt(v_max)} per step, expected at least {MIN_V_MAX_DIAGONALS:g} x the "
-                              f"domain diagonal {fmt(diagonal)} (a crossing within a million steps)")
-    mass_cov, widths = units.mass_cov(ck, a, n, step_s, [[3.0, 0.0], [0.0, 3.0]])
+    for j, v_max in enumerate(v_maxes):
+        name_v = ("agents.speed" if speeds is not None else "agents.v_max") + (f"[{j + 1}]" if listed else "")
+        if not (v_max <= MAX_V_MAX_DIAGONALS * diagonal and math.isfinite(v_max * v_max)):
+            raise ck.fail(name_v, f"found {fmt(v_max)} per step, expected at most {MAX_V_MAX_DIAGONALS:g} x the "
+                                  f"domain diagonal {fmt(diagonal)} (a step is clipped to the domain)")
+        if not v_max >= MIN_V_MAX_DIAGONALS * diagonal:
+            raise ck.fail(name_v, f"found {fmt(v_max)} per step, expected at least {MIN_V_MAX_DIAGONALS:g} x the "
+                                  f"domain diagonal {fmt(diagonal)} (a crossing within a million steps)")
+        if not listed:
+            break
+    mass_covs, widths = units.mass_cov(ck, a, n, step_s, [[3.0, 0.0], [0.0, 3.0]])
     side = max(upper[0] - lower[0], upper[1] - lower[1])
-    sigma = math.sqrt(max(mass_cov[0][0], mass_cov[1][1]))
-    if sigma > side:   # each deposit would cover the whole grid
-        name_c = "agents.sweep_width" if widths is not None else "agents.mass_cov"
-        raise ck.fail(name_c, f"found a deposit σ of {fmt(sigma)}, expected at most the domain's "
-                              f"longer side {fmt(side)} (grid units)")
+    listed_c = isinstance(a.get("sweep_width"), list) or units._is_matrix_list(a.get("mass_cov"))
+    for j, mass_cov in enumerate(mass_covs):
+        sigma = math.sqrt(max(mass_cov[0][0], mass_cov[1][1]))
+        if sigma > side:   # each deposit would cover the whole grid
+            name_c = ("agents.sweep_width" if widths is not None else "agents.mass_cov") \
+                + (f"[{j + 1}]" if listed_c else "")
+            raise ck.fail(name_c, f"found a deposit σ of {fmt(sigma)}, expected at most the domain's "
+                                  f"longer side {fmt(side)} (grid units)")
+    v_max, mass_cov = units.team_value(v_maxes), units.team_value(mass_covs, pick=lambda values: values[0])
+    mixed_v = None if all(v == v_max for v in v_maxes) else tuple(v_maxes)
+    mixed_c = None if all(c == mass_cov for c in mass_covs) else tuple(mass_covs)
     altitude = units.altitude(ck, a, n, geo is not None)
     team = None
     if "team" in a:
         team = ck.integer(a["team"], "agents.team", 1)
         if team > len(starts):
             raise ck.fail("agents.team", f"found {team}, but {where} lists only {len(starts)} starts")
-    agents = Agents(tuple(starts), v_max, mass_cov, team, launch)
+    agents = Agents(tuple(starts), v_max, mass_cov, team, launch, v_maxes=mixed_v, mass_covs=mixed_c)
 
     holes = _holes(ck, doc, reference is not None)
     zones = _nogo(ck, doc, geo)

@@ -7,7 +7,8 @@ seconds, and three keys in real units each replace a grid-unit twin —
 
 Exactly one key of each pair; each unit key needs ``run.step_seconds``. With units, every length of the
 problem (domain, starts, means, covariances, zones) is metres. The agents' keys take a scalar or a list of
-one value per start (``agents.v_max`` and ``agents.mass_cov`` too).
+one value per start (``agents.v_max`` and ``agents.mass_cov`` too); unlike values make a mixed team, each
+agent with its own speed limit and deposit kernel (``problem.Agents``).
 """
 from __future__ import annotations
 
@@ -87,31 +88,29 @@ def per_start(ck: Checker, value: Any, name: str, n: int, check) -> tuple:
     return (check(value, name),) * n
 
 
-def one_value(ck: Checker, values: tuple, name: str, what: str):
-    """The team's common value of a per-start tuple. Unlike values make a mixed team, which the motions
-    and the planner do not model yet (each reads one speed and one deposit kernel): refused by name."""
+def team_value(values: tuple, pick=min):
+    """The team's common value of a per-start tuple: the one value of a uniform team, else ``pick`` of the
+    values (a mixed team: the whole team's transits wait for its slowest member, ``min``)."""
     first = values[0]
-    for j, v in enumerate(values[1:], start=2):
-        if v != first:
-            raise ck.fail(f"{name}[{j}]", f"found {show(v)} beside {show(first)} for start 1: a mixed team "
-                                          f"(one {what} per agent) is not supported yet, expected the same value "
-                                          f"for every start")
-    return first
+    return first if all(v == first for v in values[1:]) else pick(values)
 
 
-def v_max(ck: Checker, agents: dict, n: int, step_s: float | None) -> tuple[float, tuple[float, ...] | None]:
-    """(v_max per step in the problem's length unit, the speeds in m/s or None) from agents.v_max or
-    agents.speed. The range checks against the domain are the loader's."""
+def v_max(ck: Checker, agents: dict, n: int, step_s: float | None) -> tuple[tuple[float, ...], tuple[float, ...] | None]:
+    """(v_max per step of each listed start in the problem's length unit, the speeds in m/s or None) from
+    agents.v_max or agents.speed, a scalar or one per start (unlike values: a mixed team). The range checks
+    against the domain are the loader's."""
     which = _exactly_one(ck, agents, "v_max", "speed", "agents", step_s, required=True)
     if which == "unit":
         speeds = per_start(ck, agents["speed"], "agents.speed", n, ck.positive)
-        speed = one_value(ck, speeds, "agents.speed", "speed")
-        v = speed * step_s
-        if not math.isfinite(v):
-            raise ck.fail("agents.speed", f"found {fmt(speed)} m/s, expected a finite speed x step")
-        return v, speeds
-    values = per_start(ck, agents["v_max"], "agents.v_max", n, ck.positive)
-    return one_value(ck, values, "agents.v_max", "v_max"), None
+        values = []
+        for j, speed in enumerate(speeds):
+            v = speed * step_s
+            if not math.isfinite(v):
+                name = f"agents.speed[{j + 1}]" if isinstance(agents["speed"], list) else "agents.speed"
+                raise ck.fail(name, f"found {fmt(speed)} m/s, expected a finite speed x step")
+            values.append(v)
+        return tuple(values), speeds
+    return per_start(ck, agents["v_max"], "agents.v_max", n, ck.positive), None
 
 
 def _is_matrix_list(value: Any) -> bool:
@@ -121,22 +120,26 @@ def _is_matrix_list(value: Any) -> bool:
 
 
 def mass_cov(ck: Checker, agents: dict, n: int, step_s: float | None, default):
-    """(Σ^R in the problem's length unit², the sweep widths in metres or None) from agents.mass_cov or
-    agents.sweep_width (Σ^R = (W/4)²·I: the swath holds ±2σ of the deposit)."""
+    """(Σ^R of each listed start in the problem's length unit², the sweep widths in metres or None) from
+    agents.mass_cov or agents.sweep_width (Σ^R_j = (W_j/4)²·I: the swath holds ±2σ of the deposit), a
+    scalar (one matrix) or one per start (unlike values: a mixed team)."""
     which = _exactly_one(ck, agents, "mass_cov", "sweep_width", "agents", step_s, required=False)
     if which == "unit":
         widths = per_start(ck, agents["sweep_width"], "agents.sweep_width", n, ck.positive)
-        w = one_value(ck, widths, "agents.sweep_width", "sweep width")
-        var = (w / 4.0) ** 2
-        if not (math.isfinite(var) and var > 0):
-            raise ck.fail("agents.sweep_width", f"found {fmt(w)} m, expected a width whose (W/4)² is a finite "
-                                                "positive variance")
-        return ((var, 0.0), (0.0, var)), widths
+        covs = []
+        for j, w in enumerate(widths):
+            var = (w / 4.0) ** 2
+            if not (math.isfinite(var) and var > 0):
+                name = f"agents.sweep_width[{j + 1}]" if isinstance(agents["sweep_width"], list) \
+                    else "agents.sweep_width"
+                raise ck.fail(name, f"found {fmt(w)} m, expected a width whose (W/4)² is a finite positive "
+                                    "variance")
+            covs.append(((var, 0.0), (0.0, var)))
+        return tuple(covs), widths
     raw = agents.get("mass_cov", default)
     if _is_matrix_list(raw):
-        covs = per_start(ck, raw, "agents.mass_cov", n, ck.spd)
-        return one_value(ck, covs, "agents.mass_cov", "mass_cov"), None
-    return ck.spd(raw, "agents.mass_cov"), None
+        return per_start(ck, raw, "agents.mass_cov", n, ck.spd), None
+    return (ck.spd(raw, "agents.mass_cov"),) * n, None
 
 
 def steps(ck: Checker, run: dict, step_s: float | None, default: int) -> tuple[int, float | None]:

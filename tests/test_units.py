@@ -68,7 +68,6 @@ def test_per_start_lists():
     ("v_max = 3.0", "step_seconds = 1.0\nduration = -1.0", "run.duration"),
     ("v_max = 3.0", "step_seconds = 60.0\nduration = 0.5", "run.duration"),     # shorter than one step
     ("speed = [2.0]", "step_seconds = 1.0", "agents.speed"),                     # one per start: 2 starts
-    ("speed = [2.0, 3.0]", "step_seconds = 1.0", "agents.speed[2]"),             # a mixed team
     ("speed = [2.0, -3.0]", "step_seconds = 1.0", "agents.speed[2]"),
     ("v_max = 3.0\naltitude = 40.0", "steps = 10", "agents.altitude"),          # nothing is flown without [geo]
     ("v_max = 3.0\nlaunch = [[7.0, 46.0], [7.1, 46.0]]", "steps = 10", "agents.launch"),
