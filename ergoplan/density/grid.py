@@ -11,7 +11,9 @@
   the mask of the cell holding it for a map ("mask").
 - A deposit f (eq. 2) is N(μ, Σ^R) at the centres of the cells within ``window`` cells of the cell that
   holds μ, normalised to unit mass on the grid (Σ f·dA = 1). ``window`` = ceil(4σ/resolution + 0.5) per
-  axis, so every cell centre within ±4 standard deviations is kept.
+  axis, so every cell centre within ±4 standard deviations is kept. A mixed team's agents each deposit
+  their own kernel: ``kernel_inv_cov`` / ``kernel_window`` stack the team's distinct Σ^R (the first is
+  the first start's, ``mass_inv_cov`` / ``window``) and ``agent_kernel[j]`` is listed start j's entry.
 """
 from __future__ import annotations
 
@@ -67,6 +69,23 @@ class Grid:
     upper: np.ndarray          # (2,) grid units
     hole_kind: str = "ellipse"  # "ellipse" (mixture) | "mask" (map): what ``in_hole`` tests
     zones: object = None       # maps.zones.Zones (blocked cells, exact obstacles, free space) or None
+    kernel_inv_cov: np.ndarray = None   # (n_kernels, 2, 2) the team's distinct (Σ^R_j)⁻¹, [0] = mass_inv_cov
+    kernel_window: np.ndarray = None    # (n_kernels, 2) int64 their half-windows, [0] = window
+    agent_kernel: np.ndarray = None     # (listed starts,) int64 each start's kernel (0 for every start: one)
+
+    def kernels_of(self, n_agents: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(inv_covs (n_kernels, 2, 2), wx (n_kernels,), wy (n_kernels,), kernel (n_agents,)) for a team
+        of the first ``n_agents`` starts: the deposit kernel's arguments (``kernels.deposit_step``)."""
+        kernel = np.ascontiguousarray(self.agent_kernel[:int(n_agents)])
+        if kernel.shape[0] < int(n_agents):   # a grid built for fewer starts than the team: one kernel
+            kernel = np.zeros(int(n_agents), dtype=np.int64)
+        return (self.kernel_inv_cov, np.ascontiguousarray(self.kernel_window[:, 0]),
+                np.ascontiguousarray(self.kernel_window[:, 1]), kernel)
+
+    def mass_inv_cov_of(self, n_agents: int) -> np.ndarray:
+        """(n_agents, 2, 2) (Σ^R_j)⁻¹ of each agent of the team."""
+        inv, _, _, kernel = self.kernels_of(n_agents)
+        return inv[kernel]
 
     @classmethod
     def from_problem(cls, problem: Problem) -> "Grid":
@@ -134,7 +153,7 @@ class Grid:
                              m.means, m.covs, "mask", m.zones)
 
     @classmethod
-    def _assemble(cls, problem: Problem, lower, res, shape, rho_star, cells, means, covs, kind, zones) -> "Grid":
+    def _assemble(cls, problem: Problem, lower, res, shape, rho_star, cells, means, covs_holes, kind, zones) -> "Grid":
         dom = problem.domain
         nx, ny = shape
         mask = np.zeros(nx * ny, dtype=np.uint64)
@@ -147,19 +166,31 @@ class Grid:
         hole_target = np.array([flat_rho[c].sum() * dom.cell_area for c in cells])
         omega2_target = float(flat_rho[mask != 0].sum() * dom.cell_area)
 
-        mass_cov = np.array(problem.agents.mass_cov, dtype=float)
-        # ±4σ, and never wider than the grid itself
-        window = tuple(int(min(math.ceil(4.0 * math.sqrt(mass_cov[a, a]) / res + 0.5), (nx, ny)[a]))
-                       for a in (0, 1))
+        covs = [tuple(map(tuple, c)) for c in problem.agents.mass_cov_of(len(problem.agents.start))]
+        distinct = [tuple(map(tuple, np.array(problem.agents.mass_cov, dtype=float)))]
+        for c in covs:
+            if c not in distinct:
+                distinct.append(c)
+        agent_kernel = np.array([distinct.index(c) for c in covs], dtype=np.int64)
+
+        def window_of(mass_cov):   # ±4σ, and never wider than the grid itself
+            return tuple(int(min(math.ceil(4.0 * math.sqrt(mass_cov[a, a]) / res + 0.5), (nx, ny)[a]))
+                         for a in (0, 1))
+        stack = np.array(distinct, dtype=float)
+        mass_cov = stack[0]
+        window = window_of(mass_cov)
         grid = cls(
             lower=lower, resolution=float(res), shape=(nx, ny), rho_star=rho_star, hole_mask=mask,
             hole_ptr=np.array(ptr, dtype=np.int64), hole_cells=hole_cells, hole_target=hole_target,
-            omega2_target=omega2_target, means=np.array(means, dtype=float), hole_inv_cov=np.linalg.inv(covs),
+            omega2_target=omega2_target, means=np.array(means, dtype=float), hole_inv_cov=np.linalg.inv(covs_holes),
             radius=float(problem.holes.radius), mass_inv_cov=np.linalg.inv(mass_cov), window=window,
             upper=lower + np.array([nx, ny]) * res, hole_kind=kind, zones=zones,
+            kernel_inv_cov=np.ascontiguousarray([np.linalg.inv(c) for c in stack]),
+            kernel_window=np.array([window_of(c) for c in stack], dtype=np.int64), agent_kernel=agent_kernel,
         )
         for arr in (grid.lower, grid.rho_star, grid.hole_mask, grid.hole_ptr, grid.hole_cells,
-                    grid.hole_target, grid.means, grid.hole_inv_cov, grid.mass_inv_cov, grid.upper):
+                    grid.hole_target, grid.means, grid.hole_inv_cov, grid.mass_inv_cov, grid.upper,
+                    grid.kernel_inv_cov, grid.kernel_window, grid.agent_kernel):
             arr.setflags(write=False)
         return grid
 

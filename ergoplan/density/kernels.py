@@ -1,6 +1,7 @@
 """Compiled kernels of the density core (numba, cached on disk).
 
-The ledger keeps S = Σ_{i≤k} Σ_j f_i^j (density units × deposits) and M = N(k+1), so that
+The ledger keeps S = Σ_{i≤k} Σ_j f_i^j (each agent j its own kernel f^j) and M = N(k+1) (the deposits
+made: agents on the ground make none), so that
 ρ_k = S/M (eq. 4) and φ_k = S/M − ρ* (eq. 5). V_k (eq. 6) is kept *incrementally* and exactly:
 
     M·V_k/dA = Σ_P (S − M ρ*) + Σ_N (M ρ* − S),   P = {S ≥ M ρ*}, N = the rest,
@@ -153,7 +154,7 @@ def _sweep_window(miss, rs, a_scale, work, ix0, iy0, nwx, nwy, ny):
 
 @njit(cache=True, nogil=True)
 def deposit_step(S, rs, positive, heap, hpos, key, hsize, sums, hole_S, mask,
-                 positions, active, step, lx, ly, res, nx, ny, inv, wx, wy, M, M_last, work, popped, sweep):
+                 positions, active, step, lx, ly, res, nx, ny, inv, wx, wy, kernel, M, M_last, work, popped, sweep):
     """Add one step's deposits of the agents with ``active[j]`` (all of them but those on the ground, DESIGN
     "Endurance, sorties and landing"; M is the count of deposits *after* this step, ``step`` the step k they
     make) and restore the P/N split for the new M. Returns M·V_k/dA's numerator (S_P − M R_P + M R_N − S_N).
@@ -163,6 +164,9 @@ def deposit_step(S, rs, positive, heap, hpos, key, hsize, sums, hole_S, mask,
     ``sweep`` (``density.search.SweepState``; zero-length ``width``: none) gets the step's search effort
     on the same windows: agent j, if airborne, sweeps W_j·|p_{k+1} − p_k| (nothing on the first deposit),
     and POS_k, Z_k are recorded at ``step``. V_k does not depend on it.
+    Agent j deposits its own kernel: ``inv[kernel[j]]`` ((Σ^R)⁻¹, a stack (n_kernels, 2, 2)) within its
+    half-window ``wx[kernel[j]]``, ``wy[kernel[j]]`` (``work`` holds the widest); one kernel for a team
+    whose agents share Σ^R (``Grid.kernels_of``).
     Returns NaN, depositing nothing, if an active agent's position is not finite."""
     for j in range(positions.shape[0]):
         if active[j] and not (math.isfinite(positions[j, 0]) and math.isfinite(positions[j, 1])):
@@ -175,8 +179,9 @@ def deposit_step(S, rs, positive, heap, hpos, key, hsize, sums, hole_S, mask,
     for j in range(positions.shape[0]):
         if not active[j]:
             continue
+        kj = kernel[j]
         ix0, iy0, nwx, nwy, scale = deposit_window(positions[j, 0], positions[j, 1], lx, ly, res, nx, ny,
-                                                   inv, wx, wy, work)
+                                                   inv[kj], wx[kj], wy[kj], work)
         if sweeping and sweep.airborne[j]:
             dx, dy = positions[j, 0] - sweep.last[j, 0], positions[j, 1] - sweep.last[j, 1]
             a = sweep.width[j] * math.sqrt(dx * dx + dy * dy)

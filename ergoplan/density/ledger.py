@@ -44,9 +44,10 @@ class DepositState(NamedTuple):
     res: float
     nx: int
     ny: int
-    inv_cov: np.ndarray
-    wx: int
-    wy: int
+    inv_cov: np.ndarray        # (n_kernels, 2, 2) the team's (Σ^R)⁻¹ (``Grid.kernels_of``)
+    wx: np.ndarray             # (n_kernels,) int64 half-windows
+    wy: np.ndarray
+    kernel: np.ndarray         # (N,) int64 each agent's kernel
     M_last: float
     work: np.ndarray
     popped: np.ndarray
@@ -95,11 +96,12 @@ class DensityLedger:
         self._sums = np.zeros(5)
         self._sums[K.RN] = self._rs[~self._positive].sum()
         self._hole_S = np.zeros(grid.n_holes)
-        win = grid.window
-        self._work = np.zeros((2 * win[0] + 1, 2 * win[1] + 1))
-        # the kernel's scalar arguments, read once (the grid is read-only)
+        inv_covs, wxs, wys, kernel = grid.kernels_of(self.n_agents)
+        used = np.unique(kernel)   # the work window holds the widest kernel of the team
+        self._work = np.zeros((2 * int(wxs[used].max()) + 1, 2 * int(wys[used].max()) + 1))
+        # the kernel's arguments, read once (the grid is read-only)
         self._geometry = (float(grid.lower[0]), float(grid.lower[1]), float(grid.resolution), int(grid.shape[0]),
-                          int(grid.shape[1]), grid.mass_inv_cov, int(win[0]), int(win[1]))
+                          int(grid.shape[1]), inv_covs, wxs, wys, kernel)
         self._M = 0.0
         self._M_last = np.inf if max_steps is None else float(n_agents * (max_steps + 1))
         self.k = -1
@@ -140,11 +142,11 @@ class DensityLedger:
         self._M += self.n_agents
         if self._M > self._M_last:
             self._lift_bound()
-        lx, ly, res, nx, ny, inv_cov, wx, wy = self._geometry
+        lx, ly, res, nx, ny, inv_cov, wx, wy, kernel = self._geometry
         num = K.deposit_step(self._S, self._rs, self._positive, self._heap, self._hpos, self._key,
                              self._hsize, self._sums, self._hole_S, g.hole_mask, positions, self._everyone,
                              int(self._M + 0.5) // self.n_agents - 1,
-                             lx, ly, res, nx, ny, inv_cov, wx, wy, self._M, self._M_last,
+                             lx, ly, res, nx, ny, inv_cov, wx, wy, kernel, self._M, self._M_last,
                              self._work, self._popped, self._sweep)
         if num != num:  # NaN: a non-finite position; nothing was deposited
             self._M -= self.n_agents
@@ -176,10 +178,10 @@ class DensityLedger:
         self._M += count
         if self._M > self._M_last:
             self._lift_bound()
-        lx, ly, res, nx, ny, inv_cov, wx, wy = self._geometry
+        lx, ly, res, nx, ny, inv_cov, wx, wy, kernel = self._geometry
         num = K.deposit_step(self._S, self._rs, self._positive, self._heap, self._hpos, self._key,
                              self._hsize, self._sums, self._hole_S, g.hole_mask, positions, active, self.k + 1,
-                             lx, ly, res, nx, ny, inv_cov, wx, wy, self._M, self._M_last,
+                             lx, ly, res, nx, ny, inv_cov, wx, wy, kernel, self._M, self._M_last,
                              self._work, self._popped, self._sweep)
         if num != num:
             self._M = M_before

@@ -31,11 +31,14 @@ POS_LEVELS = (0.5, 0.8)
 def sweep_widths(problem, n_agents: int) -> np.ndarray:
     """(N,) sweep width W_j of each agent (the problem's length unit, metres with units): ``agents.sweep_width``
     when the problem gives it, else 4σ of the deposit kernel, σ the square root of the largest eigenvalue of
-    ``agents.mass_cov`` (the one place W is read)."""
+    ``agents.mass_cov`` (the one place W is read); a mixed team's each agent's own."""
     units = getattr(problem, "units", None)
     if units is not None and units.sweep_width is not None:
         return np.array(units.sweep_width[:int(n_agents)], dtype=float)
-    cov = np.asarray(problem.agents.mass_cov, dtype=float)
+    agents = problem.agents
+    if getattr(agents, "mass_covs", None) is not None:
+        return np.array([4.0 * math.sqrt(float(np.linalg.eigvalsh(c).max())) for c in agents.mass_cov_of(n_agents)])
+    cov = np.asarray(agents.mass_cov, dtype=float)
     sigma = math.sqrt(float(np.linalg.eigvalsh(cov).max()))
     return np.full(int(n_agents), 4.0 * sigma)
 
