@@ -351,18 +351,24 @@ class TransitGuide:
     """Per-agent transit along the free path (the mission's state; copied with it).
 
     While agent j is in transit to hole t, its step is the next waypoint of the free path from where
-    its transit began, at v_max; so its transit takes len(waypoints) steps, Theorem 1's h. Waypoints
-    are computed once per (agent, visit) from the cached Dijkstra of hole t.
+    its transit began, at its own v_max; so its transit takes len(waypoints) steps, Theorem 1's h. Waypoints
+    are computed once per (agent, visit) from the cached Dijkstra of hole t. ``v_max``: one value for
+    every agent, or (N,) each agent's (a mixed team).
     """
 
     __slots__ = ("zones", "grid", "v_max", "legs")
 
-    def __init__(self, zones: Zones, grid, v_max: float, legs=None):
-        self.zones, self.grid, self.v_max = zones, grid, float(v_max)
+    def __init__(self, zones: Zones, grid, v_max, legs=None):
+        self.zones, self.grid = zones, grid
+        self.v_max = float(v_max) if np.ndim(v_max) == 0 else tuple(float(v) for v in v_max)
         self.legs: dict = {} if legs is None else legs   # agent → (visit key, waypoints, next index)
 
     def copy(self) -> "TransitGuide":
         return TransitGuide(self.zones, self.grid, self.v_max, dict(self.legs))
+
+    def v_of(self, j: int) -> float:
+        """Agent j's v_max (grid units / step)."""
+        return self.v_max if isinstance(self.v_max, float) else self.v_max[j]
 
     def step(self, pos: np.ndarray, proposed: np.ndarray, in_hole: np.ndarray, target, visit) -> np.ndarray:
         """``proposed`` with each agent in transit moved to its next free-path waypoint instead.
@@ -377,7 +383,7 @@ class TransitGuide:
             key = (t, int(visit) if whole else int(visit[j]))
             leg = self.legs.get(j)
             if leg is None or leg[0] != key:
-                wps = self.zones.transit_waypoints(pos[j], self.grid.hole_mask_2d(t), t, self.v_max)
+                wps = self.zones.transit_waypoints(pos[j], self.grid.hole_mask_2d(t), t, self.v_of(j))
                 leg = (key, wps, 0)
             _, wps, i = leg
             if wps is None or i >= len(wps):
@@ -385,14 +391,15 @@ class TransitGuide:
                 continue                              # unreachable or path used up: the motion's step, clipped
             if out is proposed:
                 out = np.array(proposed, dtype=float, copy=True)
-            out[j] = self._within_v_max(pos[j], wps[i])
+            out[j] = self._within_v_max(pos[j], wps[i], j)
             self.legs[j] = (key, wps, i + 1)
         return out
 
 
-    def _within_v_max(self, p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    def _within_v_max(self, p: np.ndarray, q: np.ndarray, j: int = 0) -> np.ndarray:
         """The waypoint ``q`` from ``p``, shortened along the (free) segment by a relative 1e-15 until the step
-        is at most v_max: the waypoints are v_max apart along the path only up to rounding."""
+        is at most agent j's v_max: the waypoints are v_max apart along the path only up to rounding."""
+        v_max = self.v_max if isinstance(self.v_max, float) else self.v_max[j]
         px, py = float(p[0]), float(p[1])
         dx, dy = float(q[0]) - px, float(q[1]) - py
         ox, oy = px + dx, py + dy
@@ -402,7 +409,7 @@ class TransitGuide:
             return max(math.hypot(ex, ey), math.sqrt(ex * ex + ey * ey))
 
         shave, shaves = 1e-15, 0
-        while length(ox, oy) > self.v_max:
+        while length(ox, oy) > v_max:
             dx, dy = dx * (1.0 - shave), dy * (1.0 - shave)
             ox, oy = px + dx, py + dy
             shaves += 1

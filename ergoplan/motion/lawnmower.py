@@ -5,15 +5,16 @@
   a hole that gets no agent of its own goes to the group of the hole before it in that order (cyclically),
   so every group sweeps a circuit: its own hole, then the holes attached to it, then again.
 - Each hole is covered by parallel strips W apart along the longer side of its cells' bounding box
-  (W = the group's smallest sweep width, ``density.search.sweep_widths``), centred on the box; along a
+  (W = the group's smallest sweep width, ``density.search.sweep_widths``: in a mixed group the narrowest
+  swath still covers its strip and a wider one overlaps its neighbours), centred on the box; along a
   strip the pattern visits the hole's cells of the row (column) the strip runs in, from the centre of a
   run's first cell to that of its last. Strip pieces that meet a zone are removed (zone cells belong to
   no hole, and a piece between two cell centres that meets a zone's polygon is dropped). The g agents
   of a group take interleaved strips (agent r of the group: strips r, r + g, …), each in alternating
   directions (boustrophedon).
 - Between pieces the agent goes straight where that is free, else by the shortest free path
-  (``maps.zones``); every step is at most v_max (the last step of each leg may be shorter), and the
-  pattern repeats when done.
+  (``maps.zones``); every step is at most the agent's own v_max (the last step of each leg may be
+  shorter; a mixed team's agents each walk at theirs), and the pattern repeats when done.
 
 The whole route is planned at construction (``routes``): ``step`` reads the next position of each
 agent's route, so the motion ignores the ledger, ``in_hole`` and ``target``. ``labels()`` gives each
@@ -148,6 +149,7 @@ class LawnmowerMotion:
         self.grid = grid
         self.n_agents = int(n_agents)
         self.v_max = float(problem.agents.v_max)
+        self.v_maxes = problem.agents.v_max_of(self.n_agents)   # each agent's own (grid units / step)
         self.widths = sweep_widths(problem, self.n_agents)
         self.groups = groups(grid, self.n_agents)
         starts = problem.starts(self.n_agents)
@@ -156,15 +158,16 @@ class LawnmowerMotion:
             width = float(self.widths[agents].min())
             plans = {h: strips(grid, h, width) for h in circuit}
             for r, j in enumerate(agents):
-                self.routes[j] = self._route(starts[j], circuit, plans, r, len(agents))
+                self.routes[j] = self._route(starts[j], circuit, plans, r, len(agents), j)
         self.t = 0                                    # steps made
         self.tj: np.ndarray | None = None             # sorties: route steps made by each agent
         self.rejoin: dict = {}                        # sorties: agent → (walk from its landing point, next index)
         self._labels = (np.array([r.hole[0] for r in self.routes]), np.zeros(self.n_agents, dtype=np.int8))
 
     # -- planning -----------------------------------------------------------------------------------
-    def _route(self, start, circuit, plans, rank: int, size: int) -> Route:
-        """The route of the group's agent ``rank`` (of ``size``) from ``start`` over ``circuit``."""
+    def _route(self, start, circuit, plans, rank: int, size: int, j: int) -> Route:
+        """The route of the group's agent ``rank`` (of ``size``; agent j of the team) from ``start`` over
+        ``circuit``."""
         sweep = []                                    # (pieces in visiting order, hole)
         for h in circuit:
             _, _, pieces = plans[h]
@@ -183,7 +186,7 @@ class LawnmowerMotion:
         pts, holes, phases = [], [], []
 
         def leg(a, b, hole, phase):
-            for q in self._walk(a, b):
+            for q in self._walk(a, b, j):
                 pts.append(q)
                 holes.append(hole)
                 phases.append(phase)
@@ -205,8 +208,9 @@ class LawnmowerMotion:
         return Route(np.array(pts).reshape(-1, 2), np.array(holes, dtype=np.int64), np.array(phases, dtype=np.int8),
                      lead)
 
-    def _walk(self, a, b) -> np.ndarray:
-        """Positions after each step from a to b (grid units): straight if free, else by the free path."""
+    def _walk(self, a, b, j: int) -> np.ndarray:
+        """Agent j's positions after each step from a to b (grid units) at its v_max: straight if free, else
+        by the free path."""
         a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
         length = float(np.hypot(*(b - a)))
         if length == 0.0:
@@ -217,7 +221,7 @@ class LawnmowerMotion:
             path = self._free_path(a, b)
         from ..maps.nogo import waypoints
         pull = zones is not None and zones.nogo is not None and zones.raster_blocked is None
-        return waypoints(path, self.v_max, zones, pull=pull and len(path) > 2).reshape(-1, 2)
+        return waypoints(path, float(self.v_maxes[j]), zones, pull=pull and len(path) > 2).reshape(-1, 2)
 
     def _free_path(self, a, b) -> np.ndarray:
         """The shortest free path a → b (b a free cell centre), as a polyline (n, 2)."""
@@ -231,12 +235,13 @@ class LawnmowerMotion:
         pts = np.asarray(path.points, dtype=float)
         return pts if np.array_equal(pts[-1], b) else np.vstack([pts, b])
 
-    def _within_v_max(self, p, q) -> np.ndarray:
-        """q, shortened along p → q by a relative 1e-15 at a time (doubling) until |q − p| ≤ v_max as the
-        rounded positions measure it: the route's steps are v_max long only up to rounding."""
+    def _within_v_max(self, p, q, j: int) -> np.ndarray:
+        """q, shortened along p → q by a relative 1e-15 at a time (doubling) until |q − p| ≤ agent j's v_max
+        as the rounded positions measure it: the route's steps are v_max long only up to rounding."""
         d = q - p
         out, shave = q, 1e-15
-        while max(math.hypot(*(out - p)), math.sqrt(float((out - p) @ (out - p)))) > self.v_max:
+        v_max = float(self.v_maxes[j])
+        while max(math.hypot(*(out - p)), math.sqrt(float((out - p) @ (out - p)))) > v_max:
             d = d * (1.0 - shave)
             out = p + d
             shave = min(2.0 * shave, 0.5)
@@ -253,7 +258,7 @@ class LawnmowerMotion:
         holes, phases = np.empty(self.n_agents, dtype=np.int64), np.empty(self.n_agents, dtype=np.int8)
         for j, route in enumerate(self.routes):
             i = route.at(self.t)
-            out[j] = self._within_v_max(positions[j], route.positions[i])
+            out[j] = self._within_v_max(positions[j], route.positions[i], j)
             holes[j], phases[j] = route.hole[i], route.phase[i]
         self.t += 1
         self._labels = (holes, phases)
@@ -272,7 +277,7 @@ class LawnmowerMotion:
             back = self.rejoin.get(j)
             if back is not None:
                 wps, i = back
-                out[j] = self._within_v_max(positions[j], wps[i])
+                out[j] = self._within_v_max(positions[j], wps[i], j)
                 holes[j], phases[j] = route.hole[route.at(int(self.tj[j]))], TRANSIT
                 if i + 1 < len(wps):
                     self.rejoin[j] = (wps, i + 1)
@@ -281,7 +286,7 @@ class LawnmowerMotion:
                     self.tj[j] += 1
                 continue
             i = route.at(int(self.tj[j]))
-            out[j] = self._within_v_max(positions[j], route.positions[i])
+            out[j] = self._within_v_max(positions[j], route.positions[i], j)
             holes[j], phases[j] = route.hole[i], route.phase[i]
             self.tj[j] += 1
         self.t += 1
@@ -293,7 +298,7 @@ class LawnmowerMotion:
         if self.tj is None:
             self.tj = np.full(self.n_agents, self.t, dtype=np.int64)
         route = self.routes[j]
-        wps = self._walk(position, route.positions[route.at(int(self.tj[j]))])
+        wps = self._walk(position, route.positions[route.at(int(self.tj[j]))], j)
         if len(wps):
             self.rejoin[j] = (wps, 0)
 

@@ -4,7 +4,8 @@
 - in the hole: nearest point (eqs. 10–11, g = nearest centre of a target-hole cell with φ_k < 0),
   gradient (eq. 12, descent direction −∇φ_k) or combined (eqs. 13–14, r = ρ_k/(ρ_k + ρ*) at the agent),
   always at v_max as the paper writes them.
-Positions are clipped to the domain, which only shortens a step.
+Each agent moves at its own v_max (``v_max[j]``: a mixed team's speeds; the same value for every agent of
+a uniform team). Positions are clipped to the domain, which only shortens a step.
 
 ``paper_steps`` runs several whole-team steps (the law, then the ledger's deposit) in one compiled call
 while the schedule has promised to stay (``Mission.advance_decided``): the same kernels in the same
@@ -29,15 +30,17 @@ LAW_NEAREST, LAW_GRADIENT, LAW_COMBINED = 0, 1, 2
 def paper_step(S, rs, M, positions, in_hole, target_mean, cells, law, v_max,
                lx, ly, ux, uy, res, nx, ny, out):
     """Next positions of all agents. In transit: straight at the target mean, step min(v_max, dist).
-    In the hole: the nearest (10–11), gradient (12, descent −∇φ) or combined (13–14) law at v_max."""
+    In the hole: the nearest (10–11), gradient (12, descent −∇φ) or combined (13–14) law at v_max.
+    ``v_max`` (N,): agent j's own limit v_max[j] (grid units / step)."""
     for j in range(positions.shape[0]):
+        vm = v_max[j]
         px, py = positions[j, 0], positions[j, 1]
         sx, sy = 0.0, 0.0
         if not in_hole[j]:
             dx, dy = target_mean[0] - px, target_mean[1] - py
             dist = math.sqrt(dx * dx + dy * dy)
             if dist > 0.0:
-                step = min(v_max, dist)
+                step = min(vm, dist)
                 sx, sy = step * dx / dist, step * dy / dist
         else:
             nxd, nyd = 0.0, 0.0
@@ -63,17 +66,17 @@ def paper_step(S, rs, M, positions, in_hole, target_mean, cells, law, v_max,
                 rho = value_at(S, rs, M, px, py, lx, ly, res, nx, ny, 0)
                 rho_star = value_at(S, rs, M, px, py, lx, ly, res, nx, ny, 1)
                 r = rho / (rho + rho_star) if rho + rho_star > 0.0 else 1.0
-            sx = v_max * (r * nxd + (1.0 - r) * gxd)
-            sy = v_max * (r * nyd + (1.0 - r) * gyd)
+            sx = vm * (r * nxd + (1.0 - r) * gxd)
+            sy = vm * (r * nyd + (1.0 - r) * gyd)
             norm = math.sqrt(sx * sx + sy * sy)
-            if norm > v_max:  # rounding guard: a convex blend of unit vectors
-                sx, sy = sx * v_max / norm, sy * v_max / norm
+            if norm > vm:  # rounding guard: a convex blend of unit vectors
+                sx, sy = sx * vm / norm, sy * vm / norm
         ox, oy = min(max(px + sx, lx), ux), min(max(py + sy, ly), uy)
         # p + s rounds to the nearest float: the move made may exceed v_max by an ulp; shorten it until not
         # (by 1e-15 at a time, SHAVES_BEFORE_DOUBLING times, then doubling: an ulp of p may be a large share
         # of a tiny v_max)
         shave, shaves = 1e-15, 0
-        while math.sqrt((ox - px) * (ox - px) + (oy - py) * (oy - py)) > v_max:
+        while math.sqrt((ox - px) * (ox - px) + (oy - py) * (oy - py)) > vm:
             sx, sy = sx * (1.0 - shave), sy * (1.0 - shave)
             ox, oy = min(max(px + sx, lx), ux), min(max(py + sy, ly), uy)
             shaves += 1
@@ -139,7 +142,7 @@ def paper_steps(n_steps, deficit_above, dep, M, positions, in_hole, hole, mean, 
         num = deposit_step(dep.S, dep.rs, dep.positive, dep.heap, dep.hpos, dep.key, dep.hsize, dep.sums,
                            dep.hole_S, dep.mask, new, everyone, int(M_next + 0.5) // n - 1,
                            dep.lx, dep.ly, dep.res, dep.nx, dep.ny, dep.inv_cov,
-                           dep.wx, dep.wy, M_next, dep.M_last, dep.work, dep.popped, dep.sweep)
+                           dep.wx, dep.wy, dep.kernel, M_next, dep.M_last, dep.work, dep.popped, dep.sweep)
         if num != num:   # nothing was deposited
             return step, STEP_BY_STEP, M, V, V_sum
         M = M_next
@@ -167,11 +170,13 @@ class PaperMotion:
     name = "paper"
     stateful = False   # each step reads only the ledger and the positions: a mission with it can be cloned
 
-    def __init__(self, grid, v_max: float, law: str = "combined"):
+    def __init__(self, grid, v_max, law: str = "combined"):
         if law not in LAWS:
             raise ValueError(f"law must be one of {', '.join(LAWS)}, got {law!r}")
         self.grid = grid
-        self.v_max = float(v_max)
+        #: each agent's v_max (N,) (grid units / step), or one value (1,) for every agent
+        self.v_maxes = np.ascontiguousarray(np.atleast_1d(np.asarray(v_max, dtype=float)))
+        self.v_max = float(self.v_maxes.min())   # the slowest: what the whole team keeps together
         self.law = law
         self._law = LAWS[law]
         self._geometry = (float(grid.lower[0]), float(grid.lower[1]), float(grid.upper[0]), float(grid.upper[1]),
@@ -182,6 +187,12 @@ class PaperMotion:
 
     def stats(self) -> dict:
         return {}
+
+    def v_of(self, n: int, group=None) -> np.ndarray:
+        """(n,) v_max of the agents (``group``: their indices in the team; None: the first n)."""
+        if self.v_maxes.shape[0] == 1:
+            return np.full(int(n), self.v_maxes[0])
+        return self.v_maxes[:int(n)] if group is None else np.ascontiguousarray(self.v_maxes[group])
 
     def _hole(self, target: int):
         hole = self._holes.get(target)
@@ -203,7 +214,7 @@ class PaperMotion:
         V_out, pos_out = self._no_record if record is None else record
         made, why, M, V, V_sum = paper_steps(
             n_steps, np.nan if deficit_above is None else deficit_above, ledger.deposit_state(), ledger.M, pos,
-            in_hole, target, mean, cells, self._law, self.v_max, lx, ly, ux, uy, res, nx, ny,
+            in_hole, target, mean, cells, self._law, self.v_of(len(pos)), lx, ly, ux, uy, res, nx, ny,
             self._hole_kind, g.hole_inv_cov[target - 1], g.radius, V_sum, V_out, pos_out)
         ledger.deposited(made, V)
         return pos, made, why, V_sum
@@ -217,12 +228,12 @@ class PaperMotion:
         if not isinstance(target, np.ndarray) or target.ndim == 0:   # the whole team's hole
             mean, cells = self._hole(int(target))
             return paper_step(S, rho_star, M, positions, in_hole, mean, cells, self._law,
-                              self.v_max, lx, ly, ux, uy, res, nx, ny, np.empty(positions.shape))
+                              self.v_of(len(positions)), lx, ly, ux, uy, res, nx, ny, np.empty(positions.shape))
         out = np.empty_like(positions)
         for hole in np.unique(target):
             group = np.flatnonzero(target == hole)
             mean, cells = self._hole(int(hole))
             out[group] = paper_step(S, rho_star, M, np.ascontiguousarray(positions[group]), in_hole[group], mean,
-                                    cells, self._law, self.v_max, lx, ly, ux, uy, res, nx, ny,
-                                    np.empty((len(group), 2)))
+                                    cells, self._law, self.v_of(len(group), group), lx, ly, ux, uy, res, nx,
+                                    ny, np.empty((len(group), 2)))
         return out

@@ -19,7 +19,7 @@ with K = ``problem.smc.modes`` modes per axis. The pieces of the paper, in discr
     Φ     = Σ_k Λ_k (c_k − φ_k)²               the ergodic metric (reported as ``smc_metric``);
     S_k   = C_k − N t φ_k = N t (c_k − φ_k)    C_k = Σ_{i<t} Σ_j f_k(x_j^i), kept incrementally;
     B_j   = Σ_k Λ_k S_k ∇f_k(x_j)
-    x_j  ← x_j − v_max · B_j/‖B_j‖             the feedback law (u_j = −u_max B_j/‖B_j‖), held when B_j = 0
+    x_j  ← x_j − v_max_j · B_j/‖B_j‖           the feedback law (u_j = −u_max B_j/‖B_j‖), held when B_j = 0
                                                (v_max less a few ulps, so |Δx| ≤ v_max in floating point).
 
 (Writing S_k = t(c_k − φ_k) instead changes S_k by the factor N, which the normalisation of B_j
@@ -164,6 +164,10 @@ class SMCMotion:
         # a few ulps under v_max, so that the rounding of x + step never measures above v_max
         margin = 8.0 * float(np.spacing(max(np.abs(grid.lower).max(), np.abs(grid.upper).max(), self.v_max)))
         self._step_len = max(self.v_max - margin, 0.5 * self.v_max)
+        if problem.agents.mixed_speed(self.n_agents):   # a mixed team: each agent its own v_max (N, 1)
+            vs = problem.agents.v_max_of(self.n_agents)
+            margins = 8.0 * np.spacing(np.maximum(max(np.abs(grid.lower).max(), np.abs(grid.upper).max()), vs))
+            self._step_len = np.maximum(vs - margins, 0.5 * vs)[:, None]
         self.basis, self.phi = reference_coefficients(grid, problem.smc.modes)   # f_k, φ_k
         self.C = np.zeros_like(self.phi)   # Σ_{i<t} Σ_j f_k(x_j^i)
         self.t = 0                         # deposits per agent included in C
@@ -207,7 +211,8 @@ class SMCMotion:
         norm = np.sqrt((B * B).sum(axis=1))
         move = np.zeros_like(B)
         live = norm > 0.0
-        move[live] = -self._step_len * B[live] / norm[live, None]
+        step_len = self._step_len if np.ndim(self._step_len) == 0 else self._step_len[live]
+        move[live] = -step_len * B[live] / norm[live, None]
         out = _reflect(positions + move, self.grid.lower, self.grid.upper)
         if self.zones is not None:
             out = self._off_zones(positions, out)

@@ -50,7 +50,7 @@ def make_motion(name: str, problem: Problem, grid: Grid, n_agents: int, law: str
         raise FlagError("--law", f"found {law!r}, expected one of {', '.join(LAWS)}")
     if name == "paper":
         from ..motion.paper import PaperMotion
-        return PaperMotion(grid, problem.agents.v_max, law)
+        return PaperMotion(grid, problem.agents.v_max_of(n_agents), law)
     if name == "mpc":
         if split:
             from ..motion.mpc.split import SplitMPCMotion

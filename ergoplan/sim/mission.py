@@ -62,7 +62,8 @@ class Mission:
         guide = None
         if zones is not None and sched is not None:
             from ..maps.zones import TransitGuide
-            guide = TransitGuide(zones, grid, problem.agents.v_max)
+            guide = TransitGuide(zones, grid, problem.agents.v_max_of(n_agents) if problem.agents.mixed_speed(n_agents)
+                                  else problem.agents.v_max)
         tracker = SplitTracker(grid, n_agents) if split else VisitTracker(grid, n_agents)
         sorties = None
         if getattr(problem, "sorties", None) is not None:

@@ -8,7 +8,7 @@ steps t0 … t1−1 and its airborne time (t1 − t0) steps ≤ B_j. Steps t1 �
 3, no deposit), t0' − t1 ≥ G_j.
 
 The return is planned: R(p) is the number of steps the walk home from p takes (``maps.nogo.waypoints`` of
-the free path to the landing point at v_max — the very walk the return then makes). Before the step
+the free path to the landing point at the agent's own v_max — the very walk the return then makes). Before the step
 k → k+1 an airborne agent whose gap = min(t0 + B − k, K − k) − R(p_k) is at most ``slack`` (1; 2 with
 zones, whose walks are Lipschitz only up to a corner) turns for home: it lands at k + R(p_k). Each step
 moves at most v_max, so R grows by at most one a step, the gap falls by at most two, and a gap ≥ 0 is
@@ -45,7 +45,7 @@ class SortiePlan:
         self.ground = np.array([s.ground_steps(j) for j in range(self.n)], dtype=np.int64)
         self.endurance = np.array(s.endurance[:self.n], dtype=float)
         self.reserve = np.array(s.reserve[:self.n], dtype=float)
-        self.v = float(problem.agents.v_max)
+        self.vs = problem.agents.v_max_of(self.n)   # each agent's own v_max: its return walk's step
         self.zones = getattr(grid, "zones", None)
         self.grid = grid
         self.slack = 1 if self.zones is None else 2
@@ -76,7 +76,7 @@ class SortiePlan:
                 raise ProblemError(self.source, f"agents.land[{j + 1}]", f"found the landing point "
                                    f"{[round(float(v), 3) for v in self.land[j]]} cut off by the no-go zones from "
                                    f"every hole, expected a landing point a free path joins to a hole")
-            reach = math.ceil(d / self.v - 1e-9) + 1   # the walk's last partial step, and the string-pulling's
+            reach = math.ceil(d / self.vs[j] - 1e-9) + 1   # the walk's last partial step, and the string-pulling's
             need[j] = 2 * reach + 1 + self.slack
             if need[j] > self.budget[j]:
                 minutes = need[j] * self.step_seconds / 60.0 + self.reserve[j]
@@ -106,7 +106,7 @@ class SortiePlan:
             if free is not None:
                 pts = np.asarray(free.points, dtype=float)
                 path = pts if np.array_equal(pts[-1], land) else np.vstack([pts, land])
-        return waypoints(path, self.v, zones, pull=self.pull and len(path) > 2).reshape(-1, 2)
+        return waypoints(path, float(self.vs[j]), zones, pull=self.pull and len(path) > 2).reshape(-1, 2)
 
     def return_steps(self, j: int, p) -> int:
         return len(self.walk_home(j, p))
@@ -205,7 +205,7 @@ class SortieState:
                 continue
             wps, i, k0 = self.legs[j]
             if i < len(wps):
-                out[j] = _within_v_max(pos[j], wps[i], self.plan.v)
+                out[j] = _within_v_max(pos[j], wps[i], float(self.plan.vs[j]))
                 self.legs[j] = (wps, i + 1, k0)
             else:
                 out[j] = pos[j]

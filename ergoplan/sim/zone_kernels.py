@@ -59,7 +59,7 @@ def zone_steps(n_steps, deficit_above, dep, M, positions, in_hole, hole, mean, c
         num = deposit_step(dep.S, dep.rs, dep.positive, dep.heap, dep.hpos, dep.key, dep.hsize, dep.sums,
                            dep.hole_S, dep.mask, new, everyone, int(M_next + 0.5) // n - 1,
                            dep.lx, dep.ly, dep.res, dep.nx, dep.ny, dep.inv_cov,
-                           dep.wx, dep.wy, M_next, dep.M_last, dep.work, dep.popped, dep.sweep)
+                           dep.wx, dep.wy, dep.kernel, M_next, dep.M_last, dep.work, dep.popped, dep.sweep)
         if num != num:   # nothing was deposited
             return step, STEP_BY_STEP, M, V, V_sum
         M = M_next
@@ -97,12 +97,12 @@ def _chains(guide, pos: np.ndarray, in_hole: np.ndarray, target: int, visit: int
         key = (int(target), int(visit))
         leg = guide.legs.get(j)
         if leg is None or leg[0] != key:
-            wps = guide.zones.transit_waypoints(pos[j], _hole_mask(guide.grid, target), target, guide.v_max)
+            wps = guide.zones.transit_waypoints(pos[j], _hole_mask(guide.grid, target), target, guide.v_of(j))
             leg = guide.legs[j] = (key, wps, 0)
         _, wps, i = leg
         if wps is None or i >= len(wps):
             continue
-        row = _chain(guide, wps, i, pos[j])
+        row = _chain(guide, wps, i, pos[j], j)
         rows.append(row)
         steps[j] = len(row) - 1
         size += len(row)
@@ -123,7 +123,7 @@ def _hole_mask(grid, hole: int) -> np.ndarray:
     return hit[1]
 
 
-def _chain(guide, wps: np.ndarray, i: int, p: np.ndarray) -> np.ndarray:
+def _chain(guide, wps: np.ndarray, i: int, p: np.ndarray, j: int = 0) -> np.ndarray:
     """(len(wps) − i + 1, 2): ``p`` and the guide's positions after each waypoint from ``wps[i]`` on
     (``TransitGuide._within_v_max`` from each to the next). A leg's chain is computed once: a later
     call on it that stands where the chain says reuses its tail."""
@@ -134,7 +134,7 @@ def _chain(guide, wps: np.ndarray, i: int, p: np.ndarray) -> np.ndarray:
             return row
     out = [np.asarray(p, dtype=np.float64)]
     for w in wps[i:]:
-        out.append(guide._within_v_max(out[-1], w))
+        out.append(guide._within_v_max(out[-1], w, j))
     row = np.array(out)
     if len(_CHAINS) >= _CACHED:
         _CHAINS.clear()
@@ -157,7 +157,7 @@ def mission_steps(mover, guide, zones, ledger, positions: np.ndarray, tracker, n
     V_out, pos_out = mover._no_record if record is None else record
     made, why, M, V, V_sum = zone_steps(
         n_steps, np.nan if deficit_above is None else deficit_above, ledger.deposit_state(), ledger.M, pos,
-        in_hole, target, mean, cells, mover._law, mover.v_max, lx, ly, ux, uy, res, nx, ny,
+        in_hole, target, mean, cells, mover._law, mover.v_of(len(pos)), lx, ly, ux, uy, res, nx, ny,
         mover._hole_kind, g.hole_inv_cov[target - 1], g.radius, V_sum, V_out, pos_out,
         chain, first, steps, poly.a, poly.b, poly.first, poly.bbox, poly.margin)
     ledger.deposited(made, V)
