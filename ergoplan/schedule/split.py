@@ -8,8 +8,13 @@ Greedy split (Algorithm 1 per agent):
   at ``max_dwell`` steps after its arrival (``capped``); cycle_j counts its passes through the m holes;
 - it goes to the hole of largest value D_i·M/(1 + n_i) − t_ji: the deposits the hole still lacks
   (deficit D_i times the deposit count M = N(k+1)) shared with the n_i other agents there or on the way,
-  less the t_i steps (distance between the hole means / v_max) agent j spends in transit to it from the
+  less the t_i steps (distance between the hole means / v_max_j) agent j spends in transit to it from the
   hole it leaves, which is never chosen.
+
+A mixed team (unlike speeds): every transit time is the agent's own, at its own v_max_j — the greedy
+split's t_ji, the first holes' eq. 15 cost (d_ji/(v_j·α_i): time, not distance, when speeds differ), the
+planned split's model transits — and Theorem 1's h, h′ are each agent's own steps, so its bound
+a/(1−a)·h is in that agent's steps (the tracker measures them; ``solve_split_plan`` predicts them).
 
 No-go zones may cut a start off from some holes: an agent is then only ever sent to the holes its start
 reaches (``base.agent_holes``) — its first hole, every next hole, and in the planned split every
@@ -27,13 +32,17 @@ from .base import Departure, agent_holes
 from .plan.solver import solve_osqp
 
 
-def assign_first_holes(means: np.ndarray, weights: np.ndarray, starts: np.ndarray, reach=None) -> np.ndarray:
+def assign_first_holes(means: np.ndarray, weights: np.ndarray, starts: np.ndarray, reach=None,
+                       speeds=None) -> np.ndarray:
     """(N,) 1-based first holes: eq. 15's cost d_ji/α_i minimised as an assignment in which no hole gets a
     second agent while another has none (unless N > m). ``reach`` (N, m) bool: agent j only gets a hole
-    it reaches (default every hole); then a hole may get a second agent while one only others reach has none."""
+    it reaches (default every hole); then a hole may get a second agent while one only others reach has none.
+    ``speeds`` (N,): a mixed team's v_max_j, the cost then d_ji/(v_j·α_i) (transit steps, not distance)."""
     from scipy.optimize import linear_sum_assignment
 
     cost = np.linalg.norm(starts[:, None, :] - means[None, :, :], axis=2) / weights[None, :]   # (N, m)
+    if speeds is not None:
+        cost = cost / np.asarray(speeds, dtype=float)[:, None]
     n, m = cost.shape
     rounds = math.ceil(n / m)
     if reach is not None and not np.all(reach):
@@ -68,20 +77,26 @@ class GreedySplitSchedule:
     name = "greedy"
     split = True
 
-    def __init__(self, grid, weights, v_max: float, beta: float = 0.05, gamma: float = 0.3, max_dwell: int = 2000):
+    def __init__(self, grid, weights, v_max, beta: float = 0.05, gamma: float = 0.3, max_dwell: int = 2000):
+        """``v_max``: the team's (grid units / step), or (N,) each agent's (a mixed team)."""
         self.grid = grid
         self.weights = np.asarray(weights, dtype=float)
-        self.v_max = float(v_max)
+        self.speeds = None if np.ndim(v_max) == 0 else np.asarray(v_max, dtype=float)   # (N,) a mixed team
+        self.v_max = float(v_max) if self.speeds is None else float(self.speeds.min())
         self.beta, self.gamma, self.max_dwell = float(beta), float(gamma), int(max_dwell)
         self.passes: list[int] = []      # visits each agent has begun (its cycle is passes // m)
         self.reach: np.ndarray | None = None   # (N, m) bool: the holes each agent reaches (first_hole)
         d = np.linalg.norm(grid.means[:, None, :] - grid.means[None, :, :], axis=2)
         self.transit = d / self.v_max    # (m, m) steps between hole means
+        # a mixed team: (N, m, m) each agent's own steps between hole means
+        self.transits = None if self.speeds is None else d[None] / self.speeds[:, None, None]
 
     @classmethod
-    def from_problem(cls, problem, grid) -> "GreedySplitSchedule":
+    def from_problem(cls, problem, grid, n_agents: int | None = None) -> "GreedySplitSchedule":
         g = problem.greedy
-        return cls(grid, problem.weights, problem.agents.v_max, g.beta, g.gamma, g.max_dwell)
+        n = len(problem.agents.start) if n_agents is None else int(n_agents)
+        v_max = problem.agents.v_max_of(n) if problem.agents.mixed_speed(n) else problem.agents.v_max
+        return cls(grid, problem.weights, v_max, g.beta, g.gamma, g.max_dwell)
 
     def c_N(self, cycle: int) -> float:
         """Departure threshold of eq. 16 (mass)."""
@@ -90,6 +105,8 @@ class GreedySplitSchedule:
     def first_hole(self, ledger, positions: np.ndarray) -> np.ndarray:
         self.passes = [1] * len(positions)
         self.reach = agent_holes(self.grid, positions)
+        if self.speeds is not None:   # eq. 15 in time: d_ji/(v_j·α_i), a unit distance per agent's step
+            return assign_first_holes(self.grid.means, self.weights, positions, self.reach, self.speeds)
         return assign_first_holes(self.grid.means, self.weights, positions, self.reach)
 
     def attach(self, mission) -> None:
@@ -109,8 +126,8 @@ class GreedySplitSchedule:
             if rule or capped:
                 others = np.bincount(np.delete(targets, j), minlength=m + 1)[1:]
                 reach = None if self.reach is None or self.reach[j].all() else self.reach[j]
-                hole = next_hole(ledger.hole_deficits(), ledger.M, others, self.transit[t.target - 1], t.target,
-                                 reach)
+                transit = self.transit if self.transits is None else self.transits[j]
+                hole = next_hole(ledger.hole_deficits(), ledger.M, others, transit[t.target - 1], t.target, reach)
                 if hole == 0:   # it reaches no other hole: like a single hole, never left
                     continue
                 leaves[j] = Departure(hole, self.passes[j] // m, capped=capped and not rule)
@@ -127,7 +144,7 @@ def make_split_schedule(name: str, problem, grid, n_agents: int, steps: int, *, 
     """The split team's schedule ``name`` (greedy | planned); ``look_ahead`` (planned, the paper's laws)
     the split look-ahead (``split_rollout``), ``options`` PlannedSplitSchedule's and its settings' fields."""
     if name == "greedy":
-        return GreedySplitSchedule.from_problem(problem, grid)
+        return GreedySplitSchedule.from_problem(problem, grid, n_agents)
     if name == "planned":
         if not look_ahead:
             options = {**options, "rollout": False}
@@ -318,7 +335,7 @@ class PlannedSplitSchedule:
     agent_class: np.ndarray | None = None   # (N,) each agent's class (agents reaching the same holes)
     floater_class: list[int] = []           # each floater's class: only its agents carry its moves
 
-    def __init__(self, grid, n_agents: int, steps: int, v_max: float, mass_cov, mode: str = "theorem1", *,
+    def __init__(self, grid, n_agents: int, steps: int, v_max, mass_cov, mode: str = "theorem1", *,
                  window: int = 400, window_fraction: float = 0.5, replan_every: int = 10,
                  hysteresis: float = 0.5, max_dwell: int = 2000, **look_ahead):
         from ..options import MODES, check_choice
@@ -327,9 +344,14 @@ class PlannedSplitSchedule:
 
         check_choice("--mode", mode, MODES)
         self.grid, self.N, self.K, self.mode = grid, int(n_agents), int(steps), mode
-        self.v_max, self.window, self.replan_every, self.max_dwell = float(v_max), int(window), int(replan_every), int(max_dwell)
+        self.v_max, self.window, self.replan_every, self.max_dwell = v_max, int(window), int(replan_every), int(max_dwell)
         self.window_fraction, self.hysteresis = float(window_fraction), float(hysteresis)
-        self.qp = AllocationQP(grid.hole_target, fill_efficiency_prior(grid, mass_cov), n_agents)
+        covs = np.asarray(mass_cov, dtype=float)
+        if covs.ndim == 3:   # a mixed team's kernels: the team's mean fill efficiency (one deposit each a step)
+            eta = np.mean([fill_efficiency_prior(grid, c) for c in covs], axis=0)
+        else:
+            eta = fill_efficiency_prior(grid, mass_cov)
+        self.qp = AllocationQP(grid.hole_target, eta, n_agents)
         self.agent_class = np.zeros(self.N, dtype=np.int64)
         self.floater_class = []
         self.look_ahead = SplitLookAhead(SplitLookAheadSettings(**look_ahead), steps)
@@ -343,7 +365,9 @@ class PlannedSplitSchedule:
 
     @classmethod
     def from_problem(cls, problem, grid, n_agents: int, steps: int, mode: str = "theorem1", **options):
-        return cls(grid, n_agents, steps, problem.agents.v_max, problem.agents.mass_cov, mode,
+        a = problem.agents
+        return cls(grid, n_agents, steps, a.v_max_of(n_agents) if a.mixed_speed(n_agents) else a.v_max,
+                   a.mass_cov_of(n_agents) if a.mixed_kernel(n_agents) else a.mass_cov, mode,
                    max_dwell=problem.greedy.max_dwell, **options)
 
     def attach(self, mission) -> None:
@@ -378,6 +402,8 @@ class PlannedSplitSchedule:
                                     np.array([fl[0] for fl in floaters], dtype=np.int64)]).astype(np.int64)
             members = np.flatnonzero(self.agent_class == c)
             cost = np.linalg.norm(positions[members][:, None, :] - self.grid.means[slots - 1][None, :, :], axis=2)
+            if np.ndim(self.v_max) == 1:   # a mixed team: matched by transit steps at each agent's v_max
+                cost = cost / np.asarray(self.v_max, dtype=float)[members][:, None]
             rows, cols = linear_sum_assignment(cost)
             holes[members[rows]] = slots[cols]
         self.at = [fl[0] for fl in self.floaters]
@@ -535,22 +561,23 @@ def solve_split_plan(problem, grid, n_agents: int, steps: int, mode: str = "theo
     arrive, depart, transit h, dwell h′, a, Theorem 1's bound and verdict), and the model's V_integral
     (Σ_k of the region lower bound Σ_r |mass_r(ρ_k) − mass_r(ρ*)|). The decisions are the executor's own
     (``PlannedSplitSchedule``); transit takes the steps straight from the hole left (or the start) to the
-    next hole at v_max (``plan.model.transit_deposits``). The executed run re-solves from the measured
-    ledger at every event instead."""
+    next hole at the agent's own v_max_j (``plan.model.transit_deposits``), so that a mixed team's h and
+    Theorem 1's bound are each agent's own steps. The executed run re-solves from the measured ledger at
+    every event instead."""
     from .plan.model import transit_deposits
 
-    v_max, starts = problem.agents.v_max, problem.starts(n_agents)
+    v_maxes, starts = problem.agents.v_max_of(n_agents), problem.starts(n_agents)
     sched = PlannedSplitSchedule.from_problem(problem, grid, n_agents, steps, mode=mode)
     m = grid.n_holes
 
-    def transit(point, hole: int) -> int:
+    def transit(point, hole: int, j: int) -> int:
         return int(round(transit_deposits(np.asarray(point)[None], grid.means[hole - 1],
-                                          grid.hole_inv_cov[hole - 1], grid.radius, v_max)))
+                                          grid.hole_inv_cov[hole - 1], grid.radius, float(v_maxes[j]))))
 
     model = _ModelLedger(grid.hole_target)
     model.M = float(n_agents)
     first = sched.first_hole(_FirstLedger(grid), starts)
-    agents = [_ModelAgent(int(h), 0, transit(starts[j], int(h)), 0.0) for j, h in enumerate(first)]
+    agents = [_ModelAgent(int(h), 0, transit(starts[j], int(h), j), 0.0) for j, h in enumerate(first)]
     visits: list[dict] = []
     t_region = grid.hole_target
     t_omega1 = 1.0 - float(t_region.sum())
@@ -570,7 +597,7 @@ def solve_split_plan(problem, grid, n_agents: int, steps: int, mode: str = "theo
         for j, dep in sched.decide(k, model, tracker).items():
             a = agents[j]
             visits.append(_model_visit(j, a, k))
-            agents[j] = _ModelAgent(dep.hole, k, transit(grid.means[a.target - 1], dep.hole), model.omega2_mass())
+            agents[j] = _ModelAgent(dep.hole, k, transit(grid.means[a.target - 1], dep.hole, j), model.omega2_mass())
     visits += [_model_visit(j, a, None) for j, a in enumerate(agents)]
     visits.sort(key=lambda v: (v["start"], v["agent"]))
     return {"mode": mode, "split": True, "steps": int(steps), "agents": int(n_agents),

@@ -31,6 +31,14 @@ def fill_efficiency_prior(grid, mass_cov) -> np.ndarray:
     return np.clip(eta, 0.05, 1.0)
 
 
+def team_fill_efficiency_prior(grid, agents, n_agents: int) -> np.ndarray:
+    """(m,) ``fill_efficiency_prior`` of a team (``problem.Agents``, its first ``n_agents``): of its one
+    Σ^R, or for a mixed team's kernels the mean over its agents (each makes one deposit a step)."""
+    if not agents.mixed_kernel(n_agents):
+        return fill_efficiency_prior(grid, agents.mass_cov)
+    return np.mean([fill_efficiency_prior(grid, c) for c in agents.mass_cov_of(n_agents)], axis=0)
+
+
 @dataclass
 class Calibration:
     """The model's calibration: fill efficiency per hole (pooled ratio of hole mass gained to team

@@ -1,7 +1,13 @@
 """The planner: the problem and a measured ledger → the plan's inputs → a solved plan. ``Planner`` keeps
 the calibration and one ``PlanSolver`` for a whole run (the up-front plan, the plan for another order,
 every re-plan); ``solve_plan`` is the up-front plan ``ergoplan plan`` writes, as a ``PlanResult`` — an
-infeasible horizon is its status, not an error. Nothing here prints."""
+infeasible horizon is its status, not an error. Nothing here prints.
+
+A mixed team (unlike speeds) moving as a whole team: its visit's transit lasts until its slowest member
+arrives (the dwell counts from the team's arrival), so the model's transit times are at the team's
+slowest v_max (``Agents.team_v_max``). Theorem 1 then reads h′ > a/(1−a)·h with h at that speed, never
+below the team mean of the agents' own transit steps the tracker measures: the bound the plan keeps is
+the measured one or stricter. A mixed team's fill-efficiency prior is the mean over its agents' kernels."""
 from __future__ import annotations
 
 import math
@@ -13,7 +19,7 @@ import numpy as np
 from ...errors import FlagError
 from ..base import team_holes
 from ..tours import candidate_tours, tour_length
-from .calibration import Calibration, fill_efficiency_prior, region_targets
+from .calibration import Calibration, region_targets, team_fill_efficiency_prior
 from .model import Decoded, PlanInputs, free_transit_deposits, free_transit_matrix, transit_deposits, transit_matrix
 from .settings import PlanSettings
 from .solver import Outcome, PlanSolver, map_dwell, search_visits
@@ -87,7 +93,8 @@ class Planner:
         self.problem, self.grid, self.n_agents, self.steps, self.mode = problem, grid, int(n_agents), int(steps), mode
         self.settings = settings or PlanSettings()
         self.targets = region_targets(grid)
-        v_max = problem.agents.v_max
+        # the whole team's transit: at its slowest member's v_max (the one v_max of a uniform team)
+        v_max = problem.agents.team_v_max(n_agents) if problem.agents.mixed_speed(n_agents) else problem.agents.v_max
         self.v_max = v_max
         self.zones = getattr(grid, "zones", None)
         if self.zones is None:
@@ -96,7 +103,7 @@ class Planner:
             geometry = free_transit_matrix(grid, v_max)
         self._free_first: dict = {}
         self.holes = tuple(range(1, grid.n_holes + 1))   # the holes the team can reach (set by ``initial``)
-        self.calibration = Calibration(fill_efficiency_prior(grid, problem.agents.mass_cov),
+        self.calibration = Calibration(team_fill_efficiency_prior(grid, problem.agents, self.n_agents),
                                        self.settings.eta_prior_weight, geometry)
         self.solver: PlanSolver | None = None
         self.solve_seconds = 0.0
