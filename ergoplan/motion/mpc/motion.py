@@ -6,6 +6,11 @@ the zones) and the NLP carries the zones' half-planes for that guess (``nlp.zone
 first step breaks them is not taken. Every step this motion returns is still checked against the exact
 zones: ``mpc_zone_clips`` counts the steps of agents in their hole that end in or cross one — the
 steps the simulator's clip shortens (an agent in transit walks the free path instead).
+
+A mixed team: every agent's step is bounded by its own v_max (the NLP's speed rows and boxes, the guard,
+the straight transit, the best-step lattice, the seed's travel); the cost model's deposits are those of
+the first start's Σ^R (``agents.mass_cov``'s first entry, ``Grid.mass_inv_cov``), a prediction only —
+the ledger deposits each agent's own kernel and scores the run.
 """
 from __future__ import annotations
 
@@ -31,7 +36,8 @@ class MPCMotion:
     """``step(ledger, positions, in_hole, target)`` by the team MPC; the paper's ``law`` when it fails.
 
     Options: solver ("ipopt" | "sqp"), max_iter, trust_radius (grid units, default 2σ of Σ^R),
-    seed_every, shortcut (see MPCConfig).
+    seed_every, shortcut (see MPCConfig); ``v_max`` (n_agents,): the agents' own speed limits (a split
+    group of a mixed team), default the first n_agents starts'.
     """
 
     name = "mpc"
@@ -39,11 +45,14 @@ class MPCMotion:
 
     def __init__(self, problem, grid, n_agents: int, law: str = "combined", *, solver: str = "sqp",
                  max_iter: int | None = None, trust_radius: float | None = None, seed_every: int = 10,
-                 shortcut: bool = True, lookahead: bool = True, nlps: dict | None = None):
+                 shortcut: bool = True, lookahead: bool = True, nlps: dict | None = None, v_max=None):
         s = problem.mpc
         self.grid = grid
         self.N = int(n_agents)
-        self.v_max = float(problem.agents.v_max)
+        vs = problem.agents.v_max_of(self.N) if v_max is None else np.asarray(v_max, dtype=float)
+        #: (N, 1) each agent's v_max when they differ (a mixed team), else None: ``v_max`` is everyone's
+        self.v_maxes = None if np.all(vs == vs[0]) else vs[:, None]
+        self.v_max = float(problem.agents.v_max) if v_max is None and self.v_maxes is None else float(vs.min())
         self.mass_cov = np.array(problem.agents.mass_cov, dtype=float)
         sigma = math.sqrt(np.linalg.eigvalsh(self.mass_cov).max())
         if max_iter is None:
@@ -62,7 +71,7 @@ class MPCMotion:
                              seed_radius=s.window, solver=solver, max_iter=int(max_iter),
                              seed_every=int(seed_every), shortcut=bool(shortcut), lookahead=bool(lookahead),
                              **zone)
-        self.fallback = PaperMotion(grid, self.v_max, law)
+        self.fallback = PaperMotion(grid, self.v_max if self.v_maxes is None else self.v_maxes[:, 0], law)
         self.models = LocalModels(grid, self.mass_cov)
         covs = np.linalg.inv(grid.hole_inv_cov)
         self._enclosing = np.array([grid.radius * math.sqrt(np.linalg.eigvalsh(c).max()) for c in covs])
@@ -76,8 +85,9 @@ class MPCMotion:
         self._since_seed = 0
         self._lattices: dict[int, np.ndarray] = {}
         #: cell offsets of the best-step lattice: stride ≈ v_max/5, out to v_max + one cell
-        stride = max(1, int(round(self.v_max / (5.0 * grid.resolution))))
-        reach = int(math.ceil(self.v_max / grid.resolution)) + 1
+        fastest = self.v_max if self.v_maxes is None else float(self.v_maxes.max())   # the disc holds the fastest's
+        stride = max(1, int(round(fastest / (5.0 * grid.resolution))))
+        reach = int(math.ceil(fastest / grid.resolution)) + 1
         off = np.arange(-(reach // stride) * stride, reach + 1, stride)
         self._disc = np.stack(np.meshgrid(off, off, indexing="ij"), axis=-1).reshape(-1, 2)
         #: N(d; 0, 2Σ^R) = n2_0·exp(−½dᵀ n2_inv d): the overlap of two deposits d apart
@@ -159,20 +169,24 @@ class MPCMotion:
     # -- pieces ---------------------------------------------------------------------------------------
     def _solver(self) -> TeamNLP:
         if self._nlp is None:
-            if self._nlps is not None and self.N in self._nlps:   # a split group: another of its size built it
-                self._nlp = self._nlps[self.N].fork()
+            # a split group: another of its size (and, in a mixed team, its agents' speeds) built it
+            key = self.N if self.v_maxes is None else (self.N, tuple(self.v_maxes[:, 0]))
+            if self._nlps is not None and key in self._nlps:
+                self._nlp = self._nlps[key].fork()
             else:
                 g = self.grid
-                self._nlp = TeamNLP(self.cfg, self.N, self.v_max, g.resolution, g.lower, g.upper, self.mass_cov)
+                v = self.v_max if self.v_maxes is None else self.v_maxes[:, 0]
+                self._nlp = TeamNLP(self.cfg, self.N, v, g.resolution, g.lower, g.upper, self.mass_cov)
                 self.builds += 1
                 if self._nlps is not None:
-                    self._nlps[self.N] = self._nlp
+                    self._nlps[key] = self._nlp
         return self._nlp
 
     def _far_transit(self, x0: np.ndarray, mean: np.ndarray) -> bool:
         """Every agent further than (H + 1)·v_max + the enclosing radius + the deposit reach from the hole."""
         g = self.grid
-        reach = ((self.cfg.horizon + 1) * self.v_max + self._enclosing.max()
+        fastest = self.v_max if self.v_maxes is None else float(self.v_maxes.max())
+        reach = ((self.cfg.horizon + 1) * fastest + self._enclosing.max()
                  + (max(g.window) + 1) * g.resolution + self.cfg.trust_radius)
         if not np.all(np.linalg.norm(x0 - mean, axis=1) > reach):
             return False
@@ -182,24 +196,29 @@ class MPCMotion:
             return bool(d.min() >= self.cfg.separation)
         return True
 
-    def _straight(self, x0: np.ndarray, mean: np.ndarray) -> np.ndarray:
+    def _straight(self, x0: np.ndarray, mean: np.ndarray, v=None) -> np.ndarray:
+        """x0 (n, 2) one step straight at ``mean``, at most v_max (``v`` (n, 1): these agents' own; default
+        the team's)."""
         d = mean - x0
         dist = np.linalg.norm(d, axis=1, keepdims=True)
-        return x0 + np.minimum(self.v_max, dist) * d / np.maximum(dist, 1e-300)
+        if v is None:
+            v = self.v_max if self.v_maxes is None else self.v_maxes
+        return x0 + np.minimum(v, dist) * d / np.maximum(dist, 1e-300)
 
     def _guard(self, x0: np.ndarray, new: np.ndarray) -> np.ndarray:
-        """Clip to the domain, then make sure no step is longer than v_max in floating point."""
+        """Clip to the domain, then make sure no step is longer than (each agent's) v_max in floating point."""
         g = self.grid
         new = np.minimum(np.maximum(new, g.lower), g.upper)
         step = new - x0
         norm = np.linalg.norm(step, axis=1)
-        over = norm > self.v_max
+        v = self.v_max if getattr(self, "v_maxes", None) is None else self.v_maxes[:, 0]
+        over = norm > v
         if over.any():
             self.clipped += int(over.sum())
-            step[over] *= (self.v_max / norm[over])[:, None]
+            step[over] *= ((v if np.ndim(v) == 0 else v[over]) / norm[over])[:, None]
             new = x0 + step
             shave, shaves = 1e-12, 0
-            while np.any(np.linalg.norm(new - x0, axis=1) > self.v_max):   # rounding: shave a hair
+            while np.any(np.linalg.norm(new - x0, axis=1) > v):   # rounding: shave a hair
                 step *= 1.0 - shave
                 new = x0 + step
                 shaves += 1
@@ -271,7 +290,14 @@ class MPCMotion:
         if len(inside):
             n2_inv, n2_0 = self._n2_inv, self._n2_0
             here = self.models(ledger, x0[inside], np.broadcast_to(counts, (len(inside), len(counts))), weights)
-            count, pts, vals = self.models.on_discs(ledger, x0[inside], self._disc, self.v_max, counts, weights)
+            if self.v_maxes is None:
+                count, pts, vals = self.models.on_discs(ledger, x0[inside], self._disc, self.v_max, counts, weights)
+            else:   # each agent's own disc: the cells within its v_max
+                parts = [self.models.on_discs(ledger, x0[[j]], self._disc, float(self.v_maxes[j, 0]), counts,
+                                              weights) for j in inside]
+                count = np.concatenate([q[0] for q in parts])
+                pts = np.concatenate([q[1] for q in parts])
+                vals = np.concatenate([q[2] for q in parts])
             chosen = []
             for r, j in enumerate(inside):
                 m = count[r]
@@ -289,7 +315,8 @@ class MPCMotion:
         transit = ~np.asarray(in_hole, dtype=bool)
         if transit.any():                      # agents in transit keep heading at the hole
             for t in range(1, H):
-                x[t, transit] = self._straight(x[t - 1, transit], mean)
+                x[t, transit] = self._straight(x[t - 1, transit], mean,
+                                               None if self.v_maxes is None else self.v_maxes[transit])
         return x - np.concatenate([x0[None], x[:-1]]), x
 
     def _counts(self, ledger, target: int) -> tuple[np.ndarray, np.ndarray]:
@@ -341,7 +368,8 @@ class MPCMotion:
         n2_inv, n2_0 = self._n2_inv, self._n2_0
         x = np.zeros((H, self.N, 2))
         for j in range(self.N):
-            n = np.ceil(np.linalg.norm(pts - x0[j], axis=1) / self.v_max - 1e-9)
+            v_j = self.v_max if self.v_maxes is None else float(self.v_maxes[j, 0])
+            n = np.ceil(np.linalg.norm(pts - x0[j], axis=1) / v_j - 1e-9)
             travel = 0.0 if in_hole[j] else 1.0
             score = np.where(n >= H, H * travel + 2.0 * (n - H), n * travel + (H - n) * per_step)
             score[per_step >= 1.0 - 1e-9] = np.inf      # c̃ = 1: no ρ* within reach of the deposit
@@ -352,7 +380,7 @@ class MPCMotion:
                 tgt, stay = pts[i], max(H - int(n[i]), 0)
             d = tgt - x0[j]
             L = float(np.linalg.norm(d))
-            reach = np.minimum(self.v_max * np.arange(1, H + 1), L)
+            reach = np.minimum(v_j * np.arange(1, H + 1), L)
             x[:, j] = x0[j] + (np.outer(reach / L, d) if L > 0 else 0.0)
             if stay:                                      # the overlap terms of this agent's stay at tgt
                 dd = pts - tgt

@@ -55,13 +55,22 @@ class TeamNLP:
     2j, 2j+1), then their enclosing radii (N), then the planes as above; each agent's transit term
     reads its own hole. Everything else — the models, the separation pairs between all agents, the
     overlap terms between all horizon points, the constraints and the decision vector — is as above.
+
+    ``v_max``: the team's, or (N,) each agent's (a mixed team): agent j's speed row ‖u_j‖² ≤ v_j², its
+    box |u_j| ≤ v_j, its control cost ‖u_j‖²/v_j² and its transit term 2·dist/v_j (fixed at the build:
+    an NLP is built for one team's speeds).
     """
 
     def __init__(self, cfg: MPCConfig, n_agents: int, v_max: float, resolution: float,
                  lower: np.ndarray, upper: np.ndarray, mass_cov: np.ndarray, *, agent_holes: bool = False):
         self.cfg, self.N, self.H = cfg, int(n_agents), cfg.horizon
         self.agent_holes = bool(agent_holes)
-        self.v_max, self.res = float(v_max), float(resolution)
+        #: (N,) each agent's v_max when they differ (a mixed team), else None and ``v_max`` is everyone's
+        self.v_maxes = None if np.ndim(v_max) == 0 else np.asarray(v_max, dtype=float).reshape(self.N)
+        if self.v_maxes is not None and np.all(self.v_maxes == self.v_maxes[0]):
+            self.v_maxes = None
+        self.v_max = float(v_max) if self.v_maxes is None else float(self.v_maxes.min())
+        self.res = float(resolution)
         self.lower, self.upper = np.asarray(lower, float), np.asarray(upper, float)
         self.pairs = [(i, j) for i in range(self.N) for j in range(i + 1, self.N)]
         self.block = 4 * self.N
@@ -119,7 +128,10 @@ class TeamNLP:
                 for i, j in self.pairs:
                     d = x[:, i] - x[:, j]
                     g.append(ca.dot(d, d))
-            J += cfg.control_weight * ca.sumsqr(u) / v2
+            if self.v_maxes is None:
+                J += cfg.control_weight * ca.sumsqr(u) / v2
+            else:   # each agent's control relative to its own speed
+                J += cfg.control_weight * sum(ca.sumsqr(u[:, j]) / float(self.v_maxes[j]) ** 2 for j in range(N))
             prev = x
             states.append(x)
         for a in range(len(pts)):                                                # Σ_{a≠b}: the overlaps
@@ -133,7 +145,8 @@ class TeamNLP:
                 mean, radius = means[:, j], radii[j]
             d = prev[:, j] - mean
             beyond = ca.sqrt(ca.dot(d, d) + eps ** 2) - radius
-            J += 2.0 / self.v_max * 0.5 * (beyond + ca.sqrt(beyond ** 2 + eps ** 2))
+            v_j = self.v_max if self.v_maxes is None else float(self.v_maxes[j])
+            J += 2.0 / v_j * 0.5 * (beyond + ca.sqrt(beyond ** 2 + eps ** 2))
         if self.K:                                                               # zone half-planes
             planes = ca.reshape(p[self._p_planes:], 3, H * N * self.K)
 
@@ -176,13 +189,16 @@ class TeamNLP:
 
         lbx = np.empty((H, 2, N, 2))
         ubx = np.empty((H, 2, N, 2))
-        lbx[:, 0], ubx[:, 0] = -self.v_max, self.v_max                           # u: the disc's box
+        if self.v_maxes is None:
+            lbx[:, 0], ubx[:, 0] = -self.v_max, self.v_max                       # u: the disc's box
+        else:                                                                    # each agent's own
+            lbx[:, 0], ubx[:, 0] = -self.v_maxes[:, None], self.v_maxes[:, None]
         lbx[:, 1], ubx[:, 1] = self.lower, self.upper
         self.lbx, self.ubx = lbx.reshape(-1), ubx.reshape(-1)
         lbg = np.zeros((H, self.gblock))
         ubg = np.zeros((H, self.gblock))
         lbg[:, 2 * N:4 * N] = -np.inf
-        ubg[:, 2 * N:3 * N] = v2
+        ubg[:, 2 * N:3 * N] = v2 if self.v_maxes is None else self.v_maxes ** 2
         ubg[:, 3 * N:4 * N] = cfg.trust_radius ** 2
         if cfg.separation > 0:
             lbg[:, 4 * N:], ubg[:, 4 * N:] = cfg.separation ** 2, np.inf
@@ -316,7 +332,11 @@ class TeamNLP:
         model, not to the motion.)"""
         u, x = self.decode(w)
         x1 = np.asarray(x0, float) + u[0]
-        worst = [np.linalg.norm(u[0], axis=1).max() - self.v_max, (self.lower - x1).max(), (x1 - self.upper).max()]
+        if self.v_maxes is None:
+            speed = np.linalg.norm(u[0], axis=1).max() - self.v_max
+        else:   # each agent against its own limit, in the team's slowest v_max
+            speed = float(((np.linalg.norm(u[0], axis=1) - self.v_maxes) / self.v_maxes).max()) * self.v_max
+        worst = [speed, (self.lower - x1).max(), (x1 - self.upper).max()]
         if self.cfg.separation > 0 and self.pairs:
             i, j = np.array(self.pairs).T
             worst.append(self.cfg.separation - np.linalg.norm(x1[i] - x1[j], axis=1).min())

@@ -1,6 +1,7 @@
 """The MPC for a split team: agents in different holes do not interact (their deposits and costs are far
 apart), so each group of agents sharing a target hole is steered by its own team MPC (``MPCMotion`` for
-that group's size, made once per (hole, size) and kept with its warm starts). The NLP depends on the
+that group's size, made once per (hole, size) — a mixed team's per (hole, size, its agents' speeds) —
+and kept with its warm starts). The NLP depends on the
 group's size only: the groups of one size share one build, each solving it in its own solver memory
 (``TeamNLP.fork``), so that each group's solves go exactly as with a build of its own.
 
@@ -46,9 +47,12 @@ class SplitMPCMotion:
     def step(self, ledger, positions: np.ndarray, in_hole: np.ndarray, target) -> np.ndarray:
         target = np.broadcast_to(np.asarray(target), (len(positions),))
         jobs = []
+        mixed = self.problem.agents.mixed_speed(self.N)
+        speeds = self.problem.agents.v_max_of(self.N) if mixed else None
         for hole in np.unique(target):
             idx = np.flatnonzero(target == hole)
-            jobs.append(((int(hole), len(idx)), idx))
+            # a mixed team: a group's MPC is also its agents' speeds (hole, size, speeds)
+            jobs.append(((int(hole), len(idx)) + ((tuple(speeds[idx].tolist()),) if mixed else ()), idx))
         if self.workers > 1 and len(jobs) > 1 and self._pool is None and hasattr(ledger, "share_deposits"):
             self._pool = _Workers(self, ledger, self.workers - 1)
         load = [0] * (self.workers if self._pool is not None else 1)
@@ -77,8 +81,9 @@ class SplitMPCMotion:
         """One step of the group ``key`` = (hole, size), made here (its MPC made at its first step)."""
         mover = self.groups.get(key)
         if mover is None:
+            speeds = None if len(key) < 3 else np.array(key[2], dtype=float)   # a mixed team's group
             mover = self.groups[key] = MPCMotion(self.problem, self.grid, key[1], self.law, nlps=self.nlps,
-                                                  **self.options)
+                                                  v_max=speeds, **self.options)
         return mover.step(ledger, positions, in_hole, key[0])
 
     def close(self) -> None:
