@@ -298,8 +298,12 @@ def cmd_check(args) -> int:
             print(f"  note: start {j} is cut off from hole{'s' if len(holes) > 1 else ''} "
                   f"{', '.join(map(str, holes))} by the zones: that agent never visits "
                   f"{'them' if len(holes) > 1 else 'it'} (a whole team tours only the holes every agent reaches)")
-    print(f"  agents   {len(problem.agents.start)} starts (team {problem.team_size}), v_max {problem.agents.v_max:g}, "
-          f"mass_cov {[list(r) for r in problem.agents.mass_cov]}")
+    a, n = problem.agents, len(problem.agents.start)
+    v_max = f"{a.v_max:g}" if a.v_maxes is None else "[" + ", ".join(f"{v:g}" for v in a.v_maxes) + "] (one per start)"
+    covs = [list(r) for r in a.mass_cov] if a.mass_covs is None else \
+        [[list(r) for r in c] for c in a.mass_covs]
+    print(f"  agents   {n} starts (team {problem.team_size}), v_max {v_max}, "
+          f"mass_cov {covs}" + (" (one per start)" if a.mass_covs is not None else ""))
     holes = f"radius {problem.holes.radius:g} (Mahalanobis)" if problem.map is None else "from the map"
     print(f"  holes    {holes}; Omega_2 holds "
           f"{grid.omega2_target:.4f} of rho*; run.steps {problem.run.steps}")
@@ -325,8 +329,13 @@ def _print_geo(problem) -> None:
     u = problem.units
     if u is not None:
         print(f"  units    step {u.step_seconds:g} s, horizon {problem.run.steps} steps = "
-              f"{u.minutes(problem.run.steps):g} min" + (f", speed {u.speed[0]:g} m/s" if u.speed else "")
-              + (f", sweep width {u.sweep_width[0]:g} m" if u.sweep_width else ""))
+              f"{u.minutes(problem.run.steps):g} min" + (f", speed {_per_start(u.speed)} m/s" if u.speed else "")
+              + (f", sweep width {_per_start(u.sweep_width)} m" if u.sweep_width else ""))
+
+
+def _per_start(values) -> str:
+    """One value, or the list of a mixed team's (one per start)."""
+    return f"{values[0]:g}" if len(set(values)) == 1 else "[" + ", ".join(f"{v:g}" for v in values) + "]"
 
 
 def cmd_export(args) -> int:

@@ -235,8 +235,10 @@ def title_page(problem: Problem, grid: Grid, plan: ReportPlan, results, *, comma
     for i, c in enumerate(problem.components, start=1):
         prob.append(f"hole {i}    α {c.weight:g}  μ {list(c.mean)}  Σ {[list(r) for r in c.cov]}")
     starts = problem.starts()
-    prob.append(f"agents    v_max {problem.agents.v_max:g}, Σ^R {[list(r) for r in problem.agents.mass_cov]}, "
-                f"{len(starts)} starts")
+    a = problem.agents
+    v_max = f"{a.v_max:g}" if a.v_maxes is None else "[" + ", ".join(f"{v:g}" for v in a.v_maxes) + "]"
+    covs = [list(r) for r in a.mass_cov] if a.mass_covs is None else [[list(r) for r in c] for c in a.mass_covs]
+    prob.append(f"agents    v_max {v_max}, Σ^R {covs}, {len(starts)} starts")
     per_line = 2 if frame_lines else 4   # metres of a frame: seven-digit coordinates
     for j in range(0, len(starts), per_line):
         prob.append("          " + "  ".join((f"{j + i + 1}: ({x:.1f}, {y:.1f})" if frame_lines else
