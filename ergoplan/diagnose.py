@@ -35,18 +35,19 @@ def load_trace(folder: str | Path) -> dict[str, np.ndarray]:
         return {name: z[name] for name in ("positions", "agent_target", "agent_phase", "V")}
 
 
-def _window(grid: Grid, p: np.ndarray):
-    """The deposit kernel's window at ``p`` as ``kernels.deposit_window`` builds it: (ix, iy) slices and
+def _window(grid: Grid, p: np.ndarray, j: int = 0):
+    """Agent j's deposit kernel's window at ``p`` as ``kernels.deposit_window`` builds it: (ix, iy) slices and
     f (unit mass on the grid, 1/area)."""
     res, (nx, ny) = grid.resolution, grid.shape
-    wx, wy = grid.window
+    kernel = 0 if grid.agent_kernel is None or j >= len(grid.agent_kernel) else int(grid.agent_kernel[j])
+    wx, wy = (grid.window if grid.kernel_window is None else (int(w) for w in grid.kernel_window[kernel]))
     cx = min(max(int(np.floor((p[0] - grid.lower[0]) / res)), 0), nx - 1)
     cy = min(max(int(np.floor((p[1] - grid.lower[1]) / res)), 0), ny - 1)
     ix = np.arange(max(cx - wx, 0), min(cx + wx, nx - 1) + 1)
     iy = np.arange(max(cy - wy, 0), min(cy + wy, ny - 1) + 1)
     dx = grid.lower[0] + (ix + 0.5) * res - p[0]
     dy = grid.lower[1] + (iy + 0.5) * res - p[1]
-    inv = grid.mass_inv_cov
+    inv = grid.mass_inv_cov if grid.kernel_inv_cov is None else grid.kernel_inv_cov[kernel]
     q = inv[0, 0] * dx[:, None] ** 2 + (inv[0, 1] + inv[1, 0]) * dx[:, None] * dy[None, :] + inv[1, 1] * dy[None, :] ** 2
     w = np.exp(-0.5 * (q - q.min()))
     return slice(ix[0], ix[-1] + 1), slice(iy[0], iy[-1] + 1), w / (w.sum() * res * res)
@@ -58,7 +59,8 @@ def account(grid: Grid, positions: np.ndarray, agent_target: np.ndarray, agent_p
     """The per-hole accounting of one trace (see the module docstring). ``every``: the V split and the
     swept shares are taken every that many steps (and at K), ΣV's parts summed as Σ_k over those steps
     times ``every``; the per-agent counts are over every step. ``v_max``: for the short-step count and the
-    default ``edge_distance`` (= v_max), by default the trace's largest step."""
+    default ``edge_distance`` (= v_max; a mixed team's (N,) each agent's, the slowest for the edge), by
+    default the trace's largest step."""
     positions = np.asarray(positions, dtype=float)
     K1, N = positions.shape[:2]
     K = K1 - 1
@@ -67,7 +69,7 @@ def account(grid: Grid, positions: np.ndarray, agent_target: np.ndarray, agent_p
     if v_max is None:
         v_max = float(steps.max()) if steps.size else 1.0
     if edge_distance is None:
-        edge_distance = v_max
+        edge_distance = float(np.min(v_max))
     labels = grid.region_labels()
     rs = grid.rho_star.ravel()
     dA = grid.cell_area
@@ -94,7 +96,7 @@ def account(grid: Grid, positions: np.ndarray, agent_target: np.ndarray, agent_p
                 h = int(agent_target[k, j])
                 if agent_phase[k, j] != 1 or h < 1:
                     continue
-                sx, sy, f = _window(grid, positions[k, j])
+                sx, sy, f = _window(grid, positions[k, j], j)
                 over = S[sx, sy] >= M * grid.rho_star[sx, sy]
                 waste[j, h] += float((f * over).sum() * dA)
                 dep_in[j, h] += 1.0
@@ -150,7 +152,8 @@ def account(grid: Grid, positions: np.ndarray, agent_target: np.ndarray, agent_p
         "agent_transit": transit, "agent_in_hole": in_steps[:, holes], "agent_outside": outside[:, holes],
         "agent_short": short[:, holes], "agent_near_zone": near_zone,
         "agent_waste": np.divide(waste, np.maximum(dep_in, 1))[:, holes], "agent_deposits_in": dep_in[:, holes],
-        "swept_fraction": float(swept_fraction), "edge_distance": float(edge_distance), "v_max": float(v_max),
+        "swept_fraction": float(swept_fraction), "edge_distance": float(edge_distance),
+        "v_max": float(v_max) if np.ndim(v_max) == 0 else [float(v) for v in v_max],
     }
 
 
@@ -166,8 +169,9 @@ def diagnose(folder: str | Path, problem=None, **options) -> dict:
         problem = load_problem(problem)
     grid = Grid.from_problem(problem)
     tr = load_trace(folder)
-    out = account(grid, tr["positions"], tr["agent_target"], tr["agent_phase"], v_max=problem.agents.v_max,
-                  **options)
+    n = tr["positions"].shape[1]
+    v_max = problem.agents.v_max_of(n) if problem.agents.mixed_speed(n) else problem.agents.v_max
+    out = account(grid, tr["positions"], tr["agent_target"], tr["agent_phase"], v_max=v_max, **options)
     out["V_trace"] = tr["V"]
     return out
 
