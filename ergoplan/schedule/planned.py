@@ -3,7 +3,10 @@ schedule. A visit ends when the team-mean dwell reaches the planned h′ and (``
 Theorem 1 (eq. 9) holds with the *measured* a, so every visit the tracker records meets the bound; at
 every departure the model is calibrated on the visit just made and the rest of the plan re-solved
 from the measured state. With a motion that keeps no state (the paper's laws) the look-ahead
-(``schedule.rollout``) chooses the order at step 0 and every departure instead, by simulation."""
+(``schedule.rollout``) chooses the order at step 0 and every departure instead, by simulation.
+A mixed team (unlike speeds) moves here as one team: the plan's transit times are at its slowest member's
+v_max, since a visit's dwell counts from the team's arrival (``plan.planner``); each agent still moves at
+its own speed and Theorem 1 is checked on the measured team-mean h."""
 from __future__ import annotations
 
 import math
