@@ -39,7 +39,8 @@ class NumpyLedger:
         self._omega2 = grid.hole_mask != 0
         xs, ys = grid.centres()
         self._xs, self._ys = xs, ys
-        self._inv = grid.mass_inv_cov
+        inv, wxs, wys, kernel = grid.kernels_of(n_agents)   # a mixed team: each agent its own kernel
+        self._kernels = [(inv[c], int(wxs[c]), int(wys[c])) for c in kernel]
 
     @property
     def M(self) -> float:
@@ -52,17 +53,17 @@ class NumpyLedger:
         g = self.grid
         nx, ny = g.shape
         S = self._S.reshape(g.shape)
-        wx, wy = g.window
-        if self.full_grid_deposit:
-            wx, wy = nx, ny
-        for px, py in positions:
+        for j, (px, py) in enumerate(positions):
+            inv, wx, wy = self._kernels[j]
+            if self.full_grid_deposit:
+                wx, wy = nx, ny
             cx = min(max(int(np.floor((px - g.lower[0]) / g.resolution)), 0), nx - 1)
             cy = min(max(int(np.floor((py - g.lower[1]) / g.resolution)), 0), ny - 1)
             ix = slice(max(cx - wx, 0), min(cx + wx, nx - 1) + 1)
             iy = slice(max(cy - wy, 0), min(cy + wy, ny - 1) + 1)
             dx = self._xs[ix][:, None] - px
             dy = self._ys[iy][None, :] - py
-            q = self._inv[0, 0] * dx * dx + (self._inv[0, 1] + self._inv[1, 0]) * dx * dy + self._inv[1, 1] * dy * dy
+            q = inv[0, 0] * dx * dx + (inv[0, 1] + inv[1, 0]) * dx * dy + inv[1, 1] * dy * dy
             f = np.exp(-0.5 * (q - q.min()))
             S[ix, iy] += f / (f.sum() * g.cell_area)
         self._M += self.n_agents
