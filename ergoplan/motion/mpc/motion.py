@@ -73,6 +73,9 @@ class MPCMotion:
                              **zone)
         self.fallback = PaperMotion(grid, self.v_max if self.v_maxes is None else self.v_maxes[:, 0], law)
         self.models = LocalModels(grid, self.mass_cov)
+        # the widest deposit window (cells), the reach of a deposit: a mixed team's widest kernel
+        kw = getattr(grid, "kernel_window", None)
+        self._widest = max(grid.window) if kw is None or len(kw) == 1 else int(np.max(kw))
         covs = np.linalg.inv(grid.hole_inv_cov)
         self._enclosing = np.array([grid.radius * math.sqrt(np.linalg.eigvalsh(c).max()) for c in covs])
         self._nlp: TeamNLP | None = None
@@ -187,7 +190,7 @@ class MPCMotion:
         g = self.grid
         fastest = self.v_max if self.v_maxes is None else float(self.v_maxes.max())
         reach = ((self.cfg.horizon + 1) * fastest + self._enclosing.max()
-                 + (max(g.window) + 1) * g.resolution + self.cfg.trust_radius)
+                 + (self._widest + 1) * g.resolution + self.cfg.trust_radius)
         if not np.all(np.linalg.norm(x0 - mean, axis=1) > reach):
             return False
         if self.cfg.separation > 0 and self.N > 1:
@@ -344,7 +347,7 @@ class MPCMotion:
         if target not in self._lattices:
             g = self.grid
             stride = max(1, int(round(math.sqrt(np.linalg.eigvalsh(self.mass_cov).min()) / g.resolution)))
-            reach = self.cfg.seed_radius or self._enclosing[target - 1] + max(g.window) * g.resolution
+            reach = self.cfg.seed_radius or self._enclosing[target - 1] + self._widest * g.resolution
             xs, ys = g.centres()
             mean = g.means[target - 1]
             IX, IY = np.meshgrid(np.arange(0, g.shape[0], stride), np.arange(0, g.shape[1], stride), indexing="ij")
