@@ -118,12 +118,13 @@ def test_V_with_sorties_counts_only_the_airborne_deposits():
     np.testing.assert_allclose(t.V, V, rtol=0, atol=1e-9)
 
 
-@pytest.mark.parametrize("motion", ["paper", "mpc", "smc", "lawnmower"])
-def test_two_agents_of_different_speeds_and_kernels_in_one_hole(motion):
+@pytest.mark.parametrize("motion, split", [("paper", False), ("paper", True), ("mpc", False), ("mpc", True),
+                                           ("smc", False), ("lawnmower", False)])
+def test_two_agents_of_different_speeds_and_kernels_in_one_hole(motion, split):
     # both start beside the one hole; the fast one has the wide kernel
     p = problem(v_max=[2.0, 0.5], mass_cov=MASS_COV[:2], start=[[2.0, 10.0], [18.0, 10.0]], steps=60, text=ONE)
     assert len(p.components) == 1
-    t = simulate(p, schedule="greedy", motion=motion)
+    t = simulate(p, schedule="greedy", motion=motion, split=split)
     step = np.linalg.norm(np.diff(t.positions, axis=0), axis=2)      # (K, 2)
     assert (step[:, 0] <= 2.0).all() and (step[:, 1] <= 0.5).all()   # each within its own v_max
     assert step[:, 0].max() > 0.5 * 1.5                               # the fast one is not held to the slow one's
