@@ -21,6 +21,9 @@ MOTIONS = ("paper", "mpc", "smc", "lawnmower")
 PEERS = ("smc", "lawnmower")
 LAWS = ("nearest", "gradient", "combined")
 MODES = ("theorem1", "free")
+#: The team MPC's stage-cost maps (``[mpc] objective``): the paper's ergodic deficit (the default), or
+#: the search's marginal detection.
+MPC_OBJECTIVES = ("ergodic", "pos")
 
 
 @dataclass(frozen=True)

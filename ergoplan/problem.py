@@ -19,7 +19,7 @@ import numpy as np
 from .checks import Checker, fmt, nonnegative, read_file, show, toml_document  # noqa: F401 (read_file, toml_document: re-exported)
 from . import units
 from .errors import ResourceError
-from .options import MAX_CELLS
+from .options import MAX_CELLS, MPC_OBJECTIVES
 
 #: Most holes a problem may have (hole membership is kept as a bit mask per cell).
 MAX_HOLES = 62
@@ -178,7 +178,9 @@ class SMCSettings:
 @dataclass(frozen=True)
 class MPCSettings:
     """Team MPC: horizon (steps), minimum agent separation (grid units, 0 = off), control penalty
-    weight (dimensionless, relative to the ledger cost), cost-map window half-width (grid units, 0 = auto).
+    weight (dimensionless, relative to the ledger cost), cost-map window half-width (grid units, 0 = auto),
+    objective: the stage cost's map, "ergodic" (the paper's: the change of V) or "pos" (the largest
+    marginal detection under the random-search law; ``motion.mpc.cost.SearchModels``).
     The NLP's overlap terms grow as (H·N)², so the horizon is what sets an MPC run's cost (the README's
     measured figures give the default's)."""
 
@@ -186,6 +188,7 @@ class MPCSettings:
     separation: float = 0.0
     control_weight: float = 1e-3
     window: float = 0.0
+    objective: str = "ergodic"
 
 
 @dataclass(frozen=True)
@@ -268,7 +271,7 @@ AGENTS_KEYS = frozenset({"start", "v_max", "mass_cov", "team", "speed", "sweep_w
                          *units.SORTIE_KEYS})
 GREEDY_KEYS = frozenset({"beta", "gamma", "max_dwell"})
 SMC_KEYS = frozenset({"modes"})
-MPC_KEYS = frozenset({"horizon", "separation", "control_weight", "window"})
+MPC_KEYS = frozenset({"horizon", "separation", "control_weight", "window", "objective"})
 REFERENCE_KEYS = frozenset({"file", "smooth"})
 GEO_REFERENCE_KEYS = frozenset({"values", "band"})
 HOLES_KEYS = frozenset({"radius", "mass", "min_mass", "threshold"})
@@ -475,6 +478,9 @@ def problem_from_dict(doc: dict, source: str = "<dict>", *, max_cells: int = MAX
     m = ck.table(doc, "mpc", "mpc", required=False)
     diagonal = math.hypot(*(u - lo for lo, u in zip(domain.lower, domain.upper)))
     ck.known(m, MPC_KEYS, "mpc")
+    objective = m.get("objective", MPCSettings.objective)
+    if not isinstance(objective, str) or objective not in MPC_OBJECTIVES:
+        raise ck.fail("mpc.objective", f"found {show(objective)}, expected one of {', '.join(MPC_OBJECTIVES)}")
     mpc = MPCSettings(
         horizon=ck.integer(m.get("horizon", MPCSettings.horizon), "mpc.horizon", 1),
         separation=nonnegative(ck, m.get("separation", MPCSettings.separation), "mpc.separation",
@@ -484,6 +490,7 @@ def problem_from_dict(doc: dict, source: str = "<dict>", *, max_cells: int = MAX
                                     "only holds the agents still, and overflows the solver's cost"),
         window=nonnegative(ck, m.get("window", MPCSettings.window), "mpc.window",
                             diagonal, "the domain diagonal: the cost map would be the whole grid"),
+        objective=objective,
     )
     if reference is not None or zones:
         nx, ny = domain.shape

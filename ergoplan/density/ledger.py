@@ -85,6 +85,7 @@ class DensityLedger:
         self._rs = grid.rho_star.ravel()
         self._S = np.zeros(n)
         self._shared = None          # the mapping S lives in after share_deposits()
+        self._shared_miss = None     # the mapping the search's q_c lives in after share_deposits()
         # untouched cells: S = 0 ≥ M ρ* only where ρ* = 0, and those never need the heap
         self._positive = self._rs <= 0.0
         self._heap = np.zeros(n, dtype=np.int64)
@@ -217,7 +218,7 @@ class DensityLedger:
         new.__dict__.update(self.__dict__)
         for name in ("_S", "_positive", "_heap", "_hpos", "_key", "_hsize", "_sums", "_hole_S"):
             setattr(new, name, getattr(self, name).copy())
-        new._shared = None                                   # a copy's S is its own
+        new._shared = new._shared_miss = None                # a copy's S is its own
         new.search, new._sweep = None, SWEEP_OFF             # a look-ahead predicts V, not the search
         # the kernel's scratch space: written before it is read, within one deposit
         new._work, new._popped = np.empty_like(self._work), np.empty_like(self._popped)
@@ -227,13 +228,21 @@ class DensityLedger:
     def share_deposits(self) -> None:
         """Keep S in an anonymous shared mapping from now on (values unchanged), so that a process forked
         after this call reads, through its ``kernel_view()``, the deposits this ledger makes later — while
-        this process is not depositing. (The split MPC's workers: no copy of S per step.)"""
+        this process is not depositing; with the search tracked, its miss probabilities q_c likewise
+        (``search_miss``). (The split MPC's workers: no copy of S per step.)"""
         if self._shared is None:
             shared = mmap.mmap(-1, self._S.nbytes)
             S = np.frombuffer(shared, dtype=np.float64, count=self._S.size)
             S[:] = self._S
             self._shared, self._S = shared, S
             self._views()
+        if self.search is not None and self._shared_miss is None:   # the search's q_c too (the POS objective)
+            st = self.search.state
+            shared = mmap.mmap(-1, st.miss.nbytes)
+            miss = np.frombuffer(shared, dtype=np.float64, count=st.miss.size)
+            miss[:] = st.miss
+            self._shared_miss = shared
+            self.search.state = self._sweep = st._replace(miss=miss)
 
     # -- reading ----------------------------------------------------------------------------------
     @property
@@ -249,6 +258,11 @@ class DensityLedger:
     def kernel_view(self) -> KernelView:
         """The flat arrays a compiled motion kernel reads (read-only views, no copy)."""
         return KernelView(self._S_view, self._rs_view, self._M)
+
+    def search_miss(self) -> np.ndarray | None:
+        """(cells,) read-only view of the search's q_c = e^{−z_c} (the probability a target in cell c is
+        still missed), flat like ``kernel_view``'s arrays; None when the ledger tracks no search."""
+        return None if self.search is None else _read_only(self.search.state.miss)
 
     @property
     def rho_star(self) -> np.ndarray:

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from ...options import MPC_OBJECTIVES
+
 
 @dataclass(frozen=True)
 class MPCConfig:
@@ -18,7 +20,10 @@ class MPCConfig:
     (see ``MPCMotion._counts``), not only at the horizon's counts. zone_slots: half-plane constraints
     per agent and stage against that many nearest convex pieces of the no-go zones (0 = none: a
     problem without zones gets exactly the NLP it had before); zone_margin: how far every planned
-    position stays from a zone's supporting line (grid units, > 0 with zone slots).
+    position stays from a zone's supporting line (grid units, > 0 with zone slots). objective: the
+    stage cost's map — "ergodic" (c̃, the change of V one deposit makes: the paper's objective) or "pos"
+    (minus the detection a full-speed sweep there adds, under the random-search law, relative to a sweep
+    over fresh ground of the grid's peak ρ*, times the stage's ‖u‖²/v_max²: ``cost.SearchModels``).
     """
 
     horizon: int
@@ -33,6 +38,7 @@ class MPCConfig:
     lookahead: bool = True
     zone_slots: int = 0
     zone_margin: float = 0.0
+    objective: str = "ergodic"
 
     def __post_init__(self):
         if self.horizon < 1:
@@ -51,6 +57,8 @@ class MPCConfig:
             raise ValueError(f"seed_every must be >= 0, got {self.seed_every}")
         if self.zone_slots < 0:
             raise ValueError(f"zone_slots must be >= 0, got {self.zone_slots}")
+        if self.objective not in MPC_OBJECTIVES:
+            raise ValueError(f"objective must be one of {', '.join(MPC_OBJECTIVES)}, got {self.objective!r}")
         if self.zone_slots and not self.zone_margin > 0:
             raise ValueError(f"zone_margin must be > 0 with zone slots, got {self.zone_margin}")
 

@@ -398,3 +398,175 @@ def cost_window(ledger, hole: int, half_cells: tuple[int, int], models: LocalMod
                       c=np.clip(fftconvolve(s, models.kernel_c, mode="valid"), -1.0, 1.0),
                       W=np.maximum(fftconvolve(w, models.kernel_w, mode="valid"), 0.0), inside=inside[core])
 
+
+
+# -- the POS objective ([mpc] objective = "pos") -------------------------------------------------------
+@njit(cache=True, nogil=True)
+def _search_models(m, pts, lx, ly, res, nx, ny, wx, wy, inv_c, norm_c, inv_w, norm_w, a, value_scale,
+                   w_scale, out):
+    """Kernel of SearchModels: per point x, over the cells c within the deposit window, with
+    m_c = ρ*_c·q_c and f_c = N(x_c − x; Σ^R), the exact detection of one sweep of area ``a`` at x,
+    G(x) = Σ_c m_c (1 − e^{−a f_c})·dA, as −value_scale·G with its gradient and Hessian in x, and
+    w_scale·Σ_c m_c N(x_c − x; Σ^R/2)·dA with its derivatives (the overlap weight)."""
+    n_pts = pts.shape[0]
+    area = res * res
+    inv_area = 1.0 / area
+    ac, bc, dc = inv_c[0, 0], inv_c[0, 1], inv_c[1, 1]
+    aw, bw, dw = inv_w[0, 0], inv_w[0, 1], inv_w[1, 1]
+    for n in range(n_pts):
+        px, py = pts[n, 0], pts[n, 1]
+        cx = int(math.floor((px - lx) / res))
+        cy = int(math.floor((py - ly) / res))
+        s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = s8 = s9 = s10 = s11 = 0.0
+        for ix in range(cx - wx, cx + wx + 1):
+            if ix < 0 or ix >= nx:
+                continue
+            dx = lx + (ix + 0.5) * res - px
+            for iy in range(cy - wy, cy + wy + 1):
+                if iy < 0 or iy >= ny:
+                    continue
+                mc = m[ix * ny + iy]
+                if mc == 0.0:
+                    continue
+                dy = ly + (iy + 0.5) * res - py
+                gx = ac * dx + bc * dy                              # ∇_x f = f Σ⁻¹(x_c − x)
+                gy = bc * dx + dc * dy
+                n_c = norm_c * math.exp(-0.5 * (gx * dx + gy * dy))    # f·dA
+                af = a * n_c * inv_area
+                miss = math.exp(-af)
+                s0 += mc * (1.0 - miss) * area
+                k = mc * a * miss * n_c                             # m·a·e^{−af}·f·dA
+                s1 += k * gx
+                s2 += k * gy
+                h = 1.0 - af                                        # ∇²(1 − e^{−af}) = a e^{−af} f ((1 − af) g gᵀ − Σ⁻¹)
+                s3 += k * (h * gx * gx - ac)
+                s4 += k * (h * gx * gy - bc)
+                s5 += k * (h * gy * gy - dc)
+                hx = aw * dx + bw * dy
+                hy = bw * dx + dw * dy
+                k = mc * norm_w * math.exp(-0.5 * (hx * dx + hy * dy))
+                s6 += k
+                s7 += k * hx
+                s8 += k * hy
+                s9 += k * (hx * hx - aw)
+                s10 += k * (hx * hy - bw)
+                s11 += k * (hy * hy - dw)
+        out[n, 0], out[n, 1], out[n, 2] = -value_scale * s0, -value_scale * s1, -value_scale * s2
+        out[n, 3], out[n, 4], out[n, 5] = -value_scale * s3, -value_scale * s4, -value_scale * s5
+        out[n, 6], out[n, 7], out[n, 8] = w_scale * s6, w_scale * s7, w_scale * s8
+        out[n, 9], out[n, 10], out[n, 11] = w_scale * s9, w_scale * s10, w_scale * s11
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _search_cell_values(m, cells, ny, nx, wx, wy, kernel_g, kernel_w, out):
+    """[−value_scale·G, overlap weight] at the centres of ``cells`` (flat indices): Σ over the window of
+    m_c times the tabulated ``kernel_g`` (value_scale·(1 − e^{−a f})·dA) and ``kernel_w`` (w_scale·N(·; Σ^R/2)·dA)."""
+    for n in range(cells.shape[0]):
+        cx, cy = cells[n] // ny, cells[n] % ny
+        g_sum, w_sum = 0.0, 0.0
+        for i in range(-wx, wx + 1):
+            ix = cx + i
+            if ix < 0 or ix >= nx:
+                continue
+            for j in range(-wy, wy + 1):
+                iy = cy + j
+                if iy < 0 or iy >= ny:
+                    continue
+                mc = m[ix * ny + iy]
+                g_sum += mc * kernel_g[i + wx, j + wy]
+                w_sum += mc * kernel_w[i + wx, j + wy]
+        out[n, 0] = -g_sum
+        out[n, 1] = w_sum
+    return out
+
+
+class SearchModels:
+    """The POS objective's cost maps, in LocalModels' layout (``__call__`` (n, 12), ``at_cells`` and
+    ``on_discs`` (·, 2)): under the random-search law a target in cell c is still missed with
+    q_c = e^{−z_c} (the ledger's search, ``DensityLedger.search_miss``; 1 everywhere when it tracks none),
+    and new effort Δz there finds p_c·q_c·(1 − e^{−Δz}), p_c = ρ*_c·dA. One full-speed sweep (area
+    a = W·v_max, spread by the deposit kernel f at x) finds G(x) = Σ_c ρ*_c q_c (1 − e^{−a f_c})·dA, so
+
+    - the value is c̃_pos(x) = −G(x)/(a·ρ*_max) ∈ [−1, 0]: minus the detection relative to a sweep of
+      fresh ground at the grid's peak density, the ergodic c̃'s range and sign (−1 the best a deposit
+      can do) — the MPC prefers the cells where p_c·e^{−z_c} is largest;
+    - the overlap weight is W_pos(x) = (a/(2ρ*_max))·Σ_c ρ*_c q_c N(x_c − x; Σ^R/2)·dA: the NLP's overlap
+      term N(d; 0, 2Σ^R)(W_a + W_b) is then the second-order loss a²Σ_c ρ*_c q_c f_a f_b·dA/(a·ρ*_max)
+      of two sweeps on the same ground (f_a f_b = N(d; 0, 2Σ^R) N(x_c − midpoint; Σ^R/2)).
+
+    ``counts`` and ``weights`` (the ergodic look-ahead's deposit counts) are accepted and ignored: the
+    detection law has no memory to look ahead over. The NLP multiplies a stage's value by ‖u_t‖²/v_max²
+    (the sweep's area is W·‖u‖: a parked agent finds nothing); see ``TeamNLP``."""
+
+    def __init__(self, grid, mass_cov: np.ndarray, sweep_area: float):
+        if not sweep_area > 0:
+            raise ValueError(f"sweep_area must be > 0, got {sweep_area}")
+        self.grid = grid
+        self.sweep_area = float(sweep_area)
+        self.inv_c = np.linalg.inv(mass_cov)
+        self.inv_w = np.linalg.inv(0.5 * mass_cov)
+        self.norm_c = grid.cell_area / (2 * math.pi * math.sqrt(np.linalg.det(mass_cov)))
+        self.norm_w = grid.cell_area / (2 * math.pi * math.sqrt(np.linalg.det(0.5 * mass_cov)))
+        peak = float(grid.rho_star.max())
+        if not peak > 0:
+            raise ValueError("the POS objective needs a reference with positive mass")
+        self.value_scale = 1.0 / (self.sweep_area * peak)
+        self.w_scale = self.sweep_area / (2.0 * peak)
+        wx, wy = grid.window
+        ox, oy = np.meshgrid(np.arange(-wx, wx + 1) * grid.resolution, np.arange(-wy, wy + 1) * grid.resolution,
+                             indexing="ij")
+        d = np.stack([ox, oy], axis=-1)
+        kernel_c = self.norm_c * libm.exp(-0.5 * np.einsum("...i,ij,...j->...", d, self.inv_c, d))   # f·dA
+        kernel_w = self.norm_w * libm.exp(-0.5 * np.einsum("...i,ij,...j->...", d, self.inv_w, d))
+        #: the window's tabulated sums on cell centres: value_scale·(1 − e^{−a f})·dA and w_scale·N(·; Σ^R/2)·dA
+        self.kernel_g = self.value_scale * (1.0 - libm.exp(-self.sweep_area * kernel_c / grid.cell_area)) \
+            * grid.cell_area
+        self.kernel_w = self.w_scale * kernel_w
+        self._remaining = None
+
+    def remaining(self, ledger) -> np.ndarray:
+        """(cells,) m_c = ρ*_c·q_c, the density of targets not yet found (flat), made once per ledger step."""
+        key = (id(ledger), ledger.k, ledger.M)
+        if self._remaining is None or self._remaining[0] != key:
+            rs = ledger.kernel_view().rho_star
+            miss = getattr(ledger, "search_miss", lambda: None)()
+            self._remaining = (key, np.ascontiguousarray(rs if miss is None else rs * miss))
+        return self._remaining[1]
+
+    def __call__(self, ledger, points: np.ndarray, counts=None, weights=None) -> np.ndarray:
+        """(n, 12) rows [c̃_pos, its gradient (2) and Hessian (xx, xy, yy), W_pos, …] at ``points`` (n, 2)."""
+        g = self.grid
+        pts = np.ascontiguousarray(np.asarray(points, dtype=float).reshape(-1, 2))
+        out = np.empty((len(pts), 12))
+        return _search_models(self.remaining(ledger), pts, float(g.lower[0]), float(g.lower[1]),
+                              float(g.resolution), int(g.shape[0]), int(g.shape[1]), int(g.window[0]),
+                              int(g.window[1]), self.inv_c, self.norm_c, self.inv_w, self.norm_w,
+                              self.sweep_area, self.value_scale, self.w_scale, out)
+
+    def at_cells(self, ledger, cells: np.ndarray, counts=None, weights=None) -> np.ndarray:
+        """(n, 2) [c̃_pos, W_pos] at the centres of ``cells`` (flat indices)."""
+        g = self.grid
+        cells = np.ascontiguousarray(cells, dtype=np.int64)
+        return _search_cell_values(self.remaining(ledger), cells, int(g.shape[1]), int(g.shape[0]),
+                                   int(g.window[0]), int(g.window[1]), self.kernel_g, self.kernel_w,
+                                   np.empty((len(cells), 2)))
+
+    def on_discs(self, ledger, centres: np.ndarray, disc: np.ndarray, reach: float, counts=None, weights=None):
+        """As ``LocalModels.on_discs``: (count (n,), cell centres (n, D, 2), [c̃_pos, W_pos] (n, D, 2)) of the
+        cells at the offsets ``disc`` (D, 2) from each centre's cell, on the grid and within ``reach``."""
+        g = self.grid
+        centres = np.asarray(centres, dtype=float).reshape(-1, 2)
+        n, D = len(centres), len(disc)
+        cell = np.floor((centres - g.lower) / g.resolution).astype(np.int64)
+        ij = cell[:, None, :] + np.asarray(disc, dtype=np.int64)[None]                 # (n, D, 2)
+        pts = g.lower + (ij + 0.5) * g.resolution
+        ok = ((ij[..., 0] >= 0) & (ij[..., 0] < g.shape[0]) & (ij[..., 1] >= 0) & (ij[..., 1] < g.shape[1])
+              & (np.sqrt(((pts - centres[:, None]) ** 2).sum(axis=-1)) <= reach))
+        count = ok.sum(axis=1)
+        out_pts, out = np.empty((n, D, 2)), np.empty((n, D, 2))
+        for r in range(n):
+            keep = np.flatnonzero(ok[r])
+            out_pts[r, :len(keep)] = pts[r, keep]
+            out[r, :len(keep)] = self.at_cells(ledger, ij[r, keep, 0] * g.shape[1] + ij[r, keep, 1])
+        return count, out_pts, out

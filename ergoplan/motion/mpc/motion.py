@@ -15,16 +15,20 @@ import time
 import numpy as np
 
 from ... import libm
+from ...density.search import sweep_widths
 from ...options import SHAVES_BEFORE_DOUBLING
 from ..paper import PaperMotion
 from .config import MPCConfig
-from .cost import LocalModels
+from .cost import LocalModels, SearchModels
 from .nlp import TeamNLP, ZonePieces, zone_planes
 
 #: constraint violation accepted from the solver, relative to v_max (then clipped onto the limits).
 _VIOLATION_TOL = 1e-3
 #: convex zone pieces constrained per agent and stage (the nearest ones within the trust radius)
 _ZONE_SLOTS = 2
+#: The POS objective's plateau: a planned stage finding less than this share of a fresh sweep at the
+#: peak density (c̃_pos above −this) calls for the seed, as a deposit into surplus does for the ergodic one.
+_POS_PLATEAU = 0.05
 
 
 class MPCMotion:
@@ -61,11 +65,16 @@ class MPCMotion:
                              trust_radius=2.0 * sigma if trust_radius is None else float(trust_radius),
                              seed_radius=s.window, solver=solver, max_iter=int(max_iter),
                              seed_every=int(seed_every), shortcut=bool(shortcut), lookahead=bool(lookahead),
-                             **zone)
+                             objective=s.objective, **zone)
         self.fallback = PaperMotion(grid, self.v_max, law)
-        self.models = LocalModels(grid, self.mass_cov)
+        if self.cfg.objective == "pos":
+            # one full-speed sweep's area, W·v_max (the team's one deposit kernel: its W)
+            self.models = SearchModels(grid, self.mass_cov, float(sweep_widths(problem, 1)[0]) * self.v_max)
+        else:
+            self.models = LocalModels(grid, self.mass_cov)
         covs = np.linalg.inv(grid.hole_inv_cov)
         self._enclosing = np.array([grid.radius * math.sqrt(np.linalg.eigvalsh(c).max()) for c in covs])
+        self._useless = 1.0 - 1e-9 if self.cfg.objective == "ergodic" else 0.0
         self._nlp: TeamNLP | None = None
         self._nlps = nlps          # built TeamNLPs by team size, shared with motions of the same settings
         self._warm = None          # (w, lam_x, lam_g) of the last accepted solve
@@ -149,6 +158,7 @@ class MPCMotion:
                "mpc_transit_steps": self.transit_steps, "mpc_guess_shifted": self.guesses[0],
                "mpc_guess_best_step": self.guesses[1], "mpc_guess_seed": self.guesses[2],
                "mpc_clipped": self.clipped, "mpc_horizon": self.cfg.horizon, "mpc_solver": self.cfg.solver,
+               "mpc_objective": self.cfg.objective,
                "mpc_statuses": dict(self.statuses),
                # "compiled" or "loaded" (from the cache), or "interpreted: <why>"; None: no solve built
                "mpc_jit": None if self._nlp is None else self._nlp.jit}
@@ -217,6 +227,8 @@ class MPCMotion:
 
         def add(w, lx, lg):
             planes = None
+            if self.cfg.objective == "pos":
+                w = self._coast(nlp, x0, w)
             if self.zones is not None:
                 w = self._free_guess(nlp, x0, w)
             _, x = nlp.decode(w)
@@ -233,7 +245,8 @@ class MPCMotion:
             models = add(*nlp.shift(*self._warm))
             self._since_seed += 1
             every = self.cfg.seed_every
-            seed = models[:, 0].max() > 0.0 or bool(every and self._since_seed >= every)
+            plateau = -_POS_PLATEAU if self.cfg.objective == "pos" else 0.0
+            seed = models[:, 0].max() > plateau or bool(every and self._since_seed >= every)
         add(nlp.encode(*self._best_step(ledger, x0, in_hole, target, counts[0], weights)), *zeros)
         if seed:
             self._since_seed = 0
@@ -242,6 +255,22 @@ class MPCMotion:
         best = int(np.argmin(scores))
         self.guesses[best if self._warm is not None and self._warm_target == target else best + 1] += 1
         return candidates[best]
+
+    def _coast(self, nlp: TeamNLP, x0: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """The guess ``w`` with every stage that holds its position (after a first move) carrying on at
+        the previous stage's velocity, within the domain: for the POS objective, under which a resting
+        stage sweeps nothing and, its cost having no gradient at u = 0, would never leave its rest."""
+        u, x = nlp.decode(w)
+        g = self.grid
+        still = np.linalg.norm(u, axis=2) <= 1e-9 * self.v_max
+        if not still[1:].any():
+            return w
+        x, u = x.copy(), u.copy()
+        for t in range(1, len(x)):
+            held = np.flatnonzero(still[t])
+            x[t, held] = np.minimum(np.maximum(x[t - 1, held] + u[t - 1, held], g.lower), g.upper)
+            u[t] = x[t] - x[t - 1]
+        return nlp.encode(u, x)
 
     def _free_guess(self, nlp: TeamNLP, x0: np.ndarray, w: np.ndarray) -> np.ndarray:
         """The guess ``w`` with each stage's step shortened to just before the zones (stage by stage,
@@ -278,6 +307,8 @@ class MPCMotion:
                 P = np.concatenate([x0[j][None], pts[r, :m]])
                 score = np.concatenate([[here[r, 0]], vals[r, :m, 0]])
                 W = np.concatenate([[here[r, 6]], vals[r, :m, 1]])
+                if self.cfg.objective == "pos":            # the stage's detection times ‖u‖²/v_max², as in the NLP
+                    score *= ((P - x0[j]) ** 2).sum(axis=1) / self.v_max ** 2
                 for p, Wp in chosen:
                     dd = P - p
                     score += n2_0 * libm.exp(-0.5 * np.einsum("pi,ij,pj->p", dd, n2_inv, dd)) * (W + Wp)
@@ -344,7 +375,7 @@ class MPCMotion:
             n = np.ceil(np.linalg.norm(pts - x0[j], axis=1) / self.v_max - 1e-9)
             travel = 0.0 if in_hole[j] else 1.0
             score = np.where(n >= H, H * travel + 2.0 * (n - H), n * travel + (H - n) * per_step)
-            score[per_step >= 1.0 - 1e-9] = np.inf      # c̃ = 1: no ρ* within reach of the deposit
+            score[per_step >= self._useless] = np.inf    # no ρ* within reach of the deposit (c̃ = 1; c̃_pos = 0)
             i = int(np.argmin(score))
             if np.isinf(score[i]):
                 tgt, stay = (x0[j] if in_hole[j] else self.grid.means[target - 1]), 0

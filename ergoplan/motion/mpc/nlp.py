@@ -111,7 +111,10 @@ class TeamNLP:
                 m = models[:, t * N + j]
                 d = x[:, j] - m[12:14]
                 tr.append(ca.dot(d, d))                                          # ‖x − x̄‖² ≤ Δ²
-                J += ca.fmin(ca.fmax(quad(m, 0, d), -1.0), 1.0)                 # c̃(x_a)
+                c = ca.fmin(ca.fmax(quad(m, 0, d), -1.0), 1.0)                   # c̃(x_a)
+                # the POS objective: a stage's sweep has area W·‖u‖, so its detection is c̃_pos (a
+                # full-speed sweep's) times ‖u‖²/v_max² — exact at full speed, nothing at rest
+                J += c * ca.sumsqr(u[:, j]) / v2 if cfg.objective == "pos" else c
                 Ws.append(ca.fmax(quad(m, 6, d), 0.0))                           # W(x_a) ≥ 0
                 pts.append(x[:, j])
             g.append(ca.vertcat(*tr))

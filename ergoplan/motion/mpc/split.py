@@ -110,6 +110,7 @@ class SplitMPCMotion:
                 statuses[k] = statuses.get(k, 0) + v
         out["mpc_statuses"] = statuses
         out["mpc_horizon"], out["mpc_solver"] = parts[0]["horizon"], parts[0]["solver"]
+        out["mpc_objective"] = parts[0]["objective"]
         # the interpreter's reason if any group's NLP ran interpreted, else how the first built one ran
         jits = [p["jit"] for p in parts if p["jit"] is not None]
         out["mpc_jit"] = next((j for j in jits if j.startswith("interpreted")), jits[0] if jits else None)
@@ -120,22 +121,28 @@ def _figures(m: MPCMotion) -> dict:
     """One group's MPC figures, as plain values (they travel from a worker)."""
     return {**{name: getattr(m, name) for name in _COUNTS}, "solve_ms": list(m.solve_ms),
             "statuses": dict(m.statuses), "horizon": m.cfg.horizon, "solver": m.cfg.solver,
+            "objective": m.cfg.objective,
             "jit": None if m._nlp is None else m._nlp.jit}
 
 
 # ---------------------------------------------------------------------------------------------
 class _LedgerView:
-    """What ``MPCMotion`` reads of the ledger, in a worker: k, M (as sent), n_agents, grid and
-    ``kernel_view()``, whose S is the parent's, shared (``DensityLedger.share_deposits``)."""
+    """What ``MPCMotion`` reads of the ledger, in a worker: k, M (as sent), n_agents, grid,
+    ``kernel_view()``, whose S is the parent's, shared (``DensityLedger.share_deposits``), and
+    ``search_miss()``, the parent's search q_c, shared likewise (the POS objective)."""
 
     def __init__(self, ledger):
         self.grid, self.n_agents = ledger.grid, ledger.n_agents
         view = ledger.kernel_view()
         self._S, self._rs = view.S, view.rho_star
+        self._miss = ledger.search_miss() if hasattr(ledger, "search_miss") else None
         self.k, self.M = ledger.k, ledger.M
 
     def kernel_view(self) -> KernelView:
         return KernelView(self._S, self._rs, self.M)
+
+    def search_miss(self):
+        return self._miss
 
 
 class _Workers:
