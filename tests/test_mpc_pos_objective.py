@@ -229,3 +229,33 @@ def test_split_workers_read_the_parent_s_search(tiny_problem):
                      motion_options={"workers": w}) for w in (1, 2)]
     assert runs[1].extra["mpc_objective"] == "pos"
     np.testing.assert_array_equal(runs[0].positions, runs[1].positions)
+
+
+def test_shared_deposits_share_the_search_s_miss_probabilities_with_a_forked_process():
+    # the oracle: an unshared ledger given the same deposits; the child reads q_c after the parent sweeps
+    import multiprocessing as mp
+
+    grid = Grid.from_problem(problem_from_dict(doc(), "tiny"))
+    ledger, plain = DensityLedger(grid, 1), DensityLedger(grid, 1)
+    for led in (ledger, plain):
+        led.track_search([2.0])
+        led.deposit(np.array([[12.0, 18.0]]))
+    ledger.share_deposits()
+    assert np.array_equal(ledger.search_miss(), plain.search_miss())
+    assert ledger.copy().search_miss() is None        # a look-ahead copy keeps no search
+    ctx = mp.get_context("fork")
+    mine, theirs = ctx.Pipe()
+
+    def child(conn):
+        conn.recv()                                   # the parent has swept again
+        conn.send(ledger.search_miss().copy())
+
+    proc = ctx.Process(target=child, args=(theirs,))
+    proc.start()
+    for led in (ledger, plain):
+        led.deposit(np.array([[13.5, 18.0]]))
+    mine.send("go")
+    seen = mine.recv()
+    proc.join(timeout=30)
+    assert np.array_equal(seen, plain.search_miss()) and seen.min() < 1.0
+    assert ledger.search.POS(2).tolist() == plain.search.POS(2).tolist()

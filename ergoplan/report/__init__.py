@@ -255,7 +255,8 @@ def title_page(problem: Problem, grid: Grid, plan: ReportPlan, results, *, comma
                  else f"run.steps = {problem.run.steps}") + "); "
              f"team N = {plan.team}",
              f"mpc       horizon {problem.mpc.horizon}, separation {problem.mpc.separation:g}, "
-             f"control weight {problem.mpc.control_weight:g}",
+             f"control weight {problem.mpc.control_weight:g}"
+             + ("" if problem.mpc.objective == "ergodic" else f", objective {problem.mpc.objective}"),
              f"smc       {problem.smc.modes} modes per axis"]
     grid_lines = [f"cells     {nx} x {ny} = {nx * ny:,}, resolution {grid.resolution:g}",
                   f"domain    {list(map(float, grid.lower))} .. {list(map(float, grid.upper))}",
