@@ -5,47 +5,20 @@ within ⌈4σ/res + ½⌉ cells of the cell holding p, of unit mass on the grid;
 problem.json names. Prints the largest |ΔV_k| per folder; exit 1 if one exceeds 1e-9.
 
     PYTHONPATH=. .venv/bin/python examples/replay_mixed_V.py out/run1 [out/run2 ...]
+
+The recomputation is the test suite's own oracle (``tests/test_mixed_team.py replay_V``), written from the
+discretisation alone (numpy, no ergoplan code).
 """
 from __future__ import annotations
 
 import json
-import math
 import sys
 from pathlib import Path
 
 import numpy as np
 
-
-def replay_V(rho_star, lower, res, positions, airborne, covs) -> np.ndarray:
-    nx, ny = rho_star.shape
-    dA = res * res
-    xs = lower[0] + (np.arange(nx) + 0.5) * res
-    ys = lower[1] + (np.arange(ny) + 0.5) * res
-    kernels = []
-    for c in covs:
-        c = np.asarray(c, dtype=float)
-        w = [int(min(math.ceil(4.0 * math.sqrt(c[a, a]) / res + 0.5), (nx, ny)[a])) for a in (0, 1)]
-        kernels.append((np.linalg.inv(c), w))
-    S = np.zeros((nx, ny))
-    M = 0
-    out = np.empty(len(positions))
-    for k in range(len(positions)):
-        for j, (px, py) in enumerate(positions[k]):
-            if not airborne[k, j]:
-                continue
-            inv, (wx, wy) = kernels[j]
-            cx = min(max(int(np.floor((px - lower[0]) / res)), 0), nx - 1)
-            cy = min(max(int(np.floor((py - lower[1]) / res)), 0), ny - 1)
-            ix = slice(max(cx - wx, 0), min(cx + wx, nx - 1) + 1)
-            iy = slice(max(cy - wy, 0), min(cy + wy, ny - 1) + 1)
-            dx = xs[ix][:, None] - px
-            dy = ys[iy][None, :] - py
-            q = inv[0, 0] * dx * dx + (inv[0, 1] + inv[1, 0]) * dx * dy + inv[1, 1] * dy * dy
-            f = np.exp(-0.5 * (q - q.min()))
-            S[ix, iy] += f / (f.sum() * dA)
-            M += 1
-        out[k] = np.abs(S / M - rho_star).sum() * dA
-    return out
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
+from test_mixed_team import replay_V  # noqa: E402  (the suite's independent oracle)
 
 
 def main(folders) -> int:

@@ -12,6 +12,7 @@ import pytest
 from ergoplan.cli import main
 from ergoplan.problem import parse_problem
 from ergoplan.sim import simulate
+from test_mixed_team import replay_V
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -67,34 +68,6 @@ def test_one_agent_one_hole_return_starts_on_the_right_step():
     assert s["sorties"][0]["airborne_minutes"] == pytest.approx((first["land"] - first["takeoff"]) * 2 / 60)
 
 
-def _replay_V(grid, positions, airborne):
-    """V_k from scratch: numpy deposits (the grid's windowed Gaussian kernel of unit mass) of the airborne
-    agents only, divided by the number of deposits made."""
-    nx, ny = grid.shape
-    xs, ys = grid.centres()
-    inv = grid.mass_inv_cov
-    wx, wy = grid.window
-    S = np.zeros((nx, ny))
-    M = 0
-    out = []
-    for k in range(len(positions)):
-        for j, (px, py) in enumerate(positions[k]):
-            if not airborne[k, j]:
-                continue
-            cx = min(max(int(np.floor((px - grid.lower[0]) / grid.resolution)), 0), nx - 1)
-            cy = min(max(int(np.floor((py - grid.lower[1]) / grid.resolution)), 0), ny - 1)
-            ix = slice(max(cx - wx, 0), min(cx + wx, nx - 1) + 1)
-            iy = slice(max(cy - wy, 0), min(cy + wy, ny - 1) + 1)
-            dx = xs[ix][:, None] - px
-            dy = ys[iy][None, :] - py
-            q = inv[0, 0] * dx * dx + (inv[0, 1] + inv[1, 0]) * dx * dy + inv[1, 1] * dy * dy
-            f = np.exp(-0.5 * (q - q.min()))
-            S[ix, iy] += f / (f.sum() * grid.cell_area)
-            M += 1
-        out.append(np.abs(S / M - grid.rho_star).sum() * grid.cell_area)
-    return np.array(out)
-
-
 @pytest.mark.parametrize("split", [False, True])
 def test_ledger_normalises_by_the_deposits_made(split):
     from ergoplan.density import Grid
@@ -103,7 +76,8 @@ def test_ledger_normalises_by_the_deposits_made(split):
     t = simulate(p, schedule="greedy", motion="paper", split=split)
     airborne = t.agent_phase != 3
     assert (~airborne).any()                           # some steps on the ground
-    V = _replay_V(Grid.from_problem(p), t.positions, airborne)
+    g = Grid.from_problem(p)
+    V = replay_V(g.rho_star, g.lower, g.resolution, t.positions, airborne, [p.agents.mass_cov] * t.agents)
     np.testing.assert_allclose(t.V, V, rtol=0, atol=1e-9)
 
 
