@@ -42,6 +42,7 @@ class PlannedSchedule:
         self._visit_start_masses: np.ndarray | None = None   # region team-step masses at the last departure
         self._previous = 0                        # hole the current visit came from (0: the starts)
         self._continuations: Continuations | None = None
+        self.sortie_choices: list[list] = []      # with sorties: [step, "resume" | "on"] at each return
 
     @classmethod
     def from_problem(cls, problem, grid, n_agents: int, steps: int, mode: str = "theorem1",
@@ -98,14 +99,42 @@ class PlannedSchedule:
             return None
         return self._depart(k, ledger, tracker, next_departure(self.tour, tracker.target, tracker.cycle))
 
+    def use_sorties(self, state) -> None:
+        """The run's sortie state: the plan's model then runs on the team's forecast airborne clock."""
+        self.planner.use_sorties(state)
+
     def sortie_return(self, k: int, ledger, tracker) -> Departure | None:
         """Sorties: the team turns for home at step k (its airborne time is what the return needs). A visit
-        under way ends there as a departure would: the model is calibrated on it and the rest of the plan
-        re-solved from the measured state, and the team takes off again for the plan's next hole
-        (None: a team still in transit resumes its transit)."""
+        under way ends there as a departure would: the model is calibrated on it, and the rest of the plan
+        is re-solved from the measured state for both ways the next sortie can begin — back to the hole
+        just left (its visit resumed) or on to the tour's next hole —, each on the forecast airborne clock
+        with the way out from the landing points as the first transit (``Planner._clock``); the team takes
+        off for the one of lower model score (ties: on), or with the look-ahead active the one of lower
+        simulated Σ V_k (``LookAhead.choose_after_return``). Returns that hole's Departure, or None to resume the hole left
+        (and a team still in transit resumes its transit)."""
         if not tracker.all_arrived or len(self.tour) == 1:
             return None
-        return self._depart(k, ledger, tracker, next_departure(self.tour, tracker.target, tracker.cycle))
+        hole = tracker.target
+        on = next_departure(self.tour, hole, tracker.cycle)
+        i = self.tour.index(hole)
+        self._observe(k, ledger, tracker, hole)
+        t0 = time.perf_counter()
+        on_out = self.planner.replan(k, ledger, self.tour[i + 1:] + self.tour[:i + 1], 0, self.plan, after_return=True)
+        again_out = self.planner.replan(k, ledger, self.tour[i:] + self.tour[:i], 0, self.plan, after_return=True)
+        self.replan_seconds += time.perf_counter() - t0
+        self.replans += 1
+        if self.look_ahead.active:   # by simulation, as every other choice of the look-ahead
+            resume = self.look_ahead.choose_after_return(self._continuations, on)
+        else:
+            resume = again_out.score < on_out.score
+        self.sortie_choices.append([int(k), "resume" if resume else "on"])
+        out = again_out if resume else on_out
+        if out.decoded is None or not out.decoded.feasible:
+            self.infeasible_replans += 1
+            out = self.plan if resume else _shifted(self.plan)
+        self.plan = out
+        self._previous = 0   # the next visit's transit is from the landing point
+        return None if resume else on
 
     def stay(self, k: int, ledger, tracker) -> Stay:
         """How long ``decide`` is sure to stay from step k (see ``Stay``): while the team is arriving,
@@ -123,17 +152,21 @@ class PlannedSchedule:
             steps = max(steps, tracker.steps_until_theorem1(k))
         return Stay(steps)
 
+    def _observe(self, k: int, ledger, tracker, hole: int) -> None:
+        """Calibrate the model on the visit to ``hole`` that ends at step k."""
+        Z = ledger.region_team_steps()
+        self.planner.calibration.observe(hole, self._previous, tracker.transit_steps(k), tracker.dwell_steps(k),
+                                         Z - self._visit_start_masses)
+        self._previous = hole
+        self._visit_start_masses = Z
+
     def _depart(self, k: int, ledger, tracker, leave: Departure) -> Departure:
         """Leave now as ``leave`` says: calibrate on the visit just made, then re-plan the rest from the
         measured state (the previous plan less its first visit when the re-plan finds nothing)."""
         hole = tracker.target
-        Z = ledger.region_team_steps()
-        self.planner.calibration.observe(hole, self._previous, tracker.transit_steps(k), tracker.dwell_steps(k),
-                                         Z - self._visit_start_masses)
+        self._observe(k, ledger, tracker, hole)
         j = self.tour.index(leave.hole)
         rotated = self.tour[j:] + self.tour[:j]
-        self._previous = hole
-        self._visit_start_masses = Z
         t0 = time.perf_counter()
         out = self.planner.replan(k, ledger, rotated, hole, self.plan)
         self.replan_seconds += time.perf_counter() - t0
@@ -180,6 +213,7 @@ class PlannedSchedule:
             "plan_replan_seconds": self.replan_seconds,
             "plan_infeasible_replans": self.infeasible_replans,
             "plan_calibration": self.planner.calibration.to_json(),
+            **({"plan_sortie_choices": self.sortie_choices} if self.sortie_choices else {}),
             **self.look_ahead.stats(),
         }
 

@@ -321,6 +321,26 @@ class LookAhead:
         self.choices.append(best.label)
         self.seconds += time.perf_counter() - t0
 
+    def choose_after_return(self, continuations: Continuations, on: Departure) -> bool:
+        """Sorties: the team turns for home now. Simulate the next sortie begun at the hole just left and
+        at ``on`` (the tour's next hole), each continued by the incumbent (the returns after it resume
+        their hole, as in every simulation); True when resuming is lower (ties: on)."""
+        t0 = time.perf_counter()
+        values = self._evaluate([functools.partial(self._simulate_return, continuations, leave)
+                                 for leave in (on, None)])
+        resume = values[1] < values[0]
+        self.predicted.append(min(values))
+        self.choices.append("sortie: resume" if resume else "sortie: on")
+        self.seconds += time.perf_counter() - t0
+        return resume
+
+    def _simulate_return(self, continuations: Continuations, leave: Departure | None) -> tuple[float, int]:
+        """Σ_{k=0..K} V_k of a clone of the run whose team, turning for home now, takes off for ``leave``
+        (None: the hole it leaves), continued by the incumbent."""
+        mission = self.mission.clone()
+        mission.sorties.schedule = _ReturnTo(leave)
+        return run_to_horizon(mission, _ReturnTo(None), continuations.decider(self.incumbent), self.horizon)
+
     def departure(self, k: int, ledger, tracker, continuations: Continuations, planned_dwell: float,
                   plan_dwells) -> Departure | None:
         """At step k of a visit the team has completed arriving at: the chosen decider's answer, choosing
@@ -349,3 +369,22 @@ class LookAhead:
             "plan_rollout_verify_error": self.verify_error if self.settings.rollout_verify else None,
             "plan_rollout_choices": self.choices,
         }
+
+
+class _ReturnTo:
+    """A clone's sortie hook: the first return takes off for ``leave`` (None: the hole left), later ones
+    resume their hole. With ``leave`` None also the decider of the visit the return ends: it never leaves
+    (the return does)."""
+
+    def __init__(self, leave: Departure | None):
+        self.leave = leave
+
+    def decide(self, k: int, ledger, tracker) -> None:
+        return None
+
+    def stay(self, k: int, ledger, tracker) -> Stay:
+        return Stay(0)
+
+    def sortie_return(self, k: int, ledger, tracker) -> Departure | None:
+        leave, self.leave = self.leave, None
+        return leave

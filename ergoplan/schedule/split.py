@@ -333,6 +333,7 @@ class PlannedSplitSchedule:
     name = "planned"
     split = True
     agent_class: np.ndarray | None = None   # (N,) each agent's class (agents reaching the same holes)
+    sorties = None                          # the run's SortieState (``use_sorties``), with agents.endurance
     floater_class: list[int] = []           # each floater's class: only its agents carry its moves
 
     def __init__(self, grid, n_agents: int, steps: int, v_max, mass_cov, mode: str = "theorem1", *,
@@ -373,13 +374,26 @@ class PlannedSplitSchedule:
     def attach(self, mission) -> None:
         self.look_ahead.attach(mission, bool(self.floaters))
 
-    def allocation(self, Z: np.ndarray, k: int, T: int | None = None) -> np.ndarray:
+    def use_sorties(self, state) -> None:
+        """The run's sortie state (``sim.sorties.SortieState``): the allocation then sees who is in the air when."""
+        self.sorties = state
+
+    def allocation(self, Z: np.ndarray, k: int, T: int | None = None, M: float | None = None) -> np.ndarray:
         """r (m,): the allocation QP at step k for the deposits ``Z`` each hole holds, over ``T`` steps
-        (default the window T = max(window, window_fraction·k), at most what is left of the horizon)."""
+        (default the window T = max(window, window_fraction·k), at most what is left of the horizon).
+
+        With sorties the window's agent-time is the forecast one (``SortieState.forecast``): each agent
+        deposits only while airborne, and its ways out and home deposit outside the holes, so an agent in a
+        hole adds η_i per step over the mean of its airborne steps less those legs, and the deposit count
+        at the window's end is the ``M`` made so far plus every agent's forecast airborne steps."""
         if T is None:
             T = min(max(self.window, int(self.window_fraction * k)), self.K - k)
         T = max(1, int(T))
-        return self.qp.solve(Z, T, self.N * (k + T + 1))
+        if self.sorties is None:
+            return self.qp.solve(Z, T, self.N * (k + T + 1))
+        air, over = self.sorties.forecast(k, k + T)
+        M = self.N * (k + 1) if M is None else float(M)
+        return self.qp.solve(Z, max(float(np.mean(air - over)), 1.0), M + float(air.sum()))
 
     def first_hole(self, ledger, positions: np.ndarray) -> np.ndarray:
         from scipy.optimize import linear_sum_assignment
@@ -389,7 +403,7 @@ class PlannedSplitSchedule:
             rows, self.agent_class, counts = np.unique(reach, axis=0, return_inverse=True, return_counts=True)
             self.agent_class = np.asarray(self.agent_class, dtype=np.int64).ravel()
             self.qp = AllocationQP(self.qp.t, self.qp.eta, self.N, classes=(rows, counts))
-        r = self.allocation(ledger.hole_masses() * ledger.M, 0, T=self.K)
+        r = self.allocation(ledger.hole_masses() * ledger.M, 0, T=self.K, M=ledger.M)
         self.base = np.zeros(self.grid.n_holes, dtype=np.int64)
         self.floaters, self.floater_class = [], []
         holes = np.empty(self.N, dtype=np.int64)
@@ -450,7 +464,7 @@ class PlannedSplitSchedule:
             return {}
         self._events, self._last = event, k
         Z = ledger.hole_masses() * ledger.M            # deposits each hole holds
-        r = self.allocation(Z, k)
+        r = self.allocation(Z, k, M=ledger.M)
         m = self.grid.n_holes
         have = np.bincount(targets, minlength=m + 1)[1:].astype(float)
         surplus = Z - self.grid.hole_target * ledger.M   # deposits over each hole's share of ρ*

@@ -70,6 +70,9 @@ class Mission:
             from .sorties import make_state
             sorties = make_state(problem, grid, n_agents, steps if steps is not None else problem.run.steps, split)
             sorties.schedule = sched
+            hook = getattr(sched, "use_sorties", None)
+            if hook is not None:   # the planners forecast who is in the air when
+                hook(sorties)
         mission = cls(ledger, mover, tracker, pos, 0, V0, V0, sched is not None, zones=zones, guide=guide,
                       sorties=sorties)
         if sched is not None:

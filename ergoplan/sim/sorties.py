@@ -52,6 +52,7 @@ class SortiePlan:
         self.pull = self.zones is not None and self.zones.nogo is not None and self.zones.raster_blocked is None
         self._check_land()
         self.need = self._useful_steps()
+        self.leg = self._leg_steps()
 
     # -- checks ----------------------------------------------------------------------------------
     def _check_land(self) -> None:
@@ -85,6 +86,17 @@ class SortiePlan:
                                    f"to reach the nearest hole ({d:.6g} away), deposit there and return: it would "
                                    f"need at least {minutes:.4g} minutes")
         return need
+
+    def _leg_steps(self) -> np.ndarray:
+        """(N,) the steps of one leg between each landing point and the holes (the free path's length to
+        each hole at the agent's own v_max, weighted by the holes' shares of ρ*): a sortie's way out, and
+        its way home, as the planners' forecast counts them (``SortieState.forecast``)."""
+        from_land, _ = self.grid.transit_lengths(self.land)
+        t = np.asarray(self.grid.hole_target, dtype=float)
+        d = np.where(np.isfinite(from_land), from_land, np.nan)
+        w = np.where(np.isfinite(from_land), t[None, :], 0.0)
+        mean = np.nansum(d * w, axis=1) / np.maximum(w.sum(axis=1), 1e-300)
+        return np.ceil(mean / self.vs - 1e-9)
 
     # -- the return walk -------------------------------------------------------------------------
     def walk_home(self, j: int, p) -> np.ndarray:
@@ -167,6 +179,54 @@ class SortieState:
     def phases(self, in_hole) -> np.ndarray:
         """(N,) agent_phase codes: 0/1 (``in_hole``) in flight, 2 returning, 3 on the ground."""
         return np.where(self.mode == FLY, np.asarray(in_hole, dtype=np.int8), self.mode).astype(np.int8)
+
+    # -- the forecast the planners read ----------------------------------------------------------
+    def forecast(self, k: int, end: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(airborne (N,), overhead (N,)): each agent's forecast deposits over the steps k+1 … ``end``
+        (default the horizon K), and how many of them the ways out and home take, from the
+        sortie state at step k. The current sortie lands at its takeoff + B (at K at the latest; a return
+        under way when its walk ends), the agent stays G on the ground and takes off again while a useful
+        sortie fits, each sortie at most B long; a whole team lands and takes off together (its shortest
+        budget, its longest turnaround). Each sortie still to fly costs a leg out and a leg home
+        (``SortiePlan.leg``), the current one its leg home (what is left of it, when returning). Steps."""
+        plan = self.plan
+        K = plan.K
+        end = K if end is None else min(int(end), K)
+        n = plan.n
+        B, G, need, leg = plan.budget, plan.ground, plan.need, plan.leg
+        if self.team:
+            B, G, need = (np.full(n, B.min()), np.full(n, G.max()), np.full(n, need.max()))
+        air, over = np.zeros(n), np.zeros(n)
+        for j in range(n):
+            def window(first: int, last: int) -> float:   # the steps first … last inside k+1 … end
+                return float(max(0, min(last, end) - max(first, k + 1) + 1))
+            if self.mode[j] == FLY:
+                land = min(int(self.takeoff[j] + B[j]), K)
+                air[j] += window(k + 1, land - 1)
+                over[j] += min(float(leg[j]), window(k + 1, land - 1))
+            elif self.mode[j] == RETURN:
+                wps, i, _ = self.legs[j]
+                land = k + len(wps) - i
+                air[j] += window(k + 1, land - 1)
+                over[j] += window(k + 1, land - 1)
+            else:
+                land = int(self.landed[j])
+            t = max(land + int(G[j]), k)
+            while K - t >= need[j] and t < end:
+                land = min(t + int(B[j]), K)
+                fly = window(t, land - 1)   # a sortie deposits from its takeoff to the step before landing
+                air[j] += fly
+                over[j] += min(2.0 * float(leg[j]), fly)
+                t = land + int(G[j])
+        return air, over
+
+    def left_in_sortie(self, k: int) -> np.ndarray:
+        """(N,) the steps after k each agent's current sortie has before its forecast way home (0 for an
+        agent not flying): the landing at takeoff + B (a team: its shortest budget) less a leg (steps)."""
+        plan = self.plan
+        B = np.full(plan.n, plan.budget.min()) if self.team else plan.budget
+        land = np.minimum(self.takeoff + B, plan.K)
+        return np.where(self.mode == FLY, np.maximum(land - 1 - k - plan.leg, 0.0), 0.0)
 
     # -- the return rule -----------------------------------------------------------------------
     def _due(self, j: int, k: int, p) -> bool:

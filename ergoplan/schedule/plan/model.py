@@ -46,6 +46,8 @@ class PlanInputs:
     ``theorem1``: enforce eq. 9 on every visit (``mode="theorem1"``) or not (``"free"``).
     ``margin``: Theorem 1 is imposed as h′ ≥ bound + margin (steps). ``dwell_min``: least dwell (steps).
     ``first_dwell_min``: least dwell of the first visit (e.g. the steps already spent), steps.
+    ``first_dwell_max``: most dwell of the first visit when more visits follow (with sorties: what the
+    current sortie leaves for the hole before its way home, ``Planner._clock``), steps; inf: none.
     ``slope``, ``floor`` (m,): the in-hole error model. A hole's error is
     max(t_i(k+1) − Z_i, floor_i·t_i(k+1) + slope_i·(Z_i − t_i(k+1))) (team-step units): the deficit
     below the target, and above it a branch of slope σ_i ≤ 1 through the error floor β_i·t_i at the
@@ -71,6 +73,7 @@ class PlanInputs:
     margin: float = 1.0
     dwell_min: float = 1.0
     first_dwell_min: float = 1.0
+    first_dwell_max: float = math.inf
     slope: np.ndarray | None = None
     floor: np.ndarray | None = None
     overfill_share: float = 0.05

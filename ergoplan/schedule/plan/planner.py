@@ -107,14 +107,57 @@ class Planner:
                                        self.settings.eta_prior_weight, geometry)
         self.solver: PlanSolver | None = None
         self.solve_seconds = 0.0
+        self.sorties = None   # with agents.endurance: the SortieState whose forecast sets the model's clock
+
+    def use_sorties(self, state) -> None:
+        """The run's sortie state (``sim.sorties.SortieState``): every plan from then on is on its forecast."""
+        self.sorties = state
+
+    def _clock(self, k0: int, Z0: np.ndarray, after_return: bool = False) -> tuple[int, np.ndarray, int, float]:
+        """(k0, Z0, horizon, first_dwell_max) of the model at the measured step ``k0``. Without sorties the
+        mission's own (and no most dwell).
+
+        With sorties the model runs on the team's airborne clock: on the ground the team deposits nothing
+        and ρ_k holds, so the model's step is a team deposit (Σ_r Z_r = M/N = its k+1), and the horizon is
+        the forecast airborne steps (``SortieState.forecast``: the current sortie, then one after each
+        turnaround while a useful one fits). The forecast ways out to the holes and home deposit outside
+        them: they are counted in Ω_1 at once (Z_Ω1 and k0 both raised by their steps), so the visits the
+        plan places share only the time in the air that is left for the holes. The first visit ends by the
+        current sortie's way home: its dwell is at most what the sortie leaves after its transit.
+        ``after_return``: the team turns for home at k0 and the plan begins with the next sortie — its way
+        out is the first visit's transit (not a leg of the forecast), and the first visit has that sortie."""
+        if self.sorties is None and getattr(self.problem, "sorties", None) is None:
+            return int(k0), Z0, self.steps, math.inf
+        if self.sorties is None:   # ``ergoplan plan``: the forecast from a mission's step 0
+            from ...sim.sorties import make_state
+            self.sorties = make_state(self.problem, self.grid, self.n_agents, self.steps, split=False)
+        air, over = self.sorties.forecast(int(k0))
+        leg = float(np.mean(self.sorties.plan.leg))
+        if after_return:   # the next sortie's way out is the first transit (none when no sortie fits)
+            over = np.maximum(over - leg, 0.0)
+        O = int(round(float(np.mean(over))))
+        U = int(round(float(np.mean(air)))) - O
+        Z = np.array(Z0, dtype=float)
+        Z[0] += O
+        k = int(round(float(Z.sum()))) - 1
+        # the members of a team land a few steps apart, so M/N may be fractional: Ω_1 takes the fraction
+        # (less than a team step) that keeps the balance Σ_r Z_r = k + 1 exact
+        Z[0] = max(Z[0] + (k + 1) - float(Z.sum()), 0.0)
+        if after_return:   # the next sortie, less its way home
+            B = self.sorties.plan.budget.min()
+            return k, Z, k + max(U, 0), float(B - 1 - leg)
+        return k, Z, k + max(U, 0), float(np.mean(self.sorties.left_in_sortie(int(k0))))
 
     def inputs(self, k0: int, Z0: np.ndarray, tour: tuple[int, ...], transit_first: float, leaving: int,
-               first_dwell_min: float = 1.0) -> PlanInputs:
+               first_dwell_min: float = 1.0, after_return: bool = False) -> PlanInputs:
         c = self.calibration
-        return PlanInputs(targets=self.targets, Z0=Z0, k0=int(k0), horizon=self.steps, tour=tuple(tour),
+        k0, Z0, horizon, most = self._clock(k0, Z0, after_return)
+        if math.isfinite(most):   # the sortie's time left, less the first transit; not below the least dwell
+            most = max(most - float(transit_first), float(first_dwell_min))
+        return PlanInputs(targets=self.targets, Z0=Z0, k0=int(k0), horizon=horizon, tour=tuple(tour),
                           transit_first=float(transit_first), transit=c.transit, leaving=int(leaving),
                           eta=c.eta, zeta=c.zeta, theorem1=self.mode == "theorem1",
-                          margin=self.settings.margin, first_dwell_min=first_dwell_min,
+                          margin=self.settings.margin, first_dwell_min=first_dwell_min, first_dwell_max=most,
                           overfill_share=self.settings.overfill_share,
                           overfill_weight=self.settings.overfill_weight)
 
@@ -187,13 +230,20 @@ class Planner:
         self.solve_seconds += time.perf_counter() - t0
         return best if best.score <= won.score else won
 
-    def replan(self, k0: int, ledger, tour: tuple[int, ...], leaving: int, previous: Outcome | None) -> Outcome:
+    def replan(self, k0: int, ledger, tour: tuple[int, ...], leaving: int, previous: Outcome | None,
+               after_return: bool = False) -> Outcome:
         """The rest of the plan from the measured state at ``k0``, the team leaving ``leaving`` for
-        ``tour[0]``; warm-started from the previous plan shifted by one visit."""
+        ``tour[0]``; warm-started from the previous plan shifted by one visit. ``after_return`` (sorties):
+        the team turns for home at k0, and the first visit's transit is the way out from the landing
+        points to ``tour[0]`` after the ground (``_clock``)."""
         t0 = time.perf_counter()
         Z0 = ledger.region_team_steps()
-        R0 = float(self.calibration.transit[leaving - 1, tour[0] - 1]) if leaving else 0.0
-        inp = self.inputs(k0, Z0, tour, R0, leaving)
+        if after_return:
+            R0 = self._first_transit(self.sorties.plan.land, tour[0])
+            leaving = 0
+        else:
+            R0 = float(self.calibration.transit[leaving - 1, tour[0] - 1]) if leaving else 0.0
+        inp = self.inputs(k0, Z0, tour, R0, leaving, after_return=after_return)
         solver = self._solver_for(inp)
         guess = D0 = None
         if previous is not None:

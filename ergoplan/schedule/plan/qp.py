@@ -331,6 +331,8 @@ def assemble(inputs: PlanInputs, pattern: Pattern, slots: Slots, D_ref: np.ndarr
     if slots.active[0]:
         lo[0] = max(lo[0], inputs.first_dwell_min)
     hi = np.where(slots.active, INF, 0.0)
+    if slots.n_visits > 1 and np.isfinite(inputs.first_dwell_max):   # the current sortie ends the first visit
+        hi[0] = max(inputs.first_dwell_max, lo[0])
     dyn = (R[:, None] * tr).ravel()
     t1 = np.where(slots.active, t_rhs, -INF) if inputs.theorem1 else np.full(size, -INF)
     l = np.concatenate([up_rhs, -c, dyn, R, inputs.Z0, [inputs.k0], [inputs.horizon], lo, t1,
