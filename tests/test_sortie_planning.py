@@ -145,3 +145,18 @@ def test_the_split_allocation_sees_the_forecast_agent_time():
     sched.use_sorties(None)
     sched.allocation(np.zeros(2), 10, T=100)
     assert seen[-1] == (100, 2 * (10 + 100 + 1))                # without sorties: the mission's clock
+
+
+def test_ergoplan_plan_with_sorties_is_on_the_airborne_clock():
+    from ergoplan.schedule.plan import solve_plan
+
+    p = parse_problem(NEAR_FAR, "nf.toml")
+    out = solve_plan(p).to_json()
+    assert out["status"] == "solved" and out["clock"] == "airborne" and "airborne clock" in out["model"]
+    # the plan ends when the team's forecast airborne steps from step 0 run out (its step 0 included)
+    st = make_state(p, Grid.from_problem(p), 2, 300, split=False)
+    air, _ = st.forecast(0)
+    assert out["visits"][-1]["depart"] == round(float(np.mean(air)))
+    assert out["visits"][-1]["depart"] < 300
+    plain = solve_plan(parse_problem(NEAR_FAR.replace("endurance = 2.0\nturnaround = 0.2\n", ""), "nf.toml"))
+    assert plain.to_json()["clock"] == "mission" and plain.to_json()["visits"][-1]["depart"] == 300

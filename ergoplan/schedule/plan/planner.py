@@ -49,6 +49,7 @@ class PlanResult:
     calibration: dict = field(default_factory=dict)
     decoded: Decoded | None = None
     inputs: PlanInputs | None = None
+    clock: str = "mission"             # "airborne" with sorties: the visits' steps count team deposits
 
     @property
     def feasible(self) -> bool:
@@ -59,9 +60,12 @@ class PlanResult:
             "problem": self.problem, "mode": self.mode, "steps": self.steps, "agents": self.agents,
             "status": self.status, "message": self.message, "order": list(self.order),
             "predicted_V_integral": self.predicted_V_integral, "visits": self.visits,
-            "solver": self.solver, "calibration": self.calibration,
+            "solver": self.solver, "calibration": self.calibration, "clock": self.clock,
             "model": "region-mass (Omega_1 and each hole); V_integral predicted as the sum over k of the "
-                     "region lower bound on V_k",
+                     "region lower bound on V_k" + (
+                         "; with sorties on the team's airborne clock: a step is a team deposit, the ground "
+                         "is not counted and the sorties' ways out and home are counted in Omega_1 up front"
+                         if self.clock == "airborne" else ""),
         }
 
 
@@ -277,7 +281,8 @@ def solve_plan(problem, steps: int | None = None, agents: int | None = None, mod
               "qp_solves": s.qp_solves, "setups": s.setups, "orders_scored": info["orders_scored"],
               "n_visits": best.n_visits}
     common = dict(problem=problem.name, mode=mode, steps=K, agents=N, order=tour, solver=solver,
-                  calibration=planner.calibration.to_json(), inputs=info["inputs"])
+                  calibration=planner.calibration.to_json(), inputs=info["inputs"],
+                  clock="mission" if planner.sorties is None else "airborne")
     if best.decoded is None or not best.decoded.feasible:
         nearest = min(info["first_transit"].values())
         need = "reach the nearest hole and dwell there" if mode == "free" else \
