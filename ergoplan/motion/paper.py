@@ -130,38 +130,73 @@ def paper_steps(n_steps, deficit_above, dep, M, positions, in_hole, hole, mean, 
     for j in range(n):
         everyone_in = everyone_in and in_hole[j]
     for step in range(n_steps):
-        if deficit_above == deficit_above:   # the same arithmetic as DensityLedger.hole_deficit
-            if dep.hole_target[hole - 1] - dep.hole_S[hole - 1] * dep.cell_area / M <= deficit_above:
-                return step, DEFICIT_REACHED, M, V, V_sum
-        M_next = M + n
-        if M_next > dep.M_last:
-            return step, STEP_BY_STEP, M, V, V_sum
-        if dep.sweep.width.shape[0] > 0 and int(M_next + 0.5) // n > dep.sweep.POS.shape[0]:
-            return step, STEP_BY_STEP, M, V, V_sum   # the search record is full: the ledger's deposit grows it
+        why = step_room(dep, M, n, hole, deficit_above)
+        if why != RAN:
+            return step, why, M, V, V_sum
         paper_step(dep.S, dep.rs, M, positions, in_hole, mean, cells, law, v_max, lx, ly, ux, uy, res, nx, ny, new)
-        num = deposit_step(dep.S, dep.rs, dep.positive, dep.heap, dep.hpos, dep.key, dep.hsize, dep.sums,
-                           dep.hole_S, dep.mask, new, everyone, int(M_next + 0.5) // n - 1,
-                           dep.lx, dep.ly, dep.res, dep.nx, dep.ny, dep.inv_cov,
-                           dep.wx, dep.wy, dep.kernel, M_next, dep.M_last, dep.work, dep.popped, dep.sweep)
-        if num != num:   # nothing was deposited
+        V_next = team_deposit(dep, new, everyone, M + n, n)
+        if V_next != V_next:   # nothing was deposited
             return step, STEP_BY_STEP, M, V, V_sum
-        M = M_next
-        positions[:, :] = new
-        V = num * dep.cell_area / M   # clamped to [0, 2] as DensityLedger.deposit's min(max(V, 0), 2)
-        if 0.0 > V:
-            V = 0.0
-        if 2.0 < V:
-            V = 2.0
-        V_sum += V
-        if keep:
-            V_out[step] = V
-            pos_out[step, :, :] = new
-        if not everyone_in:
-            for j in range(n):
-                if not in_hole[j] and not _surely_outside(new[j, 0], new[j, 1], hole_kind, mean, hole_inv_cov,
-                                                          radius, dep.mask, bit, lx, ly, ux, uy, res, nx, ny):
-                    return step + 1, MAY_ARRIVE, M, V, V_sum
+        M, V = M + n, V_next
+        V_sum = take_step(positions, new, V, V_sum, step, keep, V_out, pos_out)
+        if not everyone_in and may_arrive(new, in_hole, hole_kind, mean, hole_inv_cov, radius, dep.mask, bit,
+                                          lx, ly, ux, uy, res, nx, ny):
+            return step + 1, MAY_ARRIVE, M, V, V_sum
     return n_steps, RAN, M, V, V_sum
+
+
+@njit(cache=True, nogil=True)
+def step_room(dep, M, n, hole, deficit_above):
+    """Before a whole-team step of a compiled run: RAN if it may be made, DEFICIT_REACHED when hole
+    ``hole``'s deficit ∫_X (ρ* − ρ_k) dx ≤ ``deficit_above`` (mass; NaN: never), STEP_BY_STEP when it would
+    pass the ledger's horizon or the search record is full (the ledger's deposit grows it)."""
+    if deficit_above == deficit_above:   # the same arithmetic as DensityLedger.hole_deficit
+        if dep.hole_target[hole - 1] - dep.hole_S[hole - 1] * dep.cell_area / M <= deficit_above:
+            return DEFICIT_REACHED
+    M_next = M + n
+    if M_next > dep.M_last:
+        return STEP_BY_STEP
+    if dep.sweep.width.shape[0] > 0 and int(M_next + 0.5) // n > dep.sweep.POS.shape[0]:
+        return STEP_BY_STEP
+    return RAN
+
+
+@njit(cache=True, nogil=True)
+def team_deposit(dep, new, everyone, M_next, n):
+    """``deposit_step`` of the team at ``new`` (N, 2) bringing the deposits to ``M_next``: V_{k+1} clamped to
+    [0, 2] as ``DensityLedger.deposit``'s min(max(V, 0), 2), or NaN when nothing was deposited."""
+    num = deposit_step(dep.S, dep.rs, dep.positive, dep.heap, dep.hpos, dep.key, dep.hsize, dep.sums,
+                       dep.hole_S, dep.mask, new, everyone, int(M_next + 0.5) // n - 1,
+                       dep.lx, dep.ly, dep.res, dep.nx, dep.ny, dep.inv_cov,
+                       dep.wx, dep.wy, dep.kernel, M_next, dep.M_last, dep.work, dep.popped, dep.sweep)
+    if num != num:
+        return num
+    V = num * dep.cell_area / M_next
+    if 0.0 > V:
+        V = 0.0
+    if 2.0 < V:
+        V = 2.0
+    return V
+
+
+@njit(cache=True, nogil=True)
+def take_step(positions, new, V, V_sum, step, keep, V_out, pos_out):
+    """The step made: the positions moved to ``new``, V_k summed and (``keep``) recorded; the new V_sum."""
+    positions[:, :] = new
+    if keep:
+        V_out[step] = V
+        pos_out[step, :, :] = new
+    return V_sum + V
+
+
+@njit(cache=True, nogil=True)
+def may_arrive(new, in_hole, hole_kind, mean, hole_inv_cov, radius, mask, bit, lx, ly, ux, uy, res, nx, ny):
+    """Whether an agent not yet ``in_hole`` may have entered the hole at ``new`` (left to the tracker)."""
+    for j in range(new.shape[0]):
+        if not in_hole[j] and not _surely_outside(new[j, 0], new[j, 1], hole_kind, mean, hole_inv_cov,
+                                                  radius, mask, bit, lx, ly, ux, uy, res, nx, ny):
+            return True
+    return False
 
 
 class PaperMotion:
