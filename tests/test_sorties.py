@@ -190,6 +190,14 @@ def test_sar_geo_sorties_within_budget_and_exported(tmp_path, capsys):
         plans += len(starts)
     assert main(["export", str(out), "--out", str(tmp_path / "plans")]) == 0
     assert len(list((tmp_path / "plans").glob("*.plan"))) == plans
+    # examples/check_sorties.py (the closing note's table) reads the same sorties, and finds none over budget
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("check_sorties", ROOT / "examples/check_sorties.py")
+    check = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(check)
+    assert check.main([str(ROOT / "problems/sar_geo/sorties.toml"), str(out)]) == 0
+    flights = [check.sorties_of(ph[:, j]) for j in range(ph.shape[1])]
+    assert sum(map(len, flights)) == plans
 
 
 def test_report_and_animate_replay_deposit_only_the_airborne():
