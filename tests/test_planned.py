@@ -719,3 +719,33 @@ def test_run_tasks_with_a_worker_killed_is_an_error_not_a_wait_for_ever():
     assert done.returncode == 0 and done.stderr == "", done.stderr
     assert done.stdout.splitlines() == 3 * ["a worker process of the look-ahead died of SIGKILL before its "
                                             "simulation ended (out of memory?)", "True []"]
+
+
+def test_look_ahead_pruning_keeps_every_choice_and_the_bound_holds_on_a_trace(monkeypatch):
+    """A candidate simulation stops once its Σ V_k so far plus ``least_to_come`` exceeds the incumbent's known
+    value: the run is the same to the last bit with and without the stop, and the bound is below the true
+    tail Σ_{j>k} V_j at every step of a real trace (the oracle: the trace itself)."""
+    from conftest import TINY_TOML
+
+    import ergoplan.schedule.rollout as rollout
+    from ergoplan.problem import parse_problem
+    from ergoplan.sim import simulate
+
+    problem = parse_problem(TINY_TOML, "tiny.toml")
+    kw = dict(schedule="planned", steps=400, agents=2, progress=False,
+              schedule_options={"rollout_workers": 1, "rollout_offsets": (0, 20, 60, 150)})
+    pruned = simulate(problem, **kw)
+    original = rollout.run_to_horizon
+    monkeypatch.setattr(rollout, "run_to_horizon",
+                        lambda mission, first, rest, horizon, stop_above=None: original(mission, first, rest, horizon))
+    full = simulate(problem, **kw)
+    a, b = pruned.summary(), full.summary()
+    for key in ("V_integral", "V_final", "plan_rollout_predicted", "plan_rollout_choices", "plan_rollout_runs"):
+        assert a[key] == b[key], key
+    assert a["plan_rollout_steps"] < b["plan_rollout_steps"]          # some candidates were stopped early
+    V, N = full.V, 2
+    for k in range(0, len(V) - 1, 7):
+        tail = float(V[k + 1:].sum())
+        assert rollout.least_to_come(float(V[k]), N * (k + 1.0), N, len(V) - 1 - k) <= tail
+    # and it is not empty: early on (V_k large) it bounds a real part of the tail
+    assert rollout.least_to_come(float(V[10]), N * 11.0, N, len(V) - 11) > 0.0

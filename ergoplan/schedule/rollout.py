@@ -170,14 +170,36 @@ class _DwellDecider:
         return self._current(tracker).stay(k, ledger, tracker)
 
 
-def run_to_horizon(mission, first, rest, horizon: int) -> tuple[float, int]:
+def run_to_horizon(mission, first, rest, horizon: int, stop_above: float | None = None) -> tuple[float, int]:
     """Advance ``mission`` (a clone) to step ``horizon``: its current visit by the decider ``first``,
-    the visits after it by ``rest``. Returns (Σ_{k=0..K} V_k, steps simulated)."""
+    the visits after it by ``rest``. Returns (Σ_{k=0..K} V_k, steps simulated). With ``stop_above`` the
+    simulation stops once its Σ V_k so far plus the least the rest can add (``least_to_come``) exceeds
+    it: it cannot end at or below ``stop_above``, and +inf is returned as its value."""
     start, k0 = mission.tracker.start, mission.k
     while mission.k < horizon:
         mission.check_interrupt()
         mission.advance_decided(first if mission.tracker.start == start else rest, horizon)
+        if stop_above is not None and mission.k < horizon and mission.V_sum + least_to_come(
+                mission.V, mission.ledger.M, mission.ledger.n_agents, horizon - mission.k) > stop_above:
+            return math.inf, mission.k - k0
     return mission.V_sum, mission.k - k0
+
+
+def least_to_come(V: float, M: float, n_agents: int, steps: int) -> float:
+    """A lower bound on Σ_{j=1..steps} V_{k+j} from V = V_k with M deposits made (each step at most
+    ``n_agents`` more). A deposit has unit mass, so it changes ∫|S − Mρ*| by at most 2:
+    M_{k+j}·V_{k+j} ≥ M·V − 2(M_{k+j} − M), hence V_{k+j} ≥ (M·V + 2M)/(M + N·j) − 2 (smallest when all N
+    deposit), summed over the j where it is positive with harmonic numbers (digamma). Shaved by a relative
+    1e-9 and 1e-9 absolute so the ledger's rounding cannot make a true Σ fall under it."""
+    from scipy.special import digamma
+
+    A, N = float(M) * float(V), float(n_agents)
+    J = min(int(steps), int(math.floor(A / (2.0 * N))))
+    if J <= 0 or M <= 0:
+        return 0.0
+    c = M / N
+    total = -2.0 * J + (A + 2.0 * M) / N * float(digamma(c + J + 1.0) - digamma(c + 1.0))
+    return max(0.0, total * (1.0 - 1e-9) - 1e-9)
 
 
 def candidate_dwells(bound: float, planned: float, mode: str, offsets: tuple, fractions: tuple) -> list[float]:
@@ -283,11 +305,13 @@ class LookAhead:
         self.seconds += time.perf_counter() - t0
         return best
 
-    def _simulate(self, continuations: Continuations, candidate: Candidate) -> tuple[float, int]:
-        """Σ_{k=0..K} V_k of a clone of the run continued by ``candidate``."""
+    def _simulate(self, continuations: Continuations, candidate: Candidate,
+                  stop_above: float | None = None) -> tuple[float, int]:
+        """Σ_{k=0..K} V_k of a clone of the run continued by ``candidate`` (+inf once it cannot end at or
+        below ``stop_above``, see ``run_to_horizon``)."""
         rest = continuations.decider(candidate.then)
         first = rest if candidate.first is None else continuations.leave_at(candidate.first)
-        return run_to_horizon(self.mission.clone(), first, rest, self.horizon)
+        return run_to_horizon(self.mission.clone(), first, rest, self.horizon, stop_above)
 
     def choose(self, continuations: Continuations, bound: float, planned_dwell: float, plan_dwells) -> None:
         """Simulate every candidate departure of the visit the team has just completed arriving at —
@@ -306,7 +330,10 @@ class LookAhead:
         # prediction: simulated again only with ``rollout_verify`` (which records the difference).
         known = self.predicted[-1]
         skip = 0 if s.rollout_verify else 1
-        values = [known] * skip + self._evaluate([functools.partial(self._simulate, continuations, c)
+        # a candidate that cannot end at or below the incumbent's known value cannot be chosen (the
+        # incumbent wins ties): its simulation stops there (its value +inf), the choice the same
+        stop = None if s.rollout_verify else known
+        values = [known] * skip + self._evaluate([functools.partial(self._simulate, continuations, c, stop)
                                                   for c in candidates[skip:]])
         if not skip:
             self.verify_error = max(self.verify_error, abs(values[0] - known))
