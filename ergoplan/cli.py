@@ -384,7 +384,9 @@ def cmd_plan(args) -> int:
     check_writable(args.out, folder=False)
     if args.split == "on":
         return _plan_split(args, problem)
-    result = solve_plan(problem, args.steps, args.agents, args.mode)
+    from .sim.sorties import make_state
+    result = solve_plan(problem, args.steps, args.agents, args.mode,
+                        sortie_state=lambda grid, n, K: make_state(problem, grid, n, K, split=False))
     if not result.feasible:   # nothing written
         where = f"--steps {args.steps}" if args.steps is not None else f"{problem.source}: run.steps"
         print(f"ergoplan: {where}: {result.message} (problem {problem.source}, N={result.agents})",

@@ -151,7 +151,8 @@ def test_ergoplan_plan_with_sorties_is_on_the_airborne_clock():
     from ergoplan.schedule.plan import solve_plan
 
     p = parse_problem(NEAR_FAR, "nf.toml")
-    out = solve_plan(p).to_json()
+    state = lambda grid, n, K: make_state(p, grid, n, K, split=False)
+    out = solve_plan(p, sortie_state=state).to_json()
     assert out["status"] == "solved" and out["clock"] == "airborne" and "airborne clock" in out["model"]
     # the plan ends when the team's forecast airborne steps from step 0 run out (its step 0 included)
     st = make_state(p, Grid.from_problem(p), 2, 300, split=False)
@@ -159,4 +160,6 @@ def test_ergoplan_plan_with_sorties_is_on_the_airborne_clock():
     assert out["visits"][-1]["depart"] == round(float(np.mean(air)))
     assert out["visits"][-1]["depart"] < 300
     plain = solve_plan(parse_problem(NEAR_FAR.replace("endurance = 2.0\nturnaround = 0.2\n", ""), "nf.toml"))
+    with pytest.raises(ValueError, match="sortie_state"):
+        solve_plan(p)
     assert plain.to_json()["clock"] == "mission" and plain.to_json()["visits"][-1]["depart"] == 300

@@ -130,11 +130,10 @@ class Planner:
         current sortie's way home: its dwell is at most what the sortie leaves after its transit.
         ``after_return``: the team turns for home at k0 and the plan begins with the next sortie — its way
         out is the first visit's transit (not a leg of the forecast), and the first visit has that sortie."""
-        if self.sorties is None and getattr(self.problem, "sorties", None) is None:
+        if self.sorties is None:
+            if getattr(self.problem, "sorties", None) is not None:   # never the mission's clock by mistake
+                raise ValueError("Planner: a problem with agents.endurance needs its sortie state (use_sorties)")
             return int(k0), Z0, self.steps, math.inf
-        if self.sorties is None:   # ``ergoplan plan``: the forecast from a mission's step 0
-            from ...sim.sorties import make_state
-            self.sorties = make_state(self.problem, self.grid, self.n_agents, self.steps, split=False)
         air, over = self.sorties.forecast(int(k0))
         leg = float(np.mean(self.sorties.plan.leg))
         if after_return:   # the next sortie's way out is the first transit (none when no sortie fits)
@@ -259,8 +258,10 @@ class Planner:
 
 
 def solve_plan(problem, steps: int | None = None, agents: int | None = None, mode: str = "theorem1",
-               settings: PlanSettings | None = None) -> PlanResult:
-    """The up-front plan for ``problem`` over K = ``steps`` with the first N = ``agents`` starts."""
+               settings: PlanSettings | None = None, sortie_state=None) -> PlanResult:
+    """The up-front plan for ``problem`` over K = ``steps`` with the first N = ``agents`` starts.
+    ``sortie_state(grid, n_agents, steps)``: with ``agents.endurance``, the sortie state of a mission's step 0
+    (``sim.sorties.make_state``, handed in by the caller: the simulator is a layer above the schedules)."""
     from ...density import DensityLedger, Grid
     from ...resources import check_resources, resolve_agents, resolve_steps
 
@@ -273,6 +274,10 @@ def solve_plan(problem, steps: int | None = None, agents: int | None = None, mod
     starts = problem.starts(N)
     ledger.deposit(starts)
     planner = Planner(problem, grid, N, K, mode, settings)
+    if getattr(problem, "sorties", None) is not None:
+        if sortie_state is None:
+            raise ValueError("solve_plan: a problem with agents.endurance needs sortie_state")
+        planner.use_sorties(sortie_state(grid, N, K))
     t0 = time.perf_counter()
     tour, best, info = planner.initial(ledger, starts)
     seconds = time.perf_counter() - t0
