@@ -15,11 +15,12 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m ergoplan.warm   # numba's kernels into their cache, once (~1 min on a fresh clone)
 	touch $(STAMP)
 
+# the suite on every core (pytest-xdist; each test in one worker process, the same tests as a serial run)
 test: install
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n auto
 
 test-all: install
-	$(BIN)/python -m pytest -q -m ''
+	$(BIN)/python -m pytest -q -n auto -m ''
 
 # the paper's figures, planned vs greedy, and Fig. 4's split-team rows (greedy split, planned split + MPC)
 report: install
