@@ -366,7 +366,7 @@ class LookAhead:
         (None: the hole it leaves), continued by the incumbent."""
         mission = self.mission.clone()
         mission.sorties.schedule = _ReturnTo(leave)
-        return run_to_horizon(mission, _ReturnTo(None), continuations.decider(self.incumbent), self.horizon)
+        return run_to_horizon(mission, _Returning(), continuations.decider(self.incumbent), self.horizon)
 
     def departure(self, k: int, ledger, tracker, continuations: Continuations, planned_dwell: float,
                   plan_dwells) -> Departure | None:
@@ -398,19 +398,22 @@ class LookAhead:
         }
 
 
-class _ReturnTo:
-    """A clone's sortie hook: the first return takes off for ``leave`` (None: the hole left), later ones
-    resume their hole. With ``leave`` None also the decider of the visit the return ends: it never leaves
-    (the return does)."""
-
-    def __init__(self, leave: Departure | None):
-        self.leave = leave
+class _Returning:
+    """The decider of the visit a return ends: it never leaves (the return does)."""
 
     def decide(self, k: int, ledger, tracker) -> None:
         return None
 
     def stay(self, k: int, ledger, tracker) -> Stay:
         return Stay(0)
+
+
+class _ReturnTo:
+    """A clone's sortie hook: the first return takes off for ``leave`` (None: the hole left), later ones
+    resume their hole."""
+
+    def __init__(self, leave: Departure | None):
+        self.leave = leave
 
     def sortie_return(self, k: int, ledger, tracker) -> Departure | None:
         leave, self.leave = self.leave, None

@@ -51,8 +51,9 @@ class SortiePlan:
         self.slack = 1 if self.zones is None else 2
         self.pull = self.zones is not None and self.zones.nogo is not None and self.zones.raster_blocked is None
         self._check_land()
-        self.need = self._useful_steps()
-        self.leg = self._leg_steps()
+        from_land, _ = grid.transit_lengths(self.land)   # (N, m) free-path lengths, landing point → hole
+        self.need = self._useful_steps(from_land)
+        self.leg = self._leg_steps(from_land)
 
     # -- checks ----------------------------------------------------------------------------------
     def _check_land(self) -> None:
@@ -65,11 +66,10 @@ class SortiePlan:
                                f"{[round(float(v), 3) for v in self.land[j]]} inside a no-go zone, expected a point "
                                f"outside every zone")
 
-    def _useful_steps(self) -> np.ndarray:
-        """(N,) the fewest steps of a useful sortie from each landing point: to the nearest hole, one
-        deposit there, back, and the return rule's slack; ProblemError if the endurance is shorter or the
-        landing point reaches no hole."""
-        from_land, _ = self.grid.transit_lengths(self.land)
+    def _useful_steps(self, from_land: np.ndarray) -> np.ndarray:
+        """(N,) the fewest steps of a useful sortie from each landing point (``from_land`` (N, m) the free
+        path's length to each hole): to the nearest hole, one deposit there, back, and the return rule's
+        slack; ProblemError if the endurance is shorter or the landing point reaches no hole."""
         need = np.zeros(self.n, dtype=np.int64)
         for j in range(self.n):
             d = float(np.min(from_land[j])) if from_land.shape[1] else math.inf
@@ -87,11 +87,10 @@ class SortiePlan:
                                    f"need at least {minutes:.4g} minutes")
         return need
 
-    def _leg_steps(self) -> np.ndarray:
-        """(N,) the steps of one leg between each landing point and the holes (the free path's length to
-        each hole at the agent's own v_max, weighted by the holes' shares of ρ*): a sortie's way out, and
-        its way home, as the planners' forecast counts them (``SortieState.forecast``)."""
-        from_land, _ = self.grid.transit_lengths(self.land)
+    def _leg_steps(self, from_land: np.ndarray) -> np.ndarray:
+        """(N,) the steps of one leg between each landing point and the holes (``from_land``, the free
+        path's length to each hole, at the agent's own v_max, weighted by the holes' shares of ρ*): a
+        sortie's way out, and its way home, as the planners' forecast counts them (``SortieState.forecast``)."""
         t = np.asarray(self.grid.hole_target, dtype=float)
         d = np.where(np.isfinite(from_land), from_land, np.nan)
         w = np.where(np.isfinite(from_land), t[None, :], 0.0)
@@ -181,6 +180,15 @@ class SortieState:
         return np.where(self.mode == FLY, np.asarray(in_hole, dtype=np.int8), self.mode).astype(np.int8)
 
     # -- the forecast the planners read ----------------------------------------------------------
+    def budgets(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(B, G, need) (N,) as the agents fly them: their own, or a whole team's shortest budget, longest
+        turnaround and longest useful sortie for every member (it lands and takes off together). Steps."""
+        plan = self.plan
+        if not self.team:
+            return plan.budget, plan.ground, plan.need
+        n = plan.n
+        return np.full(n, plan.budget.min()), np.full(n, plan.ground.max()), np.full(n, plan.need.max())
+
     def forecast(self, k: int, end: int | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(airborne (N,), overhead (N,)): each agent's forecast deposits over the steps k+1 … ``end``
         (default the horizon K), and how many of them the ways out and home take, from the
@@ -193,13 +201,13 @@ class SortieState:
         K = plan.K
         end = K if end is None else min(int(end), K)
         n = plan.n
-        B, G, need, leg = plan.budget, plan.ground, plan.need, plan.leg
-        if self.team:
-            B, G, need = (np.full(n, B.min()), np.full(n, G.max()), np.full(n, need.max()))
+        (B, G, need), leg = self.budgets(), plan.leg
         air, over = np.zeros(n), np.zeros(n)
+
+        def window(first: int, last: int) -> float:   # the steps first … last inside k+1 … end
+            return float(max(0, min(last, end) - max(first, k + 1) + 1))
+
         for j in range(n):
-            def window(first: int, last: int) -> float:   # the steps first … last inside k+1 … end
-                return float(max(0, min(last, end) - max(first, k + 1) + 1))
             if self.mode[j] == FLY:
                 land = min(int(self.takeoff[j] + B[j]), K)
                 air[j] += window(k + 1, land - 1)
@@ -223,10 +231,8 @@ class SortieState:
     def left_in_sortie(self, k: int) -> np.ndarray:
         """(N,) the steps after k each agent's current sortie has before its forecast way home (0 for an
         agent not flying): the landing at takeoff + B (a team: its shortest budget) less a leg (steps)."""
-        plan = self.plan
-        B = np.full(plan.n, plan.budget.min()) if self.team else plan.budget
-        land = np.minimum(self.takeoff + B, plan.K)
-        return np.where(self.mode == FLY, np.maximum(land - 1 - k - plan.leg, 0.0), 0.0)
+        land = np.minimum(self.takeoff + self.budgets()[0], self.plan.K)
+        return np.where(self.mode == FLY, np.maximum(land - 1 - k - self.plan.leg, 0.0), 0.0)
 
     # -- the return rule -----------------------------------------------------------------------
     def _due(self, j: int, k: int, p) -> bool:

@@ -147,8 +147,7 @@ class Planner:
         # (less than a team step) that keeps the balance Σ_r Z_r = k + 1 exact
         Z[0] = max(Z[0] + (k + 1) - float(Z.sum()), 0.0)
         if after_return:   # the next sortie, less its way home
-            B = self.sorties.plan.budget.min()
-            return k, Z, k + max(U, 0), float(B - 1 - leg)
+            return k, Z, k + max(U, 0), float(self.sorties.budgets()[0].min() - 1 - leg)
         return k, Z, k + max(U, 0), float(np.mean(self.sorties.left_in_sortie(int(k0))))
 
     def inputs(self, k0: int, Z0: np.ndarray, tour: tuple[int, ...], transit_first: float, leaving: int,
