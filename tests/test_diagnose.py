@@ -213,19 +213,17 @@ def _two_holes(n=40) -> np.ndarray:
     return out
 
 
-@pytest.mark.xfail(strict=True, reason="issue 36: the floaters freeze when every hole is over t_i*M. Comparing the "
-                   "holes at their joint fill level fixes it (commit d7afe50) but was reverted: with the MPC on "
-                   "sar_map it sent another agent to hole 2, where the MPC served the background by a zone (ΣV "
-                   "2080 -> 2440 at K = 3000); fix that first")
 def test_planned_split_floaters_follow_the_holes_fill_when_all_are_over_their_share(tmp_path):
     np.save(tmp_path / "map.npy", _two_holes())
     (tmp_path / "p.toml").write_text(BACKGROUND)
     problem = load_problem(tmp_path / "p.toml")
     grid = Grid.from_problem(problem)
     assert grid.n_holes == 2 and grid.omega2_target < 0.81   # Ω_1 holds ρ* the holes never get
-    trace = simulate(problem, schedule="planned", split=True, look_ahead=False, progress=False)
+    # the floaters' rule alone: no sweeps of Ω1 (``schedule.sweeps``, on by default for a map)
+    trace = simulate(problem, schedule="planned", split=True, look_ahead=False, progress=False,
+                     schedule_options={"sweeps": False})
     s = trace.summary()
-    assert s["plan_split_base"] == [1, 0] and s["plan_split_floaters"] == [[1, 2]]
+    assert s["plan_split_base"] == [1, 0] and s["plan_split_floaters"] == [[1, 2]] and s["plan_split_sweeps"] == 0
     fill = _hole_masses_oracle(grid, np.asarray(trace.positions)) / grid.hole_target
     assert fill.min() > 1.0                   # every hole over its share t_i: the case of sar_map
     # the two holes filled alike; before the fix the floater froze in hole 2 after one move (fill 1.06, 1.24)

@@ -319,3 +319,52 @@ def test_planner_transit_goes_round_the_wall(tmp_path):
     v = trace.visits[0]
     assert v.transit_steps == first[v.hole - 1]
     assert trace.visits[1].transit_steps == pytest.approx(T[0, 1], abs=1)   # from where the team left hole 1
+
+
+def _mpc_in_hole(problem, steps: int, positions, hole: int, leash: bool = True):
+    """Drive MPCMotion by hand with the agents already in their hole (arrived): (K+1, N, 2) positions."""
+    grid = Grid.from_problem(problem)
+    ledger = DensityLedger(grid, len(positions), max_steps=steps)
+    mover = MPCMotion(problem, grid, len(positions), shortcut=False)
+    if not leash:
+        mover.leash = None
+    pos = np.array(positions, float)
+    ledger.deposit(pos)
+    out = [pos]
+    for _ in range(steps):
+        pos = mover.step(ledger, pos, np.ones(len(pos), bool), hole)
+        ledger.deposit(pos)
+        out.append(pos)
+    return np.array(out), grid, mover
+
+
+def test_an_arrived_agent_cut_off_by_a_zone_walks_back_round_it(tmp_path):
+    """Issue 36's stall on sar_map, by hand: an agent counted in its hole (arrived) but behind a wall from
+    it — the MPC's pull to the hole is a straight line, into the wall, and without the leash the agent
+    stays on the wall's far side (there it stood for 3,300 of 5,000 steps on sar_map). With the leash it
+    walks the free path round the wall's open end into the hole, every step within v_max and clear of
+    the wall, and the MPC steers it there again."""
+    wall = [[36.0, 0.0], [44.0, 0.0], [44.0, 76.0], [36.0, 76.0]]
+    problem = _small(tmp_path, hx=55.0, wall=wall)
+    stuck, grid, _ = _mpc_in_hole(problem, 60, [[34.0, 40.0]], 1, leash=False)
+    assert stuck[-1, 0, 0] < 36.0 and not grid.in_hole(stuck[20:, 0], 1).any()   # the cause: it never gets back
+    walked, grid, mover = _mpc_in_hole(problem, 60, [[34.0, 40.0]], 1)
+    assert mover.leash.walks >= 1 and mover.leash.steps > 0
+    back = grid.in_hole(walked[:, 0], 1)
+    assert back.any() and (walked[np.argmax(back):, 0, 0] > 44.0).all()   # round the wall and in, to stay
+    steps = np.linalg.norm(np.diff(walked, axis=0), axis=2)
+    assert steps.max() <= problem.agents.v_max
+    assert assert_clear_of(walked, [wall]) > 0
+
+
+def test_the_leash_holds_only_agents_a_zone_cuts_off(tmp_path):
+    """``Leash.astray``: behind the wall (the free path round its end far longer than the straight gap)
+    yes; beside the hole in the open, or in it, no; with the wall's gap in front of the agent, no."""
+    from ergoplan.maps.zones import Leash
+
+    wall = [[36.0, 0.0], [44.0, 0.0], [44.0, 76.0], [36.0, 76.0]]
+    grid = Grid.from_problem(_small(tmp_path, hx=55.0, wall=wall))
+    leash = Leash(grid.zones, grid, 3.0)
+    assert leash.astray(np.array([30.0, 40.0]), 1)
+    assert not leash.astray(np.array([50.0, 55.0]), 1) and not leash.astray(np.array([55.0, 40.0]), 1)
+    assert not leash.astray(np.array([40.0, 79.0]), 1)    # above the wall's end: the way is straight

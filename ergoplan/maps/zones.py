@@ -474,3 +474,80 @@ def _pulled_length(zones: Zones, point, mask, hole: int) -> float:
         return math.inf
     pts = string_pull(path.points, zones)
     return float(np.hypot(*np.diff(pts, axis=0).T).sum()) if len(pts) > 1 else 0.0
+
+
+class Leash:
+    """The way back for an agent that has arrived in its hole and strayed behind a zone.
+
+    An in-hole motion that follows the local deficit (the MPC's) may leave its hole for the deficits
+    around it and, beyond a zone, be pulled back along the straight line into the zone's wall, where it
+    stays: its plan sees only a straight-line distance to the hole. Such an agent is *astray* when its
+    free-path distance to the hole exceeds its straight distance to the hole's nearest cell by more than
+    ``slack`` (world units; a zone lies between them) and by more than one step; it then walks the free
+    path back (``Zones.transit_waypoints``, at its own v_max) until the walk ends in the hole, and the
+    motion steers it again. Per-agent state; ``step`` keeps it only while the agent is where the walk
+    left it (a split group's rows may be other agents next time)."""
+
+    def __init__(self, zones: Zones, grid, v_max, slack: float | None = None):
+        self.zones, self.grid = zones, grid
+        self.v_max = float(v_max) if np.ndim(v_max) == 0 else tuple(float(v) for v in v_max)
+        self.slack = 2.0 * float(np.max(v_max)) if slack is None else float(slack)
+        self._fields: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._walks: dict[int, tuple] = {}   # row → (waypoints, next index, where the last step left it)
+        self.steps = 0        # agent-steps walked back
+        self.walks = 0        # walks begun
+
+    def _field(self, hole: int) -> tuple[np.ndarray, np.ndarray]:
+        """(free-path distance per coarse cell of the free space, straight distance per grid cell) to hole."""
+        got = self._fields.get(hole)
+        if got is None:
+            from scipy.ndimage import distance_transform_edt
+
+            mask = self.grid.hole_mask_2d(hole) & ~self.zones.blocked
+            dist, _ = self.zones.space.distances(mask, key=("hole", hole))
+            straight = distance_transform_edt(~mask, sampling=self.grid.resolution) if mask.any() else \
+                np.full(mask.shape, np.inf)
+            got = self._fields[hole] = (dist, straight)
+        return got
+
+    def astray(self, point: np.ndarray, hole: int) -> bool:
+        """Whether an agent at ``point`` is cut off from hole ``hole`` by a zone (see the class docstring)."""
+        free_dist, straight = self._field(hole)
+        space = self.zones.space
+        cx, cy = space.cell_of(point)
+        free = float(free_dist[cx * space.shape[1] + cy])
+        q = np.clip(np.floor((point - self.grid.lower) / self.grid.resolution).astype(np.int64), 0,
+                    np.array(self.grid.shape) - 1)
+        d = float(straight[q[0], q[1]])
+        return math.isfinite(free) and free > d + self.slack
+
+    def step(self, pos: np.ndarray, proposed: np.ndarray, in_hole, hole: int) -> np.ndarray:
+        """``proposed`` (n, 2) with each in-hole agent that is astray moved along its way back instead."""
+        out = proposed
+        for j in range(len(pos)):
+            if not in_hole[j]:
+                self._walks.pop(j, None)
+                continue
+            walk = self._walks.get(j)
+            if walk is not None and not np.array_equal(walk[2], pos[j]):
+                walk = None
+            if walk is None:
+                if not self.astray(pos[j], hole):
+                    self._walks.pop(j, None)
+                    continue
+                v = self.v_max if isinstance(self.v_max, float) else self.v_max[j]
+                wps = self.zones.transit_waypoints(pos[j], lambda: self.grid.hole_mask_2d(hole), hole, v)
+                if wps is None or not len(wps):
+                    continue
+                walk = (wps, 0, pos[j])
+                self.walks += 1
+            wps, i, _ = walk
+            if out is proposed:
+                out = np.array(proposed, dtype=float, copy=True)
+            out[j] = wps[i]
+            self.steps += 1
+            if i + 1 < len(wps):
+                self._walks[j] = (wps, i + 1, out[j].copy())
+            else:
+                self._walks.pop(j, None)
+        return out

@@ -5,18 +5,22 @@ Schedules read the ledger and the visit tracker; they never deposit (the protoco
 ``ergoplan.sim.protocols.Schedule``)."""
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 
 @dataclass(frozen=True)
 class Departure:
-    """Leave the current hole now, for ``hole`` (1-based), counting tour ``cycle``."""
+    """Leave the current hole now, for ``hole`` (1-based), counting tour ``cycle``. ``via``: a route
+    flown first, step by step — (L, 2) positions, or a function (ledger, the agent's position) → them or
+    None, called when the departure is made (a sweep of Ω1, ``schedule.sweeps``; each step at most the
+    agent's v_max, free of the zones); the transit to ``hole`` begins where the route ends."""
 
     hole: int
     cycle: int
     capped: bool = False
+    via: object = field(default=None, compare=False, repr=False)
 
 
 @dataclass(frozen=True)

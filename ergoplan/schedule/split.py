@@ -335,10 +335,13 @@ class PlannedSplitSchedule:
     agent_class: np.ndarray | None = None   # (N,) each agent's class (agents reaching the same holes)
     sorties = None                          # the run's SortieState (``use_sorties``), with agents.endurance
     floater_class: list[int] = []           # each floater's class: only its agents carry its moves
+    sweeper = None                          # schedule.sweeps.BackgroundSweeps: sweeps of Ω1, a map's
+    _sweeping: dict = {}                    # agent → the hole it sweeps from (replaced, never mutated here)
 
     def __init__(self, grid, n_agents: int, steps: int, v_max, mass_cov, mode: str = "theorem1", *,
                  window: int = 400, window_fraction: float = 0.5, replan_every: int = 10,
-                 hysteresis: float = 0.5, max_dwell: int = 2000, **look_ahead):
+                 hysteresis: float = 0.5, max_dwell: int = 2000, sweeps: bool | None = None,
+                 sweep_max: int = 200, **look_ahead):
         from ..options import MODES, check_choice
         from .plan.calibration import fill_efficiency_prior
         from .split_rollout import SplitLookAhead, SplitLookAheadSettings
@@ -363,6 +366,18 @@ class PlannedSplitSchedule:
         self._events = None      # (targets, in_hole) at the last solve
         self._last = -1
         self.allocations: list[dict] = []
+        # sweeps of Ω1 (``schedule.sweeps``): by default on a map's holes (a raster's background), off for
+        # a mixture, whose Ω1 is its components' tails round the holes, which the in-hole motions reach
+        if sweeps is None:
+            sweeps = getattr(grid, "hole_kind", "") == "mask"
+        self.t_omega1 = max(0.0, 1.0 - float(np.sum(grid.hole_target)))
+        self.sweeper = None
+        if sweeps and self.t_omega1 > 0.0:
+            from .sweeps import BackgroundSweeps
+            sigma = float(np.sqrt(np.linalg.eigvalsh(covs if covs.ndim == 2 else covs[0]).max()))
+            self.sweeper = BackgroundSweeps(grid, float(np.min(v_max)), sigma, self.N * (self.K + 1))
+        self.sweep_max = int(sweep_max)
+        self._sweeping: dict[int, int] = {}   # agent → the hole it sweeps from and returns to
 
     @classmethod
     def from_problem(cls, problem, grid, n_agents: int, steps: int, mode: str = "theorem1", **options):
@@ -375,8 +390,10 @@ class PlannedSplitSchedule:
         self.look_ahead.attach(mission, bool(self.floaters))
 
     def use_sorties(self, state) -> None:
-        """The run's sortie state (``sim.sorties.SortieState``): the allocation then sees who is in the air when."""
+        """The run's sortie state (``sim.sorties.SortieState``): the allocation then sees who is in the air when.
+        No sweeps of Ω1 with sorties: a sweep's route and a walk home would both steer the agent (not built)."""
         self.sorties = state
+        self.sweeper = None
 
     def allocation(self, Z: np.ndarray, k: int, T: int | None = None, M: float | None = None) -> np.ndarray:
         """r (m,): the allocation QP at step k for the deposits ``Z`` each hole holds, over ``T`` steps
@@ -433,13 +450,15 @@ class PlannedSplitSchedule:
         return self.plan(k, ledger, tracker)
 
     def state(self) -> tuple:
-        """What ``plan`` changes (the floaters' holes, the passes, the last event), for ``restore``."""
-        return tuple(self.at), tuple(self.passes), self._events, self._last, len(self.allocations)
+        """What ``plan`` changes (the floaters' holes, the passes, the last event, the agents sweeping),
+        for ``restore``."""
+        return (tuple(self.at), tuple(self.passes), self._events, self._last, len(self.allocations),
+                tuple(self._sweeping.items()))
 
     def restore(self, state: tuple) -> None:
         """Back to ``state`` (of ``state()``): a plan the look-ahead held is undone."""
-        at, passes, self._events, self._last, n = state
-        self.at, self.passes = list(at), list(passes)
+        at, passes, self._events, self._last, n, sweeping = state
+        self.at, self.passes, self._sweeping = list(at), list(passes), dict(sweeping)
         del self.allocations[n:]
 
     def plain(self, state: tuple) -> "PlannedSplitSchedule":
@@ -453,21 +472,24 @@ class PlannedSplitSchedule:
         new.qp = self.qp.fresh()
         new.look_ahead = SplitLookAhead(SplitLookAheadSettings(rollout=False), self.K)
         new.allocations = []
-        new.restore(state[:4] + (0,))
+        new.restore(state[:4] + (0,) + state[5:])
         return new
 
     def plan(self, k: int, ledger, tracker) -> dict[int, Departure]:
         """The plan's own moves at step k (see the class docstring); records the allocation."""
         targets, in_hole = tracker.target, tracker.in_hole
         event = (tuple(targets), tuple(in_hole))
-        if not self.floaters or k == 0 or (event == self._events and k - self._last < self.replan_every):
+        if (not self.floaters and self.sweeper is None) or k == 0 or (
+                event == self._events and k - self._last < self.replan_every):
             return {}
         self._events, self._last = event, k
+        if not self.floaters:
+            return self._sweeps(k, ledger, tracker, {})
         Z = ledger.hole_masses() * ledger.M            # deposits each hole holds
         r = self.allocation(Z, k, M=ledger.M)
         m = self.grid.n_holes
         have = np.bincount(targets, minlength=m + 1)[1:].astype(float)
-        surplus = Z - self.grid.hole_target * ledger.M   # deposits over each hole's share of ρ*
+        surplus = Z - self.grid.hole_target * ledger.M * self.fill_level(Z, ledger.M)   # over each hole's share
         band = self.hysteresis * math.sqrt(k)
         leaves: dict[int, Departure] = {}
         for f, holes in enumerate(self.floaters):
@@ -490,7 +512,66 @@ class PlannedSplitSchedule:
         if leaves:
             self.allocations.append({"k": k, "r": [float(x) for x in r],
                                      "moves": [[j, d.hole] for j, d in leaves.items()]})
+        if self.sweeper is not None:
+            leaves = self._sweeps(k, ledger, tracker, leaves)
         return leaves
+
+    def _sweeps(self, k: int, ledger, tracker, leaves: dict) -> dict:
+        """``leaves`` and at most one sweep of Ω1 begun at step k (``schedule.sweeps``): while Ω1 holds
+        ``hysteresis``·√k deposits less than its share t_0·M of ρ*, an agent of the hole most over its
+        own share t_A·M (by at least as much) that may leave (arrived; its Theorem 1 bound holds in
+        theorem1 mode, or the dwell cap) flies a sweep of at most ``sweep_max`` steps and returns to that
+        hole; every agent may be on one at once (on sar_map, one at a time gave ΣV 2,688 against 2,675)."""
+        M = ledger.M
+        Z = ledger.hole_masses() * M
+        band = self.hysteresis * math.sqrt(k)
+        short = self.t_omega1 * M - (M - float(Z.sum()))      # Ω1's deficit of deposits
+        # an agent sweeps from its departure until it is back in its hole
+        self._sweeping = {j: A for j, A in self._sweeping.items()
+                          if not (tracker.agents[j].all_arrived and int(tracker.agents[j].target) == A)}
+        if short <= band:
+            return leaves
+        over = (Z - self.grid.hole_target * M) / np.maximum(self.grid.hole_target * M, 1e-300)
+        best = None
+        for j, t in enumerate(tracker.agents):
+            if j in leaves or j in self._sweeping or not t.all_arrived:
+                continue
+            A = int(t.target)
+            if Z[A - 1] - self.grid.hole_target[A - 1] * M < band:
+                continue
+            free = self.mode == "free" or t.theorem1_holds(k)
+            capped = not free and k - t.team_arrive + 1 >= self.max_dwell
+            if free or capped:
+                key = (-over[A - 1], capped, t.team_arrive, j)
+                if best is None or key < best[0]:
+                    best = (key, j, A, capped)
+        if best is None:
+            return leaves
+        _, j, A, capped = best
+        sweeper, back, v, most = self.sweeper, self.grid.means[A - 1], self._agent_v(j), min(self.sweep_max, int(short))
+
+        def via(ledger, position):   # the route from where the agent is when it leaves (``Mission.advance``)
+            return sweeper.route(ledger, position, back, v, max_steps=most)
+
+        leaves = dict(leaves)
+        leaves[j] = Departure(A, self.passes[j] // self.grid.n_holes, capped=capped, via=via)
+        self.passes[j] += 1
+        self._sweeping[j] = A
+        self.allocations.append({"k": k, "sweep": [j, A]})
+        return leaves
+
+    def _agent_v(self, j: int) -> float:
+        """Agent j's v_max (grid units / step)."""
+        return float(self.v_max) if np.ndim(self.v_max) == 0 else float(np.asarray(self.v_max)[j])
+
+    def fill_level(self, Z: np.ndarray, M: float) -> float:
+        """λ ≥ 1: the holes' share of ρ* scaled up to what they jointly hold, when they hold more than
+        their share Σt_i of the M deposits. Where ρ* has mass outside every hole that the in-hole motion
+        does not reach (a raster's background: sar_map's holes hold 80 % of ρ*), every hole ends over its
+        share t_i·M; measured against t_i·M alone no hole is ever below it and the floaters never move
+        (issue 36). Against λ·t_i·M the holes are compared with each other, as the QP's allocation does."""
+        held, share = float(np.sum(Z)), float(self.grid.hole_target.sum()) * M
+        return max(1.0, held / share) if share > 0.0 else 1.0
 
     def _carrier(self, k: int, tracker, hole: int, taken, cls: int = 0) -> tuple[int, bool] | None:
         """(agent, capped) to carry a floater's move out of ``hole``: of the agents there of the floater's
@@ -512,6 +593,7 @@ class PlannedSplitSchedule:
     def stats(self) -> dict:
         return {"plan_split_base": [int(x) for x in self.base], "plan_split_floaters": self.floaters,
                 "plan_split_solves": self.qp.solves, "plan_split_moves": sum(self.passes) - self.N,
+                "plan_split_sweeps": sum(1 for a in self.allocations if "sweep" in a),
                 "plan_mode": self.mode, **self.look_ahead.stats()}
 
 

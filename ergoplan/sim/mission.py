@@ -1,6 +1,8 @@
 """The mission state one step of the flow changes, and the step itself (the only code that deposits)."""
 from __future__ import annotations
 
+import numpy as np
+
 from ..density import Grid
 from ..maps import compiled as zone_geometry
 from ..problem import Problem
@@ -34,7 +36,7 @@ class Mission:
     """
 
     __slots__ = ("ledger", "mover", "tracker", "pos", "k", "V", "V_sum", "scheduled", "interrupt", "zones", "guide",
-                 "compiled", "sorties")
+                 "compiled", "sorties", "routes")
 
     def __init__(self, ledger, mover, tracker, pos, k, V, V_sum, scheduled, interrupt=None, zones=None, guide=None,
                  sorties=None):
@@ -47,6 +49,8 @@ class Mission:
         self.compiled = (isinstance(tracker, VisitTracker) and (zones is None or zone_geometry.supports(zones))
                          and hasattr(mover, "steps") and hasattr(ledger, "deposit_state") and sorties is None)
         self.sorties = sorties   # sim.sorties.SortieState with agents.endurance, else None
+        #: split: agent → (route (L, 2), next index) of a departure ``via`` a route (a sweep of Ω1)
+        self.routes: dict[int, tuple] = {}
 
     def check_interrupt(self) -> None:
         if self.interrupt is not None and self.interrupt.requested:
@@ -102,6 +106,11 @@ class Mission:
                 for j, dep in leave.items():
                     tracker.agents[j].close(self.k, capped=dep.capped)
                     tracker.begin(j, self.k, dep.hole, dep.cycle, a, self.pos)
+                    route = dep.via(self.ledger, self.pos[j]) if callable(dep.via) else dep.via
+                    if route is not None and len(route):
+                        self.routes[j] = (route, 0)
+                    else:
+                        self.routes.pop(j, None)
             else:
                 tracker.close(self.k, capped=leave.capped)
                 tracker.begin(self.k, leave.hole, leave.cycle, a, self.pos)
@@ -109,8 +118,13 @@ class Mission:
             if hasattr(self.mover, "hold"):   # a motion that reads them (smc, lawnmower)
                 self.mover.airborne, self.mover.hold = sorties.airborne, ~sorties.flying
         pos = self.mover.step(self.ledger, self.pos, tracker.in_hole, tracker.target)
+        routed = None
+        if self.routes:   # agents on a route fly it; their transit proper begins where it ends
+            pos, routed = self._fly_routes(pos)
         if self.zones is not None and self.guide is not None:   # transit: the free path (Theorem 1's h steps)
             in_hole = tracker.in_hole if sorties is None else tracker.in_hole | ~sorties.flying
+            if routed is not None:
+                in_hole = in_hole | routed
             pos = self.guide.step(self.pos, pos, in_hole, tracker.target, tracker.start)
         if sorties is not None:   # the walk home, the ground
             pos = sorties.override(self.pos, pos)
@@ -129,8 +143,27 @@ class Mission:
             if self.scheduled:
                 sortie_hooks.observe(self)
         elif self.scheduled:
-            tracker.observe(self.k, self.pos)
+            if routed is None:
+                tracker.observe(self.k, self.pos)
+            else:   # an agent on its route has not begun its transit: it cannot arrive yet
+                for j, t in enumerate(tracker.agents):
+                    if not routed[j]:
+                        t.observe(self.k, self.pos[j:j + 1])
         return self.V
+
+    def _fly_routes(self, proposed):
+        """``proposed`` with each routed agent at its route's next position; (positions, (N,) bool routed
+        this step). A route used up is dropped."""
+        out = np.array(proposed, dtype=float, copy=True)
+        routed = np.zeros(len(out), dtype=bool)
+        for j, (route, i) in list(self.routes.items()):
+            out[j] = route[i]
+            routed[j] = True
+            if i + 1 < len(route):
+                self.routes[j] = (route, i + 1)
+            else:
+                del self.routes[j]
+        return out, routed
 
     def advance_decided(self, schedule, horizon: int, record=None) -> int:
         """Advance by the schedule's decisions, never past step ``horizon``: the steps it promises to stay
@@ -176,10 +209,12 @@ class Mission:
         be cloned and says so)."""
         if self.mover.stateful:
             raise TypeError(f"motion {self.mover.name!r} keeps state between steps and cannot be cloned")
-        return Mission(self.ledger.copy(), self.mover, self.tracker.copy(), self.pos.copy(), self.k,
-                       self.V, self.V_sum, self.scheduled, self.interrupt, self.zones,
-                       None if self.guide is None else self.guide.copy(),
-                       None if self.sorties is None else self.sorties.copy())
+        new = Mission(self.ledger.copy(), self.mover, self.tracker.copy(), self.pos.copy(), self.k,
+                      self.V, self.V_sum, self.scheduled, self.interrupt, self.zones,
+                      None if self.guide is None else self.guide.copy(),
+                      None if self.sorties is None else self.sorties.copy())
+        new.routes = dict(self.routes)
+        return new
 
     def close(self, horizon: int) -> None:
         """The horizon: close the visits still open (incomplete) and, with sorties, record them."""

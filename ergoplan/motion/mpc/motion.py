@@ -63,10 +63,12 @@ class MPCMotion:
             max_iter = 3 if solver == "sqp" else 30
         self.zones = getattr(grid, "zones", None)       # maps.zones.Zones or None
         self._pieces = None
+        self.leash = None                               # maps.zones.Leash: the way back round a zone
         zone = {}
         if self.zones is not None:
-            from ...maps.zones import convex_pieces
+            from ...maps.zones import Leash, convex_pieces
             self._pieces = ZonePieces(convex_pieces(self.zones))
+            self.leash = Leash(self.zones, grid, vs if self.v_maxes is not None else float(vs.min()))
             # clear of the zone by more than the solver's accepted violation (_VIOLATION_TOL·v_max)
             zone = dict(zone_slots=_ZONE_SLOTS,
                         zone_margin=max(0.05 * grid.resolution, 4.0 * _VIOLATION_TOL * self.v_max))
@@ -87,6 +89,12 @@ class MPCMotion:
         self._widest = max(grid.window) if kw is None or len(kw) == 1 else int(np.max(kw))
         covs = np.linalg.inv(grid.hole_inv_cov)
         self._enclosing = np.array([grid.radius * math.sqrt(np.linalg.eigvalsh(c).max()) for c in covs])
+        #: a map's holes (masks): the transit term reads each agent's own nearest hole cell, within
+        #: ``_edge_radius`` (the trust radius and one σ of Σ^R: where a deposit still lands half in the
+        #: hole), instead of the circle enclosing the hole — a raster hole's circle (a valley's, a
+        #: ridge's) holds much of Ω1, where the agents otherwise roam (issue 36). None for a mixture.
+        self._nearest: dict[int, np.ndarray] | None = {} if getattr(grid, "hole_kind", "") == "mask" else None
+        self._edge_radius = self.cfg.trust_radius + sigma
         self._useless = 1.0 - 1e-9 if self.cfg.objective == "ergodic" else 0.0
         self._nlp: TeamNLP | None = None
         self._nlps = nlps          # built TeamNLPs by team size, shared with motions of the same settings
@@ -118,6 +126,11 @@ class MPCMotion:
     def step(self, ledger, positions: np.ndarray, in_hole: np.ndarray, target: int) -> np.ndarray:
         """Next (N, 2) positions; no agent moves more than v_max."""
         new = self._step(ledger, positions, in_hole, target)
+        if self.leash is not None:   # an agent of the hole cut off from it by a zone walks back
+            walked = self.leash.step(np.asarray(positions, float), new, in_hole, target)
+            if walked is not new:
+                self._warm = None
+                new = self._guard(np.asarray(positions, float), walked)
         if self.zones is not None:
             held = np.asarray(in_hole, dtype=bool)
             if held.any():
@@ -178,7 +191,18 @@ class MPCMotion:
                "mpc_jit": None if self._nlp is None else self._nlp.jit}
         if self.zones is not None:
             out["mpc_zone_clips"] = self.zone_clips
+            out["mpc_leash_walks"], out["mpc_leash_steps"] = self.leash_walks, self.leash_steps
         return out
+
+    @property
+    def leash_walks(self) -> int:
+        """Walks back round a zone begun (``maps.zones.Leash``)."""
+        return 0 if self.leash is None else self.leash.walks
+
+    @property
+    def leash_steps(self) -> int:
+        """Agent-steps walked back round a zone."""
+        return 0 if self.leash is None else self.leash.steps
 
     # -- pieces ---------------------------------------------------------------------------------------
     def _solver(self) -> TeamNLP:
@@ -190,11 +214,27 @@ class MPCMotion:
             else:
                 g = self.grid
                 v = self.v_max if self.v_maxes is None else self.v_maxes[:, 0]
-                self._nlp = TeamNLP(self.cfg, self.N, v, g.resolution, g.lower, g.upper, self.mass_cov)
+                self._nlp = TeamNLP(self.cfg, self.N, v, g.resolution, g.lower, g.upper, self.mass_cov,
+                                    agent_holes=self._nearest is not None)
                 self.builds += 1
                 if self._nlps is not None:
                     self._nlps[key] = self._nlp
         return self._nlp
+
+    def _nearest_cells(self, target: int, points: np.ndarray) -> np.ndarray:
+        """(N, 2): the centre of hole ``target``'s cell nearest to each of ``points`` (N, 2) (a map's hole)."""
+        near = self._nearest.get(target)
+        g = self.grid
+        if near is None:
+            from scipy.ndimage import distance_transform_edt
+
+            mask = g.hole_mask_2d(target)
+            _, idx = distance_transform_edt(~mask, return_indices=True)
+            xs, ys = g.centres()
+            near = self._nearest[target] = np.stack([xs[idx[0]], ys[idx[1]]], axis=-1)   # (nx, ny, 2)
+        q = np.floor((np.asarray(points, float) - g.lower) / g.resolution).astype(np.int64)
+        q = np.clip(q, 0, np.array(g.shape) - 1)
+        return near[q[:, 0], q[:, 1]]
 
     def _far_transit(self, x0: np.ndarray, mean: np.ndarray) -> bool:
         """Every agent further than (H + 1)·v_max + the enclosing radius + the deposit reach from the hole."""
@@ -259,7 +299,11 @@ class MPCMotion:
                 planes = zone_planes(x0, x, self._pieces, self.cfg.zone_slots, self.cfg.trust_radius,
                                      self.cfg.zone_margin)
             models = self.models(ledger, x, counts, weights)
-            candidates.append((nlp.parameters(x0, models, x, mean, radius, planes), w, lx, lg))
+            if self._nearest is not None:   # each agent's nearest hole cell to where the guess ends
+                hole_at, edge = self._nearest_cells(target, x[-1]), np.full(self.N, self._edge_radius)
+                candidates.append((nlp.parameters(x0, models, x, hole_at, edge, planes), w, lx, lg))
+            else:
+                candidates.append((nlp.parameters(x0, models, x, mean, radius, planes), w, lx, lg))
             return models
 
         zeros = (np.zeros(nlp.n_w), np.zeros(nlp.n_g))
