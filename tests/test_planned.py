@@ -534,6 +534,13 @@ def test_rollout_is_exact_never_rises_and_never_loses_to_greedy(tiny_problem, mo
     assert s["plan_rollout_verify_error"] == (0.0 if verify else None)
     if mode == "theorem1":
         assert all(v["theorem1_ok"] for v in s["visits"] if v["complete"])
+    # the planner's prediction (issue 36): the step-0 order's simulated Σ V, an upper bound on the run;
+    # the region model's own value beside it, and as the prediction when the look-ahead is off
+    assert s["plan_predicted_V_integral"] == predicted[0] >= s["V_integral"] - 1e-9
+    assert 0 < s["plan_model_V_integral"] != s["plan_predicted_V_integral"]
+    off = simulate(tiny_problem, schedule="planned", steps=steps, agents=2, progress=False, mode=mode,
+                   look_ahead=False).summary()
+    assert off["plan_predicted_V_integral"] == off["plan_model_V_integral"] == s["plan_model_V_integral"]
 
 
 def test_look_ahead_on_forked_workers_gives_the_serial_numbers(tiny_problem):

@@ -354,7 +354,7 @@ def mode_notes(results: list[RunResult]) -> list[str]:
             how = "a look-ahead over simulated candidates" if motion == "paper" else "the re-solved plan's dwell times"
             notes.append(f"{free.label} ends above {th1.label} ({f:.1f} vs {t:.1f}): each chooses its departures "
                          f"by {how} on its own run, so lifting Theorem 1 need not lower the executed V_integral; "
-                         f"on the plan model free is never above theorem1 (plan_predicted_V_integral in each summary.json).")
+                         f"on the plan model free is never above theorem1 (plan_model_V_integral in each summary.json).")
     return notes
 
 

@@ -199,6 +199,12 @@ class PlannedSchedule:
                                           dec.dwell if dec is not None else None)
         return None if leave is None else self._depart(k, ledger, tracker, leave)
 
+    def _prediction(self, dec) -> float | None:
+        la = self.look_ahead
+        if la.active and la.choices and str(la.choices[0]).startswith("order "):
+            return float(la.predicted[0])
+        return float(dec.V_model) if dec is not None else None
+
     def stats(self) -> dict:
         dec = self.initial_plan.decoded if self.initial_plan is not None else None
         return {
@@ -206,7 +212,12 @@ class PlannedSchedule:
             "plan_rule": "dwell",
             "plan_order": list(self.tour),
             "plan_status": "solved" if dec is not None and dec.feasible else "infeasible",
-            "plan_predicted_V_integral": float(dec.V_model) if dec is not None else None,
+            # the planner's prediction before the run: with the look-ahead, the Σ V_k of the plan chosen at
+            # step 0 simulated to the horizon on the run's own motion and ledger — the run's later choices
+            # only lower it, so it bounds the realised V_integral from above; without, the region model's
+            "plan_predicted_V_integral": self._prediction(dec),
+            # the region model's Σ_k Σ_r |mass_r(ρ_k) − mass_r(ρ*)|: below V_k at every step on its masses
+            "plan_model_V_integral": float(dec.V_model) if dec is not None else None,
             "plan_initial_visits": int(len(dec.holes)) if dec is not None else 0,
             "plan_solve_seconds": self.initial_seconds,
             "plan_replans": self.replans,

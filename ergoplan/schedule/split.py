@@ -659,11 +659,12 @@ def solve_split_plan(problem, grid, n_agents: int, steps: int, mode: str = "theo
     (``PlannedSplitSchedule``); transit takes the steps straight from the hole left (or the start) to the
     next hole at the agent's own v_max_j (``plan.model.transit_deposits``), so that a mixed team's h and
     Theorem 1's bound are each agent's own steps. The executed run re-solves from the measured ledger at
-    every event instead."""
+    every event instead, and on a map sweeps Ω1 (``schedule.sweeps``), which this model does not plan."""
     from .plan.model import transit_deposits
 
     v_maxes, starts = problem.agents.v_max_of(n_agents), problem.starts(n_agents)
-    sched = PlannedSplitSchedule.from_problem(problem, grid, n_agents, steps, mode=mode)
+    # the model has no ground to sweep (Ω1 is one number in it): the run's sweeps of Ω1 are not planned here
+    sched = PlannedSplitSchedule.from_problem(problem, grid, n_agents, steps, mode=mode, sweeps=False)
     m = grid.n_holes
 
     def transit(point, hole: int, j: int) -> int:
