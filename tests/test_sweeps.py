@@ -17,36 +17,9 @@ from ergoplan.schedule.sweeps import BackgroundSweeps
 from ergoplan.sim import simulate
 from ergoplan.sim.mission import Mission
 
-MAP = """
-name = "sweep-map"
-[domain]
-lower = [0.0, 0.0]
-upper = [80.0, 80.0]
-resolution = 1.0
-[reference]
-file = "map.npy"
-[holes]
-mass = 0.8
-[[nogo]]
-points = [[38.0, 20.0], [42.0, 20.0], [42.0, 60.0], [38.0, 60.0]]
-[agents]
-start = [[20.0, 40.0], [60.0, 40.0]]
-v_max = 3.0
-mass_cov = [[2.0, 0.0], [0.0, 2.0]]
-[run]
-steps = 800
-"""
-WALL = np.array([[38.0, 20.0], [42.0, 20.0], [42.0, 60.0], [38.0, 60.0]])
+from test_diagnose import MAP as DIAG_MAP, _raster
 
-
-def _raster(n=40) -> np.ndarray:
-    """Two blobs over a faint background (Ω1 holds a fifth of ρ*), row 0 the top edge."""
-    r, c = np.mgrid[0:n, 0:n]
-    y = n - 1 - r
-    out = 0.02 * np.ones((n, n))
-    for cx, cy, s in ((10, 12, 3.0), (30, 28, 4.0)):
-        out += np.exp(-0.5 * ((c - cx) ** 2 + (y - cy) ** 2) / s ** 2)
-    return out
+MAP = DIAG_MAP.replace("steps = 250", "steps = 800")   # two agents, a wall, three blobs on a faint background
 
 
 @pytest.fixture(scope="module")
