@@ -100,7 +100,10 @@ def simulate(problem: Problem, *, schedule: str = "greedy", motion: str = "paper
     search = track(sweep_widths(problem, N)) if track is not None else None
     sched = make_schedule(schedule, problem, grid, N, K, mode=mode, look_ahead=look_ahead, split=split,
                           **(schedule_options or {}))
-    mover = make_motion(motion, problem, grid, N, law or "combined", split=split, **(motion_options or {}))
+    options = dict(motion_options or {})
+    if motion == "mpc" and getattr(sched, "sweeper", None) is not None and getattr(problem, "sorties", None) is None:
+        options.setdefault("hole_edge", True)   # Ω1 is swept: the MPC keeps its agents to their holes' cells
+    mover = make_motion(motion, problem, grid, N, law or "combined", split=split, **options)
 
     V = np.empty(K + 1)
     positions = np.empty((K + 1, N, 2))

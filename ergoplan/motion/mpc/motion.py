@@ -49,7 +49,8 @@ class MPCMotion:
 
     def __init__(self, problem, grid, n_agents: int, law: str = "combined", *, solver: str = "sqp",
                  max_iter: int | None = None, trust_radius: float | None = None, seed_every: int = 10,
-                 shortcut: bool = True, lookahead: bool = True, nlps: dict | None = None, v_max=None):
+                 shortcut: bool = True, lookahead: bool = True, nlps: dict | None = None, v_max=None,
+                 hole_edge: bool = False):
         s = problem.mpc
         self.grid = grid
         self.N = int(n_agents)
@@ -89,11 +90,15 @@ class MPCMotion:
         self._widest = max(grid.window) if kw is None or len(kw) == 1 else int(np.max(kw))
         covs = np.linalg.inv(grid.hole_inv_cov)
         self._enclosing = np.array([grid.radius * math.sqrt(np.linalg.eigvalsh(c).max()) for c in covs])
-        #: a map's holes (masks): the transit term reads each agent's own nearest hole cell, within
-        #: ``_edge_radius`` (the trust radius and one σ of Σ^R: where a deposit still lands half in the
-        #: hole), instead of the circle enclosing the hole — a raster hole's circle (a valley's, a
-        #: ridge's) holds much of Ω1, where the agents otherwise roam (issue 36). None for a mixture.
-        self._nearest: dict[int, np.ndarray] | None = {} if getattr(grid, "hole_kind", "") == "mask" else None
+        #: ``hole_edge`` on a map's holes (masks; the planned split's agents when they sweep Ω1): the
+        #: transit term reads each agent's own nearest hole cell, within ``_edge_radius`` (the trust radius
+        #: and one σ of Σ^R: where a deposit still lands half in the hole), instead of the circle enclosing
+        #: the hole — a raster hole's circle (a valley's, a ridge's) holds much of Ω1, which the agents
+        #: then roam, filling the cells round the hole's edge again and again (issue 36). Off, the agents
+        #: serve Ω1 so, which is better than nothing where nobody sweeps it: greedy + MPC on sar_map at
+        #: K = 2,000 Σ V 1,864.5 off, 2,210.0 on. None: off or a mixture.
+        mask = getattr(grid, "hole_kind", "") == "mask"
+        self._nearest: dict[int, np.ndarray] | None = {} if hole_edge and mask else None
         self._edge_radius = self.cfg.trust_radius + sigma
         self._useless = 1.0 - 1e-9 if self.cfg.objective == "ergodic" else 0.0
         self._nlp: TeamNLP | None = None
