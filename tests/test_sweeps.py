@@ -159,3 +159,34 @@ def test_without_sweeps_omega1_is_served_only_round_the_holes(problem):
     assert out[False][2] == 0 and out[True][2] > 0
     assert out[True][0] > 1.25 * out[False][0], out   # 0.35 -> 0.49 when written
     assert abs(out[True][1] - t0) < abs(out[False][1] - t0), (out, t0)
+
+
+def test_the_mpc_keeps_to_its_holes_cells_only_where_omega1_is_swept(problem):
+    """``hole_edge``: the MPC's transit term reads each agent's nearest hole cell (a brute-force search
+    over the hole's cell centres agrees); the loop sets it for the planned split on a map (it sweeps Ω1)
+    and leaves it off elsewhere (greedy + MPC roams Ω1 round its hole, the only service Ω1 gets there)."""
+    from ergoplan.motion.mpc.motion import MPCMotion
+    from ergoplan.sim.loop import make_schedule, motion_options_for
+
+    grid = Grid.from_problem(problem)
+    mover = MPCMotion(problem, grid, 2, hole_edge=True)
+    xs, ys = grid.centres()
+    cells = np.argwhere(grid.hole_mask_2d(2))
+    centres = np.stack([xs[cells[:, 0]], ys[cells[:, 1]]], axis=1)
+    rng = np.random.default_rng(3)
+    pts = rng.uniform(grid.lower, grid.upper, size=(40, 2))
+    got = mover._nearest_cells(2, pts)
+    q = np.floor((pts - grid.lower) / grid.resolution) + 0.5          # the points' own cell centres
+    q = grid.lower + q * grid.resolution
+    best = np.linalg.norm(q[:, None] - centres[None], axis=2).min(axis=1)
+    assert np.allclose(np.linalg.norm(got - q, axis=1), best)
+    assert MPCMotion(problem, grid, 2)._nearest is None
+    planned = make_schedule("planned", problem, grid, 2, 100, split=True)
+    assert planned.sweeper is not None
+    assert motion_options_for("mpc", planned, problem) == {"hole_edge": True}
+    assert motion_options_for("mpc", planned, problem, {"hole_edge": False}) == {"hole_edge": False}
+    for sched in (make_schedule("greedy", problem, grid, 2, 100, split=True),
+                  make_schedule("planned", problem, grid, 2, 100, split=True, sweeps=False),
+                  make_schedule("greedy", problem, grid, 2, 100)):
+        assert motion_options_for("mpc", sched, problem) == {}
+    assert motion_options_for("paper", planned, problem) == {}

@@ -66,6 +66,16 @@ def make_motion(name: str, problem: Problem, grid: Grid, n_agents: int, law: str
     raise FlagError("--motion", f"found {name!r}, expected one of {', '.join(MOTIONS)}")
 
 
+def motion_options_for(motion: str, sched, problem: Problem, options: dict | None = None) -> dict:
+    """The motion's options for a run of schedule ``sched``: ``options``, and for the MPC under a schedule
+    that sweeps Ω1 (the planned split on a map, no sorties) ``hole_edge`` — its agents keep to their
+    holes' cells, Ω1 being swept (``motion.mpc.motion``)."""
+    out = dict(options or {})
+    if motion == "mpc" and getattr(sched, "sweeper", None) is not None and getattr(problem, "sorties", None) is None:
+        out.setdefault("hole_edge", True)
+    return out
+
+
 def simulate(problem: Problem, *, schedule: str = "greedy", motion: str = "paper", law: str = "combined",
              mode: str = "theorem1", look_ahead: bool = True, split: bool = False,
              steps: int | None = None, agents: int | None = None, progress: bool | None = None,
@@ -100,10 +110,8 @@ def simulate(problem: Problem, *, schedule: str = "greedy", motion: str = "paper
     search = track(sweep_widths(problem, N)) if track is not None else None
     sched = make_schedule(schedule, problem, grid, N, K, mode=mode, look_ahead=look_ahead, split=split,
                           **(schedule_options or {}))
-    options = dict(motion_options or {})
-    if motion == "mpc" and getattr(sched, "sweeper", None) is not None and getattr(problem, "sorties", None) is None:
-        options.setdefault("hole_edge", True)   # Ω1 is swept: the MPC keeps its agents to their holes' cells
-    mover = make_motion(motion, problem, grid, N, law or "combined", split=split, **options)
+    mover = make_motion(motion, problem, grid, N, law or "combined", split=split,
+                        **motion_options_for(motion, sched, problem, motion_options))
 
     V = np.empty(K + 1)
     positions = np.empty((K + 1, N, 2))
