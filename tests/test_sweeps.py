@@ -166,7 +166,7 @@ def test_the_mpc_keeps_to_its_holes_cells_only_where_omega1_is_swept(problem):
     over the hole's cell centres agrees); the loop sets it for the planned split on a map (it sweeps Ω1)
     and leaves it off elsewhere (greedy + MPC roams Ω1 round its hole, the only service Ω1 gets there)."""
     from ergoplan.motion.mpc.motion import MPCMotion
-    from ergoplan.sim.loop import make_schedule, motion_options_for
+    from ergoplan.sim.loop import make_schedule, motion_options_for, schedule_options_for
 
     grid = Grid.from_problem(problem)
     mover = MPCMotion(problem, grid, 2, hole_edge=True)
@@ -190,3 +190,10 @@ def test_the_mpc_keeps_to_its_holes_cells_only_where_omega1_is_swept(problem):
                   make_schedule("greedy", problem, grid, 2, 100)):
         assert motion_options_for("mpc", sched, problem) == {}
     assert motion_options_for("paper", planned, problem) == {}
+    # no sweeps for a POS-seeking MPC (a sweep finds next to nothing), nor asked of any other schedule
+    import dataclasses
+    pos = dataclasses.replace(problem, mpc=dataclasses.replace(problem.mpc, objective="pos"))
+    assert schedule_options_for("planned", "mpc", True, pos) == {"sweeps": False}
+    assert schedule_options_for("planned", "mpc", True, problem) == {}
+    assert schedule_options_for("planned", "paper", True, pos) == {}
+    assert schedule_options_for("greedy", "mpc", True, pos) == {}

@@ -66,6 +66,16 @@ def make_motion(name: str, problem: Problem, grid: Grid, n_agents: int, law: str
     raise FlagError("--motion", f"found {name!r}, expected one of {', '.join(MOTIONS)}")
 
 
+def schedule_options_for(schedule: str, motion: str, split: bool, problem: Problem, options: dict | None = None) -> dict:
+    """The schedule's options for a run: ``options``, and no sweeps of Ω1 for the planned split under the MPC
+    with ``[mpc] objective = "pos"``: a sweep serves V's background, where the detection a POS-seeking
+    team is after is nearly nil (sar_geo: POS_K 0.636 with sweeps against 0.686 without)."""
+    out = dict(options or {})
+    if split and schedule == "planned" and motion == "mpc" and getattr(problem.mpc, "objective", "ergodic") == "pos":
+        out.setdefault("sweeps", False)
+    return out
+
+
 def motion_options_for(motion: str, sched, problem: Problem, options: dict | None = None) -> dict:
     """The motion's options for a run of schedule ``sched``: ``options``, and for the MPC under a schedule
     that sweeps Ω1 (the planned split on a map, no sorties) ``hole_edge`` — its agents keep to their
@@ -109,7 +119,7 @@ def simulate(problem: Problem, *, schedule: str = "greedy", motion: str = "paper
     track = getattr(ledger, "track_search", None)   # the benchmark's numpy baselines keep no search
     search = track(sweep_widths(problem, N)) if track is not None else None
     sched = make_schedule(schedule, problem, grid, N, K, mode=mode, look_ahead=look_ahead, split=split,
-                          **(schedule_options or {}))
+                          **schedule_options_for(schedule, motion, split, problem, schedule_options))
     mover = make_motion(motion, problem, grid, N, law or "combined", split=split,
                         **motion_options_for(motion, sched, problem, motion_options))
 
