@@ -135,8 +135,7 @@ def account(grid: Grid, positions: np.ndarray, agent_target: np.ndarray, agent_p
     if grid.zones is not None and np.any(grid.zones.blocked):
         from scipy.ndimage import distance_transform_edt
         dist = distance_transform_edt(~np.asarray(grid.zones.blocked)) * grid.resolution
-        q = np.clip(np.floor((positions - grid.lower) / grid.resolution).astype(np.int64), 0,
-                    np.array(grid.shape) - 1)
+        q = grid.cell_index(positions)
         near_zone = (dist[q[..., 0], q[..., 1]] <= edge_distance).sum(axis=0).astype(float)
 
     holes = slice(1, m + 1)

@@ -222,6 +222,12 @@ class Grid:
         bit = (self.hole_mask >> np.uint64(hole - 1)) & np.uint64(1)
         return bit.astype(bool).reshape(self.shape)
 
+    def cell_index(self, points: np.ndarray) -> np.ndarray:
+        """(..., 2) int64: the (ix, iy) of the cell holding each point (..., 2), clamped to the grid (a point
+        on or past an edge counts for the edge cell)."""
+        q = np.floor((np.asarray(points, dtype=float) - self.lower) / self.resolution).astype(np.int64)
+        return np.clip(q, 0, np.array(self.shape) - 1)
+
     def in_hole(self, points: np.ndarray, hole: int) -> np.ndarray:
         """Whether each point (..., 2) lies in hole ``hole`` (1-based): in its (continuous) ellipse for
         a mixture, in one of its cells for a map (points on the domain's edge count for the edge cell)."""

@@ -483,7 +483,7 @@ class Leash:
     around it and, beyond a zone, be pulled back along the straight line into the zone's wall, where it
     stays: its plan sees only a straight-line distance to the hole. Such an agent is *astray* when its
     free-path distance to the hole exceeds its straight distance to the hole's nearest cell by more than
-    ``slack`` (world units; a zone lies between them) and by more than one step; it then walks the free
+    ``slack`` (world units, default 2·v_max: a zone lies between them); it then walks the free
     path back (``Zones.transit_waypoints``, at its own v_max) until the walk ends in the hole, and the
     motion steers it again. Per-agent state; ``step`` keeps it only while the agent is where the walk
     left it (a split group's rows may be other agents next time)."""
@@ -516,8 +516,7 @@ class Leash:
         space = self.zones.space
         cx, cy = space.cell_of(point)
         free = float(free_dist[cx * space.shape[1] + cy])
-        q = np.clip(np.floor((point - self.grid.lower) / self.grid.resolution).astype(np.int64), 0,
-                    np.array(self.grid.shape) - 1)
+        q = self.grid.cell_index(point)
         d = float(straight[q[0], q[1]])
         return math.isfinite(free) and free > d + self.slack
 

@@ -483,14 +483,14 @@ class PlannedSplitSchedule:
                 event == self._events and k - self._last < self.replan_every):
             return {}
         self._events, self._last = event, k
-        if not self.floaters:
-            return self._sweeps(k, ledger, tracker, {})
         Z = ledger.hole_masses() * ledger.M            # deposits each hole holds
+        band = self.hysteresis * math.sqrt(k)
+        if not self.floaters:
+            return self._sweeps(k, ledger, tracker, {}, Z, band)
         r = self.allocation(Z, k, M=ledger.M)
         m = self.grid.n_holes
         have = np.bincount(targets, minlength=m + 1)[1:].astype(float)
         surplus = Z - self.grid.hole_target * ledger.M * self.fill_level(Z, ledger.M)   # over each hole's share
-        band = self.hysteresis * math.sqrt(k)
         leaves: dict[int, Departure] = {}
         for f, holes in enumerate(self.floaters):
             A = self.at[f]
@@ -513,18 +513,17 @@ class PlannedSplitSchedule:
             self.allocations.append({"k": k, "r": [float(x) for x in r],
                                      "moves": [[j, d.hole] for j, d in leaves.items()]})
         if self.sweeper is not None:
-            leaves = self._sweeps(k, ledger, tracker, leaves)
+            leaves = self._sweeps(k, ledger, tracker, leaves, Z, band)
         return leaves
 
-    def _sweeps(self, k: int, ledger, tracker, leaves: dict) -> dict:
+    def _sweeps(self, k: int, ledger, tracker, leaves: dict, Z: np.ndarray, band: float) -> dict:
         """``leaves`` and at most one sweep of Ω1 begun at step k (``schedule.sweeps``): while Ω1 holds
         ``hysteresis``·√k deposits less than its share t_0·M of ρ*, an agent of the hole most over its
         own share t_A·M (by at least as much) that may leave (arrived; its Theorem 1 bound holds in
         theorem1 mode, or the dwell cap) flies a sweep of at most ``sweep_max`` steps and returns to that
-        hole; every agent may be on one at once (on sar_map, one at a time gave ΣV 2,688 against 2,675)."""
+        hole; every agent may be on one at once (on sar_map, one at a time gave ΣV 2,688 against 2,675).
+        ``Z``: the deposits each hole holds, ``band`` = hysteresis·√k (the replan's)."""
         M = ledger.M
-        Z = ledger.hole_masses() * M
-        band = self.hysteresis * math.sqrt(k)
         short = self.t_omega1 * M - (M - float(Z.sum()))      # Ω1's deficit of deposits
         # an agent sweeps from its departure until it is back in its hole
         self._sweeping = {j: A for j, A in self._sweeping.items()
@@ -539,9 +538,8 @@ class PlannedSplitSchedule:
             A = int(t.target)
             if Z[A - 1] - self.grid.hole_target[A - 1] * M < band:
                 continue
-            free = self.mode == "free" or t.theorem1_holds(k)
-            capped = not free and k - t.team_arrive + 1 >= self.max_dwell
-            if free or capped:
+            may, capped = self._may_leave(t, k)
+            if may:
                 key = (-over[A - 1], capped, t.team_arrive, j)
                 if best is None or key < best[0]:
                     best = (key, j, A, capped)
@@ -582,13 +580,19 @@ class PlannedSplitSchedule:
             if j in taken or t.target != hole or not t.all_arrived or (
                     self.agent_class is not None and self.agent_class[j] != cls):
                 continue
-            free = self.mode == "free" or t.theorem1_holds(k)
-            capped = not free and k - t.team_arrive + 1 >= self.max_dwell
-            if free or capped:
+            may, capped = self._may_leave(t, k)
+            if may:
                 key = (capped, t.team_arrive, j)
                 if best is None or key < best[0]:
                     best = (key, (j, capped))
         return None if best is None else best[1]
+
+    def _may_leave(self, t, k: int) -> tuple[bool, bool]:
+        """(may, capped): whether the arrived agent of tracker ``t`` may leave its hole at step k — free
+        mode, or its Theorem 1 bound holds, or (``capped``) it has dwelt ``max_dwell`` steps."""
+        free = self.mode == "free" or t.theorem1_holds(k)
+        capped = not free and k - t.team_arrive + 1 >= self.max_dwell
+        return free or capped, capped
 
     def stats(self) -> dict:
         return {"plan_split_base": [int(x) for x in self.base], "plan_split_floaters": self.floaters,

@@ -146,9 +146,7 @@ class Mission:
             if routed is None:
                 tracker.observe(self.k, self.pos)
             else:   # an agent on its route has not begun its transit: it cannot arrive yet
-                for j, t in enumerate(tracker.agents):
-                    if not routed[j]:
-                        t.observe(self.k, self.pos[j:j + 1])
+                tracker.observe(self.k, self.pos, skip=routed)
         return self.V
 
     def _fly_routes(self, proposed):

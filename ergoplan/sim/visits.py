@@ -217,9 +217,12 @@ class SplitTracker:
         """Agent j starts a visit to ``hole`` at step k (positions: the team's (N, 2))."""
         self.agents[j].begin(k, hole, cycle, a, positions[j:j + 1])
 
-    def observe(self, k: int, positions: np.ndarray) -> None:
+    def observe(self, k: int, positions: np.ndarray, skip=None) -> None:
+        """Each agent's ``VisitTracker.observe``; not those ``skip`` (N,) bool marks (on a route: they have
+        not begun their transit and cannot arrive)."""
         for j, t in enumerate(self.agents):
-            t.observe(k, positions[j:j + 1])
+            if skip is None or not skip[j]:
+                t.observe(k, positions[j:j + 1])
 
     def close(self, k: int, *, complete: bool = True) -> None:
         """End every agent's current visit at step k (the horizon)."""

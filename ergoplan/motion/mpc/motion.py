@@ -237,8 +237,7 @@ class MPCMotion:
             _, idx = distance_transform_edt(~mask, return_indices=True)
             xs, ys = g.centres()
             near = self._nearest[target] = np.stack([xs[idx[0]], ys[idx[1]]], axis=-1)   # (nx, ny, 2)
-        q = np.floor((np.asarray(points, float) - g.lower) / g.resolution).astype(np.int64)
-        q = np.clip(q, 0, np.array(g.shape) - 1)
+        q = g.cell_index(points)
         return near[q[:, 0], q[:, 1]]
 
     def _far_transit(self, x0: np.ndarray, mean: np.ndarray) -> bool:
