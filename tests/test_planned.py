@@ -36,6 +36,76 @@ def exact_states(inputs: model.PlanInputs, holes, transit, depart) -> np.ndarray
     return inputs.Z0 + np.concatenate([np.zeros((1, inputs.n_holes + 1)), np.cumsum(rates, axis=0)])
 
 
+def _poisson_mad_by_sum(lam: float) -> float:
+    """E|X − λ|/λ for X ~ Poisson(λ), summed term by term from the pmf (an oracle)."""
+    x = np.arange(0, int(lam + 40 * math.sqrt(lam) + 60))
+    log_pmf = -lam + x * math.log(lam) - np.array([math.lgamma(v + 1.0) for v in x])
+    return float((np.abs(x - lam) * np.exp(log_pmf)).sum() / lam)
+
+
+def test_poisson_spread_is_the_poisson_mean_absolute_deviation():
+    lams = [1e-3, 0.3, 0.999, 1.0, 1.5, 2.0, 7.3, 40.0, 1234.5]
+    got = model.poisson_spread(np.array(lams))
+    np.testing.assert_allclose(got, [_poisson_mad_by_sum(v) for v in lams], rtol=1e-10)
+    assert model.poisson_spread(0.0) == 2.0 and model.poisson_spread(1e-12) == pytest.approx(2.0)
+    assert model.poisson_spread(1e6) == pytest.approx(math.sqrt(2.0 / (math.pi * 1e6)), rel=1e-3)
+    assert np.all(np.diff(model.poisson_spread(np.linspace(0.01, 50.0, 500))) < 0)   # continuous at integers, falling
+
+
+@pytest.mark.parametrize("n", [30, 300, 3000, 30000])
+def test_shape_term_is_the_error_of_deposits_landing_at_random(n):
+    """The shape term's claim (``model.model_shape_V``): n unit deposits N(x, Σ^R) at uniform random points of
+    a square where ρ* is uniform leave ∫|ρ − ρ*| − |mass − mass*| ≈ g(λ) with λ = n·4π√det Σ^R / area. Measured
+    by Monte Carlo on a plain grid (the deposit as cell-centre Gaussian values): within 20 % from λ 0.1 to 100
+    (the edge band, where deposits spill out, is what the model leaves out)."""
+    rng = np.random.default_rng(7)
+    sig, lo, hi, L = math.sqrt(3.0), 10.0, 110.0, 120
+    xs = np.arange(L) + 0.5
+    inside = (xs >= lo) & (xs <= hi)
+    region = np.outer(inside, inside)
+    target = region / region.sum()
+    errs = []
+    for _ in range(3):
+        P = rng.uniform(lo, hi, size=(n, 2))
+        gx = np.exp(-0.5 * (xs[None, :] - P[:, :1]) ** 2 / sig ** 2)
+        gy = np.exp(-0.5 * (xs[None, :] - P[:, 1:]) ** 2 / sig ** 2)
+        rho = gx.T @ gy / (2.0 * math.pi * sig ** 2 * n)
+        errs.append(np.abs(rho - target)[region].sum() - abs(rho[region].sum() - 1.0))
+    lam = n * 4.0 * math.pi * sig ** 2 / region.sum()
+    assert float(model.poisson_spread(lam)) == pytest.approx(np.mean(errs), rel=0.2)
+
+
+def test_shape_term_along_a_plan_by_hand():
+    """One visit to hole 1 (transit 3, dwell to K = 60, η = 1): the shape term at every step from the masses
+    of ``exact_states`` — Σ_r min(Z_r, t_r(k+1))·g(N·Z_r·a/A_r)/(k+1), g by its pmf sum."""
+    inp = two_holes()
+    holes, transit, depart = np.array([1]), np.array([3.0]), np.array([60])
+    areas, a, N = np.array([500.0, 80.0, 40.0]), 37.7, 3
+    got = model.model_shape_V(inp, holes, transit, depart, areas, a, N)
+    Z = exact_states(inp, holes, transit, depart)
+    assert got.shape == (61,)
+    for k in (0, 2, 3, 4, 30, 60):
+        want = sum(min(Z[k, r], inp.targets[r] * (k + 1)) * (_poisson_mad_by_sum(N * Z[k, r] * a / areas[r])
+                                                          if Z[k, r] > 0 else 2.0) for r in range(3)) / (k + 1)
+        assert got[k] == pytest.approx(want, rel=1e-9), k
+    # k = 0: only Ω_1 holds mass (Z = 1 against its 0.1), the holes hold none and add nothing
+    assert got[0] == pytest.approx(0.1 * _poisson_mad_by_sum(N * a / 500.0), rel=1e-9)
+
+
+def test_region_areas_of_gaussian_holes_and_the_kernel_area(paper_problem):
+    """A Gaussian's effective area (∫ρ)²/∫ρ² is 4π·√det Σ: the paper's holes, cut at the region's edge, within
+    3 % of it; the kernel's, 4π·√det Σ^R, exactly."""
+    from ergoplan.density import Grid
+    from ergoplan.schedule.plan.calibration import region_areas, team_kernel_area
+
+    grid = Grid.from_problem(paper_problem)
+    areas = region_areas(grid)
+    closed = [4.0 * math.pi * math.sqrt(np.linalg.det(np.array(c.cov))) for c in paper_problem.components]
+    np.testing.assert_allclose(areas[1:], closed, rtol=0.03)
+    assert np.all(areas[1:] <= np.array(closed))   # the cut-off tails only shrink it
+    assert team_kernel_area(paper_problem.agents, 3) == pytest.approx(4.0 * math.pi * 3.0, rel=1e-12)
+
+
 def test_slots_follow_the_tour_and_the_transit_matrix():
     inp = two_holes(tour=(2, 1), leaving=0, transit=np.array([[0.0, 4.0], [5.0, 0.0]]))
     s = model.make_slots(inp, 3, 5)
@@ -338,6 +408,8 @@ def test_tiny_plan_is_consistent_and_meets_theorem1(tiny_problem):
         prev = v["depart"]
     assert sorted(doc["order"]) == [1, 2]
     assert doc["predicted_V_integral"] > 0 and doc["solver"]["name"] == "osqp"
+    assert doc["predicted_V_integral"] == pytest.approx(doc["model_V_integral"] + doc["shape_V_integral"], rel=1e-12)
+    assert doc["shape_V_integral"] > 0
 
 
 def test_infeasible_horizon_is_a_status(tiny_problem):
@@ -534,13 +606,69 @@ def test_rollout_is_exact_never_rises_and_never_loses_to_greedy(tiny_problem, mo
     assert s["plan_rollout_verify_error"] == (0.0 if verify else None)
     if mode == "theorem1":
         assert all(v["theorem1_ok"] for v in s["visits"] if v["complete"])
-    # the planner's prediction (issue 36): the step-0 order's simulated Σ V, an upper bound on the run;
-    # the region model's own value beside it, and as the prediction when the look-ahead is off
-    assert s["plan_predicted_V_integral"] == predicted[0] >= s["V_integral"] - 1e-9
+    # the planner's prediction (issue 36): the lower of the step-0 simulations — the chosen order by the rule
+    # (an upper bound on the run) and the plan flown by its dwells; the region model's own value beside it
+    assert predicted[0] >= s["V_integral"] - 1e-9
+    flown = s["plan_flown_V_integral"]
+    assert s["plan_predicted_V_integral"] == min(predicted[0], flown)
+    assert s["plan_prediction"] == ("look-ahead" if predicted[0] <= flown else "flown")
     assert 0 < s["plan_model_V_integral"] != s["plan_predicted_V_integral"]
     off = simulate(tiny_problem, schedule="planned", steps=steps, agents=2, progress=False, mode=mode,
                    look_ahead=False).summary()
-    assert off["plan_predicted_V_integral"] == off["plan_model_V_integral"] == s["plan_model_V_integral"]
+    assert off["plan_model_V_integral"] == s["plan_model_V_integral"] and off["plan_prediction"] == "flown"
+    unflown = simulate(tiny_problem, schedule="planned", steps=steps, agents=2, progress=False, mode=mode,
+                       look_ahead=False, schedule_options={"predict_by_flight": False}).summary()
+    assert unflown["V_integral"] == off["V_integral"]   # the flight is a clone's: the run does not move
+    assert unflown["plan_prediction"] == "model" and unflown["plan_flown_V_integral"] is None
+    assert off["plan_predicted_V_integral"] == off["plan_flown_V_integral"]
+    assert unflown["plan_predicted_V_integral"] == pytest.approx(
+        unflown["plan_model_V_integral"] + unflown["plan_shape_V_integral"], rel=1e-12)
+
+
+class _OpenLoop:
+    """The oracle of the flown prediction: the plan's tour and dwells followed step by step through
+    ``Mission.advance`` (no compiled stays, no clone), each visit left at its planned team-mean dwell once
+    Theorem 1 holds."""
+
+    def __init__(self, tour, dwell, theorem1: bool):
+        self.tour, self.dwell, self.theorem1, self.visit = tuple(tour), list(dwell), theorem1, 0
+
+    def decide(self, k, ledger, tracker):
+        from ergoplan.schedule.base import next_departure
+
+        if not tracker.all_arrived or self.visit >= len(self.dwell) - 1:
+            return None
+        if tracker.dwell_steps(k) < self.dwell[self.visit] or (self.theorem1 and not tracker.theorem1_holds(k)):
+            return None
+        self.visit += 1
+        return next_departure(self.tour, tracker.target, tracker.cycle)
+
+
+@pytest.mark.parametrize("mode", ["theorem1", "free"])
+def test_flown_prediction_is_the_plan_flown_step_by_step(tiny_problem, mode):
+    """Look-ahead off, paper law: the prediction is the step-0 plan flown open loop to the horizon — the same
+    Σ V_k as that plan followed step by step on a mission of its own."""
+    from ergoplan.density import DensityLedger, Grid
+    from ergoplan.sim import simulate
+    from ergoplan.sim.loop import make_motion
+    from ergoplan.sim.mission import Mission
+
+    steps, n = 500, 2
+    s = simulate(tiny_problem, schedule="planned", steps=steps, agents=n, progress=False, mode=mode,
+                 look_ahead=False).summary()
+    grid = Grid.from_problem(tiny_problem)
+    ledger = DensityLedger(grid, n, max_steps=steps)
+    sched = PlannedSchedule.from_problem(tiny_problem, grid, n, steps, mode=mode, rollout=False)
+    mover = make_motion("paper", tiny_problem, grid, n, "combined")
+    mission = Mission.begin(tiny_problem, grid, ledger, sched, mover, n, steps=steps)
+    dec = sched.initial_plan.decoded
+    assert list(dec.holes[:len(sched.tour)]) == list(sched.tour)
+    oracle = _OpenLoop(sched.tour, dec.dwell, mode == "theorem1")
+    while mission.k < steps:
+        mission.advance(oracle.decide(mission.k, mission.ledger, mission.tracker))
+    assert s["plan_prediction"] == "flown"
+    assert s["plan_predicted_V_integral"] == pytest.approx(mission.V_sum, rel=1e-12)
+    assert oracle.visit >= 2   # the plan's departures were taken
 
 
 def test_look_ahead_on_forked_workers_gives_the_serial_numbers(tiny_problem):

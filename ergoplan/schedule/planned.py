@@ -18,7 +18,7 @@ import numpy as np
 from ..options import FOREVER
 from .base import Departure, Stay, first_hole_eq15, next_departure
 from .plan import Decoded, Outcome, Planner, PlanSettings
-from .rollout import Continuations, LookAhead, LookAheadSettings
+from .rollout import Continuations, DwellPolicy, LookAhead, LookAheadSettings, run_to_horizon
 from .tours import candidate_tours, nearest_neighbour_tour
 
 _PLAN_FIELDS = frozenset(f.name for f in fields(PlanSettings))
@@ -43,6 +43,8 @@ class PlannedSchedule:
         self._previous = 0                        # hole the current visit came from (0: the starts)
         self._continuations: Continuations | None = None
         self.sortie_choices: list[list] = []      # with sorties: [step, "resume" | "on"] at each return
+        self._flown: float | None = None          # Σ V_k of the step-0 plan flown on a clone (``_fly_plan``)
+        self._flown_seconds = 0.0
 
     @classmethod
     def from_problem(cls, problem, grid, n_agents: int, steps: int, mode: str = "theorem1",
@@ -84,6 +86,8 @@ class PlannedSchedule:
         no state, the order and then every departure are chosen by simulating clones of it."""
         if self.look_ahead.attach(mission, len(self.tour)):
             self._choose_tour(mission)
+        if self.look_ahead.settings.predict_by_flight and not mission.mover.stateful:
+            self._fly_plan(mission)   # the plan of the order chosen
 
     def decide(self, k: int, ledger, tracker) -> Departure | None:
         if not tracker.all_arrived or len(self.tour) == 1:
@@ -199,25 +203,53 @@ class PlannedSchedule:
                                           dec.dwell if dec is not None else None)
         return None if leave is None else self._depart(k, ledger, tracker, leave)
 
-    def _prediction(self, dec) -> float | None:
+    def _fly_plan(self, mission) -> None:
+        """The prediction without the look-ahead, on a motion that keeps no state: the step-0 plan flown once on
+        a clone of the run to the horizon — each visit left at its planned dwell h′ once Theorem 1 holds
+        (theorem1 mode), open loop (no re-plan), Algorithm 1's rule if the visits run out."""
+        dec = self._decoded()
+        if dec is None:
+            return
+        t0 = time.perf_counter()
+        fly = Continuations(self.planner.problem, self.planner.grid, self.mode, self.tour).decider(
+            DwellPolicy(tuple(float(h) for h in dec.dwell)))
+        self._flown = float(run_to_horizon(mission.clone(), fly, fly, self.look_ahead.horizon)[0])
+        self._flown_seconds = time.perf_counter() - t0
+
+    def _prediction(self, dec) -> tuple[float | None, str | None]:
+        """(Σ V_k predicted before the run, how), the lower of the simulations made at step 0 on a motion that
+        keeps no state: "look-ahead" (the chosen order flown by Algorithm 1's rule) or "flown" (the step-0 plan
+        flown by its dwells, ``_fly_plan``); else "model" (the region model and its shape term, where the
+        motion cannot be cloned: the MPC)."""
         la = self.look_ahead
         if la.active and la.choices and str(la.choices[0]).startswith("order "):
-            return float(la.predicted[0])
-        return float(dec.V_model) if dec is not None else None
+            if self._flown is None or la.predicted[0] <= self._flown:
+                return float(la.predicted[0]), "look-ahead"
+        if self._flown is not None:
+            return self._flown, "flown"
+        if dec is None:
+            return None, None
+        return float(dec.V_model) + self.planner.shape_V_sum(self.initial_plan), "model"
 
     def stats(self) -> dict:
         dec = self.initial_plan.decoded if self.initial_plan is not None else None
+        predicted, how = self._prediction(dec)
         return {
             "plan_mode": self.mode,
             "plan_rule": "dwell",
             "plan_order": list(self.tour),
             "plan_status": "solved" if dec is not None and dec.feasible else "infeasible",
-            # the planner's prediction before the run: with the look-ahead, the Σ V_k of the plan chosen at
-            # step 0 simulated to the horizon on the run's own motion and ledger — the run's later choices
-            # only lower it, so it bounds the realised V_integral from above; without, the region model's
-            "plan_predicted_V_integral": self._prediction(dec),
+            # the planner's prediction before the run (``_prediction``): the lower of the step-0 simulations on
+            # the run's own motion and ledger (the chosen order by Algorithm 1's rule, with the look-ahead; the
+            # plan flown by its dwells); for a motion that cannot be cloned the region model plus its shape term
+            "plan_predicted_V_integral": predicted,
+            "plan_prediction": how,
             # the region model's Σ_k Σ_r |mass_r(ρ_k) − mass_r(ρ*)|: below V_k at every step on its masses
             "plan_model_V_integral": float(dec.V_model) if dec is not None else None,
+            # what the region bound misses where deposits land in their regions as at random (model.model_shape_V)
+            "plan_shape_V_integral": self.planner.shape_V_sum(self.initial_plan),
+            "plan_flown_V_integral": self._flown,   # the step-0 plan flown by its dwells (None: not flown)
+            "plan_flight_seconds": self._flown_seconds,
             "plan_initial_visits": int(len(dec.holes)) if dec is not None else 0,
             "plan_solve_seconds": self.initial_seconds,
             "plan_replans": self.replans,

@@ -32,6 +32,8 @@ class LookAheadSettings:
     ``rollout_verify`` simulates the last choice's continuation again (its value is otherwise the last
     prediction) and records the difference. ``rollout_workers`` forked processes (None: one per core;
     serial where forking is unsafe, see ``parallel.fork_workers``) — the same numbers either way.
+    ``predict_by_flight``: with the look-ahead off, on a motion that keeps no state, the planned schedule's
+    prediction is its step-0 plan flown once on a clone to the horizon (one run's steps more), else the model's.
     """
 
     rollout: bool = True
@@ -42,6 +44,7 @@ class LookAheadSettings:
     rollout_offsets: tuple = (0, 15, 30, 60, 100, 150, 220, 320, 450)
     rollout_free_fractions: tuple = (0.0, 0.5)
     rollout_workers: int | None = None
+    predict_by_flight: bool = True
 
     def __post_init__(self):
         if self.rollout_workers is not None and self.rollout_workers < 1:

@@ -13,6 +13,22 @@ def region_targets(grid) -> np.ndarray:
     return np.bincount(grid.region_labels(), grid.rho_star.ravel() * grid.cell_area, grid.n_holes + 1)
 
 
+def region_areas(grid) -> np.ndarray:
+    """(m+1,) effective area of ρ* over Ω_1 (index 0) and each hole's region, (∫_r ρ*)²/∫_r ρ*² (grid units²):
+    the region's area where ρ* is uniform over it, less where ρ* peaks (a Gaussian's: 4π·√det Σ)."""
+    labels, rs = grid.region_labels(), grid.rho_star.ravel()
+    m = grid.n_holes + 1
+    s1, s2 = np.bincount(labels, rs, m), np.bincount(labels, rs * rs, m)
+    return np.where(s2 > 0, s1 * s1 / np.maximum(s2, 1e-300), 1.0) * grid.cell_area
+
+
+def team_kernel_area(agents, n_agents: int) -> float:
+    """The team's deposit kernel's effective area 4π·√det Σ^R (grid units²), a mixed team's mean over its
+    first ``n_agents``."""
+    covs = agents.mass_cov_of(n_agents)
+    return float(np.mean([4.0 * np.pi * np.sqrt(np.linalg.det(c)) for c in covs]))
+
+
 def fill_efficiency_prior(grid, mass_cov) -> np.ndarray:
     """(m,) geometric prior of η_i: the share of a deposit N(x, Σ^R) that lands in X_i when x is drawn
     from ρ* on X_i (the best an in-hole law spreading mass like ρ* could do)."""

@@ -22,6 +22,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from ... import libm
 
@@ -231,6 +232,46 @@ def model_V(inputs: PlanInputs, holes, transit, depart) -> np.ndarray:
     Z = inputs.Z0 + np.concatenate([np.zeros((1, inputs.n_holes + 1)), np.cumsum(rates, axis=0)])
     k1 = inputs.k0 + 1.0 + np.arange(len(Z))
     return inputs.cost(Z - inputs.targets * k1[:, None], k1).sum(axis=1) / k1
+
+
+def poisson_spread(lam) -> np.ndarray:
+    """E|X − λ|/λ for X ~ Poisson(λ), elementwise (dimensionless): 2·e^(−λ)·λ^⌊λ⌋/⌊λ⌋! (the mean absolute
+    deviation of the Poisson law in closed form). 2 at λ → 0 (nothing landed where it is owed, the same
+    mass in excess elsewhere), ≈ √(2/(πλ)) for large λ (the counts' noise)."""
+    lam = np.asarray(lam, dtype=float)
+    out = np.empty(lam.shape)
+    _poisson_spread(np.ascontiguousarray(lam).ravel(), out.reshape(-1))
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _poisson_spread(lam, out):
+    for i in range(lam.size):
+        x = lam[i]
+        if x <= 0.0:
+            out[i] = 2.0
+        else:
+            n = math.floor(x)
+            out[i] = 2.0 * math.exp(-x + n * math.log(x) - math.lgamma(n + 1.0))
+
+
+def model_shape_V(inputs: PlanInputs, holes, transit, depart, areas: np.ndarray, kernel_area: float,
+                  n_agents: int) -> np.ndarray:
+    """(K − k0 + 1,) the shape error the region bound does not see, k = k0..K: Σ_r min(m_r, t_r)·g(λ_r) with
+    m_r = Z_r(k)/(k+1) the model's mass of region r, g = ``poisson_spread`` and λ_r = N·Z_r(k)·a/A_r the
+    deposits region r holds per kernel area — the error of deposits that land as if at random over the
+    region: few per kernel area leave most of it bare (g → 2), many leave the counts' noise (g ~ λ^−½).
+    ``areas`` (m+1,): each region's effective area A_r = (∫_r ρ*)²/∫_r ρ*² (grid units²; the area of ρ*'s
+    spread over the region), ``kernel_area`` a the deposit kernel's, 4π·√det Σ^R (the same measure), N the
+    team's deposits per step. A motion that sweeps the region in order does better than at random, one that
+    returns to the same ground worse."""
+    rates = step_rates(inputs, holes, transit, depart)
+    Z = inputs.Z0 + np.concatenate([np.zeros((1, inputs.n_holes + 1)), np.cumsum(rates, axis=0)])
+    Z = np.maximum(Z, 0.0)
+    k1 = inputs.k0 + 1.0 + np.arange(len(Z))
+    lam = float(n_agents) * Z * (float(kernel_area) / np.asarray(areas, dtype=float))[None, :]
+    owed = np.minimum(Z, inputs.targets[None, :] * k1[:, None])
+    return (owed * poisson_spread(lam)).sum(axis=1) / k1
 
 
 def visit_start_masses(inputs: PlanInputs, holes, transit, depart) -> np.ndarray:

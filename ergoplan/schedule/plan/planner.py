@@ -19,8 +19,9 @@ import numpy as np
 from ...errors import FlagError
 from ..base import team_holes
 from ..tours import candidate_tours, tour_length
-from .calibration import Calibration, region_targets, team_fill_efficiency_prior
-from .model import Decoded, PlanInputs, free_transit_deposits, free_transit_matrix, transit_deposits, transit_matrix
+from .calibration import Calibration, region_areas, region_targets, team_fill_efficiency_prior, team_kernel_area
+from .model import (Decoded, PlanInputs, free_transit_deposits, free_transit_matrix, model_shape_V, transit_deposits,
+                    transit_matrix)
 from .settings import PlanSettings
 from .solver import Outcome, PlanSolver, map_dwell, search_visits
 
@@ -44,12 +45,14 @@ class PlanResult:
     message: str
     order: tuple[int, ...]
     visits: list[dict]
-    predicted_V_integral: float | None
+    predicted_V_integral: float | None  # the region model's Σ V_k plus its shape term (``Planner.shape_V_sum``)
     solver: dict
     calibration: dict = field(default_factory=dict)
     decoded: Decoded | None = None
     inputs: PlanInputs | None = None
     clock: str = "mission"             # "airborne" with sorties: the visits' steps count team deposits
+    model_V_integral: float | None = None   # the region model's part of the prediction
+    shape_V_integral: float | None = None   # the shape term's part
 
     @property
     def feasible(self) -> bool:
@@ -59,10 +62,12 @@ class PlanResult:
         return {
             "problem": self.problem, "mode": self.mode, "steps": self.steps, "agents": self.agents,
             "status": self.status, "message": self.message, "order": list(self.order),
-            "predicted_V_integral": self.predicted_V_integral, "visits": self.visits,
+            "predicted_V_integral": self.predicted_V_integral, "model_V_integral": self.model_V_integral,
+            "shape_V_integral": self.shape_V_integral, "visits": self.visits,
             "solver": self.solver, "calibration": self.calibration, "clock": self.clock,
             "model": "region-mass (Omega_1 and each hole); V_integral predicted as the sum over k of the "
-                     "region lower bound on V_k" + (
+                     "region lower bound on V_k (model_V_integral) and of the shape error of deposits landing in "
+                     "their regions as at random (shape_V_integral)" + (
                          "; with sorties on the team's airborne clock: a step is a team deposit, the ground "
                          "is not counted and the sorties' ways out and home are counted in Omega_1 up front"
                          if self.clock == "airborne" else ""),
@@ -97,6 +102,8 @@ class Planner:
         self.problem, self.grid, self.n_agents, self.steps, self.mode = problem, grid, int(n_agents), int(steps), mode
         self.settings = settings or PlanSettings()
         self.targets = region_targets(grid)
+        self.areas = region_areas(grid)                              # for the shape term (``shape_V_sum``)
+        self.kernel_area = team_kernel_area(problem.agents, self.n_agents)
         # the whole team's transit: at its slowest member's v_max (the one v_max of a uniform team)
         v_max = problem.agents.team_v_max(n_agents) if problem.agents.mixed_speed(n_agents) else problem.agents.v_max
         self.v_max = v_max
@@ -178,6 +185,15 @@ class Planner:
         if self.solver is None:
             self.solver = PlanSolver(inputs.n_holes, self.settings)
         return self.solver
+
+    def shape_V_sum(self, out: Outcome | None) -> float | None:
+        """Σ_{k=k0..K} of the shape term (``model.model_shape_V``) along the plan ``out`` (None without one or
+        its inputs): what the region bound misses of V where the deposits land in their regions as at random."""
+        if out is None or out.decoded is None or out.inputs is None:
+            return None
+        d = out.decoded
+        return float(model_shape_V(out.inputs, d.holes, d.transit, d.depart, self.areas, self.kernel_area,
+                                   self.n_agents).sum())
 
     def initial(self, ledger, positions: np.ndarray) -> tuple[tuple[int, ...], Outcome, dict]:
         """Order search and the full plan from the measured state at step ``ledger.k`` (the starts).
@@ -295,5 +311,7 @@ def solve_plan(problem, steps: int | None = None, agents: int | None = None, mod
                + (", raise the horizon" if mode == "free" else ", raise the horizon or use --mode free"))
         return PlanResult(status="infeasible", message=msg, visits=[], predicted_V_integral=None, **common)
     dec = best.decoded
+    shape = planner.shape_V_sum(best)
     return PlanResult(status="solved", message=f"{len(dec.holes)} visits", visits=_visits_json(dec, tour),
-                      predicted_V_integral=float(dec.V_model), decoded=dec, **common)
+                      predicted_V_integral=float(dec.V_model) + shape, decoded=dec,
+                      model_V_integral=float(dec.V_model), shape_V_integral=shape, **common)
