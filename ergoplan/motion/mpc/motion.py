@@ -443,20 +443,34 @@ class MPCMotion:
         """Each agent heads at ≤ v_max for the candidate cell of lowest horizon cost — travel counted +1 a
         step outside the hole and 0 inside, then the one-deposit change c̃ per step, earlier agents' stays
         adding their overlap terms — and stays there: (u, x) of shape (H, N, 2). With no cell of c̃ < 1
-        an agent holds (in the hole) or heads for the hole's mean (in transit)."""
+        an agent holds (in the hole) or heads for the hole's mean (in transit).
+
+        A cell no agent reaches within the horizon (n ≥ H steps away from each) scores H·travel + 2(n − H)
+        whatever its c̃, unless it is useless (no ρ* within reach: excluded); so its values are taken only
+        when no cell of known score beats that (``_SeedValues``) — on a map, whose holes' lattices reach far
+        past the agents, most cells are never valued — and the choice is the one of valuing every cell."""
         H = self.cfg.horizon
         cells, pts = self._seed_points(target)
-        maps = self.models.at_cells(ledger, cells, counts, weights)
-        per_step, W = maps[:, 0].copy(), maps[:, 1]
-        n2_inv, n2_0 = self._n2_inv, self._n2_0
+        steps = np.empty((self.N, len(cells)))
+        for j in range(self.N):
+            v_j = self.v_max if self.v_maxes is None else float(self.v_maxes[j, 0])
+            steps[j] = np.ceil(np.linalg.norm(pts - x0[j], axis=1) / v_j - 1e-9)
+        values = _SeedValues(self, ledger, cells, pts, counts, weights, (steps < H).any(axis=0))
         x = np.zeros((H, self.N, 2))
         for j in range(self.N):
             v_j = self.v_max if self.v_maxes is None else float(self.v_maxes[j, 0])
-            n = np.ceil(np.linalg.norm(pts - x0[j], axis=1) / v_j - 1e-9)
+            n = steps[j]
             travel = 0.0 if in_hole[j] else 1.0
-            score = np.where(n >= H, H * travel + 2.0 * (n - H), n * travel + (H - n) * per_step)
-            score[per_step >= self._useless] = np.inf    # no ρ* within reach of the deposit (c̃ = 1; c̃_pos = 0)
-            i = int(np.argmin(score))
+            far = H * travel + 2.0 * (n - H)
+            while True:
+                per_step, known = values.per_step, values.known
+                score = np.where(n >= H, far, n * travel + (H - n) * per_step)
+                score[known & (per_step >= self._useless)] = np.inf   # no ρ* within reach (c̃ = 1; c̃_pos = 0)
+                score[~known] = far[~known]                           # its best: valued, it may be useless
+                i = int(np.argmin(score))
+                if known[i]:
+                    break
+                values.value(~known & (far == score[i]))               # the unknown cells of that score
             if np.isinf(score[i]):
                 tgt, stay = (x0[j] if in_hole[j] else self.grid.means[target - 1]), 0
             else:
@@ -466,8 +480,46 @@ class MPCMotion:
             reach = np.minimum(v_j * np.arange(1, H + 1), L)
             x[:, j] = x0[j] + (np.outer(reach / L, d) if L > 0 else 0.0)
             if stay:                                      # the overlap terms of this agent's stay at tgt
-                dd = pts - tgt
-                q = np.einsum("pi,ij,pj->p", dd, n2_inv, dd)
-                per_step += stay * n2_0 * libm.exp(-0.5 * q) * (W + W[i])
+                values.stay(tgt, stay, values.W[i])
         u = x - np.concatenate([x0[None], x[:-1]])
         return u, x
+
+
+class _SeedValues:
+    """The seed's c̃ per step and W at its lattice ``cells`` (centres ``pts``), valued on demand: at first the
+    cells of ``first`` (those some agent reaches within the horizon), then whichever ``value`` is asked for.
+    A cell's values do not depend on which others are valued with it (``LocalModels.at_cells``), and the
+    earlier agents' overlap terms (``stay``) are added to a cell valued late in the order they came, so
+    every valued cell holds the numbers of valuing all of them at once."""
+
+    def __init__(self, motion, ledger, cells, pts, counts, weights, first):
+        self.motion, self.ledger, self.cells, self.pts = motion, ledger, cells, pts
+        self.counts, self.weights = counts, weights
+        self.per_step = np.zeros(len(cells))
+        self.W = np.zeros(len(cells))
+        self.known = np.zeros(len(cells), dtype=bool)
+        self._stays: list = []          # (target, stay, W of the chosen cell) of the agents so far
+        self.value(first)
+
+    def value(self, which) -> None:
+        idx = np.flatnonzero(which & ~self.known)
+        if not len(idx):
+            return
+        maps = self.motion.models.at_cells(self.ledger, self.cells[idx], self.counts, self.weights)
+        per_step, W = maps[:, 0].copy(), maps[:, 1]
+        for tgt, stay, Wi in self._stays:
+            per_step += self._overlap(self.pts[idx], tgt, stay, W, Wi)
+        self.per_step[idx], self.W[idx] = per_step, W
+        self.known[idx] = True
+
+    def stay(self, tgt, stay: int, Wi: float) -> None:
+        """An agent stays ``stay`` steps at ``tgt``: its overlap terms on every cell's c̃ per step."""
+        self._stays.append((tgt, stay, Wi))
+        k = self.known
+        self.per_step[k] += self._overlap(self.pts[k], tgt, stay, self.W[k], Wi)
+
+    def _overlap(self, pts, tgt, stay: int, W, Wi: float) -> np.ndarray:
+        m = self.motion
+        dd = pts - tgt
+        q = np.einsum("pi,ij,pj->p", dd, m._n2_inv, dd)
+        return stay * m._n2_0 * libm.exp(-0.5 * q) * (W + Wi)
