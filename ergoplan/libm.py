@@ -30,7 +30,7 @@ def _elementwise(f):
     return kernel
 
 
-_exp, _cos, _sin, _log = (_elementwise(f) for f in (math.exp, math.cos, math.sin, math.log))
+_exp, _cos, _sin, _log, _lgamma = (_elementwise(f) for f in (math.exp, math.cos, math.sin, math.log, math.lgamma))
 
 
 @njit(cache=True, nogil=True)
@@ -65,6 +65,12 @@ def sin(x) -> np.ndarray:
 def log(x) -> np.ndarray:
     """ln x elementwise, the C library's (−inf at 0, NaN below)."""
     return _apply(_log, x)
+
+
+def lgamma(x) -> np.ndarray:
+    """ln |Γ(x)| elementwise, the C library's (numba lowers ``math.lgamma`` to it; CPython's own ``math.lgamma``
+    is another implementation and may differ in the last bits)."""
+    return _apply(_lgamma, x)
 
 
 def power(x, p: float) -> np.ndarray:

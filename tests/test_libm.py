@@ -32,6 +32,15 @@ def test_each_function_is_the_c_librarys_to_the_bit(ours, theirs, span, rng):
     assert np.array_equal(got.view(np.int64), want.view(np.int64))
 
 
+def test_lgamma_is_the_log_gamma_function(rng):
+    """The C library's lgamma (CPython's math.lgamma is its own: agreement within a few ulp, not to the bit);
+    exact where Γ is an integer's factorial."""
+    x = rng.uniform(0.01, 2000.0, size=(50, 40))
+    np.testing.assert_allclose(libm.lgamma(x), [[math.lgamma(v) for v in row] for row in x], rtol=1e-14, atol=1e-14)
+    assert libm.lgamma(np.array([1.0, 2.0]))[0] == 0.0 and libm.lgamma(2.0) == 0.0
+    assert float(libm.lgamma(11.0)) == pytest.approx(math.log(3628800.0), rel=1e-15)
+
+
 def test_power_is_the_c_librarys_pow_and_keeps_the_shape(rng):
     x = rng.uniform(1.0, 400.0, size=(7, 9)).T                  # not contiguous
     got = libm.power(x, -1.5)

@@ -22,7 +22,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 
 from ... import libm
 
@@ -239,20 +238,10 @@ def poisson_spread(lam) -> np.ndarray:
     deviation of the Poisson law in closed form). 2 at λ → 0 (nothing landed where it is owed, the same
     mass in excess elsewhere), ≈ √(2/(πλ)) for large λ (the counts' noise)."""
     lam = np.asarray(lam, dtype=float)
-    out = np.empty(lam.shape)
-    _poisson_spread(np.ascontiguousarray(lam).ravel(), out.reshape(-1))
-    return out
-
-
-@njit(cache=True, nogil=True)
-def _poisson_spread(lam, out):
-    for i in range(lam.size):
-        x = lam[i]
-        if x <= 0.0:
-            out[i] = 2.0
-        else:
-            n = math.floor(x)
-            out[i] = 2.0 * math.exp(-x + n * math.log(x) - math.lgamma(n + 1.0))
+    pos = np.maximum(lam, 1e-300)
+    n = np.floor(pos)
+    g = 2.0 * libm.exp(-pos + n * libm.log(pos) - libm.lgamma(n + 1.0))
+    return np.where(lam > 0.0, g, 2.0)
 
 
 def model_shape_V(inputs: PlanInputs, holes, transit, depart, areas: np.ndarray, kernel_area: float,
