@@ -77,16 +77,34 @@ def fork_workers(requested: int | None = None) -> int:
     """How many forked worker processes ``run_tasks`` or the split MPC may use here: ``requested`` (None:
     every core this process may run on), but 1 where forking is unsafe or unwelcome — no fork on this
     platform, a daemonic process (the report's and sweep's workers: the cores are already taken), or a
-    thread other than the main one (a worker's PR_SET_PDEATHSIG follows the thread that forked it).
-    Other threads alive (BLAS, a Dask client) are no reason: the workers share no lock with them or with
-    each other, and touch nothing of theirs (see ``run_tasks``)."""
+    thread other than the main one (a worker's PR_SET_PDEATHSIG follows the thread that forked it), or
+    other threads alive while OpenBLAS runs a pool of threads (``_blas_fork_may_hang``). Other threads alive
+    are otherwise no reason (a Dask client, threads holding the stdio or logging locks): the workers share
+    no lock with them or with each other, and touch nothing of theirs (see ``run_tasks``)."""
     if requested is None:
         requested = _cores()
     import multiprocessing as mp
     if (requested <= 1 or "fork" not in mp.get_all_start_methods() or mp.current_process().daemon
-            or threading.current_thread() is not threading.main_thread()):
+            or threading.current_thread() is not threading.main_thread() or _blas_fork_may_hang()):
         return 1
     return int(requested)
+
+
+def _blas_fork_may_hang() -> bool:
+    """Whether ``os.fork`` may wait for ever in OpenBLAS's own fork handler: other threads are alive and an
+    OpenBLAS library loaded here (numpy's, CasADi's) runs more than one thread. The handler (a
+    ``pthread_atfork`` prepare hook) shuts the BLAS pool down and joins its threads, and when another thread
+    is in a multithreaded BLAS call at that moment the join can wait for ever — seen: ``blas_thread_shutdown_``
+    in ``pthread_join`` under ``os.fork``, the look-ahead beside a thread of matrix products, 1 fork in ~4.
+    With one BLAS thread there is no pool (the executable runs so: ``cli.console`` sets
+    OPENBLAS_NUM_THREADS=1), and with no other thread no BLAS call can be under way at the fork.
+    ``threadpoolctl`` finds the BLAS libraries loaded."""
+    if threading.active_count() <= 1:
+        return False
+    from threadpoolctl import threadpool_info
+
+    return any(lib.get("internal_api") == "openblas" and (lib.get("num_threads") or 1) > 1
+               for lib in threadpool_info())
 
 
 def run_tasks(tasks: list, workers: int = 1, interrupt=None) -> list:

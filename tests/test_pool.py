@@ -4,6 +4,8 @@ import subprocess
 import sys
 import textwrap
 
+import pytest
+
 ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
 
 # A planned run's look-ahead (its candidate simulations on 2 forked workers) while other threads are
@@ -57,12 +59,19 @@ CODE = textwrap.dedent("""
 """)
 
 
-def test_look_ahead_on_forked_workers_with_other_threads_alive_does_not_hang():
+@pytest.mark.parametrize("blas_threads, workers", [("1", "2"), ("2", "1")])
+def test_look_ahead_on_forked_workers_with_other_threads_alive_does_not_hang(blas_threads, workers):
+    """With one BLAS thread (as the executable runs) the look-ahead forks its 2 workers beside the other
+    threads; with a pool of two, OpenBLAS's own fork handler could wait for ever on the BLAS thread's call
+    (seen: 1 fork in ~4), so the look-ahead runs serially there — the same numbers either way."""
+    import os
+
     from conftest import TINY_TOML
 
+    env = {**os.environ, "OPENBLAS_NUM_THREADS": blas_threads}
     done = subprocess.run([sys.executable, "-c", CODE, TINY_TOML], capture_output=True, text=True,
-                          cwd=ROOT, timeout=240)
-    assert (done.returncode, done.stdout.split()) == (0, ["True", "2", "True"]), done.stderr[-2000:]
+                          cwd=ROOT, timeout=240, env=env)
+    assert (done.returncode, done.stdout.split()) == (0, ["True", workers, "True"]), done.stderr[-2000:]
 
 
 def test_run_tasks_raises_a_task_error_and_leaves_no_worker():
