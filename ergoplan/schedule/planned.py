@@ -83,7 +83,8 @@ class PlannedSchedule:
 
     def attach(self, mission) -> None:
         """The simulator hands over its Mission at step 0: with the look-ahead on and a motion that keeps
-        no state, the order and then every departure are chosen by simulating clones of it."""
+        no state, the order and then every departure are chosen by simulating clones of it; on such a
+        motion the plan of the order chosen is also flown once for the prediction (``_fly_plan``)."""
         if self.look_ahead.attach(mission, len(self.tour)):
             self._choose_tour(mission)
         if self.look_ahead.settings.predict_by_flight and not mission.mover.stateful:
@@ -204,8 +205,8 @@ class PlannedSchedule:
         return None if leave is None else self._depart(k, ledger, tracker, leave)
 
     def _fly_plan(self, mission) -> None:
-        """The prediction without the look-ahead, on a motion that keeps no state: the step-0 plan flown once on
-        a clone of the run to the horizon — each visit left at its planned dwell h′ once Theorem 1 holds
+        """A prediction on a motion that keeps no state (with the look-ahead on or off): the step-0 plan flown
+        once on a clone of the run to the horizon — each visit left at its planned dwell h′ once Theorem 1 holds
         (theorem1 mode), open loop (no re-plan), Algorithm 1's rule if the visits run out."""
         dec = self._decoded()
         if dec is None:
@@ -216,11 +217,11 @@ class PlannedSchedule:
         self._flown = float(run_to_horizon(mission.clone(), fly, fly, self.look_ahead.horizon)[0])
         self._flown_seconds = time.perf_counter() - t0
 
-    def _prediction(self, dec) -> tuple[float | None, str | None]:
+    def _prediction(self, dec, shape: float | None) -> tuple[float | None, str | None]:
         """(Σ V_k predicted before the run, how), the lower of the simulations made at step 0 on a motion that
         keeps no state: "look-ahead" (the chosen order flown by Algorithm 1's rule) or "flown" (the step-0 plan
         flown by its dwells, ``_fly_plan``); else "model" (the region model and its shape term, where the
-        motion cannot be cloned: the MPC)."""
+        motion cannot be cloned: the MPC; ``shape`` its Σ over the initial plan)."""
         la = self.look_ahead
         if la.active and la.choices and str(la.choices[0]).startswith("order "):
             if self._flown is None or la.predicted[0] <= self._flown:
@@ -229,11 +230,12 @@ class PlannedSchedule:
             return self._flown, "flown"
         if dec is None:
             return None, None
-        return float(dec.V_model) + self.planner.shape_V_sum(self.initial_plan), "model"
+        return float(dec.V_model) + shape, "model"
 
     def stats(self) -> dict:
         dec = self.initial_plan.decoded if self.initial_plan is not None else None
-        predicted, how = self._prediction(dec)
+        shape = self.planner.shape_V_sum(self.initial_plan)
+        predicted, how = self._prediction(dec, shape)
         return {
             "plan_mode": self.mode,
             "plan_rule": "dwell",
@@ -247,7 +249,7 @@ class PlannedSchedule:
             # the region model's Σ_k Σ_r |mass_r(ρ_k) − mass_r(ρ*)|: below V_k at every step on its masses
             "plan_model_V_integral": float(dec.V_model) if dec is not None else None,
             # what the region bound misses where deposits land in their regions as at random (model.model_shape_V)
-            "plan_shape_V_integral": self.planner.shape_V_sum(self.initial_plan),
+            "plan_shape_V_integral": shape,
             "plan_flown_V_integral": self._flown,   # the step-0 plan flown by its dwells (None: not flown)
             "plan_flight_seconds": self._flown_seconds,
             "plan_initial_visits": int(len(dec.holes)) if dec is not None else 0,

@@ -32,8 +32,9 @@ class LookAheadSettings:
     ``rollout_verify`` simulates the last choice's continuation again (its value is otherwise the last
     prediction) and records the difference. ``rollout_workers`` forked processes (None: one per core;
     serial where forking is unsafe, see ``parallel.fork_workers``) — the same numbers either way.
-    ``predict_by_flight``: with the look-ahead off, on a motion that keeps no state, the planned schedule's
-    prediction is its step-0 plan flown once on a clone to the horizon (one run's steps more), else the model's.
+    ``predict_by_flight``: on a motion that keeps no state, the planned schedule's step-0 plan is flown once on
+    a clone to the horizon (one run's steps more) for its prediction — the lower of that and, with the
+    look-ahead on, the chosen order's simulated value; off, without the look-ahead the model's.
     """
 
     rollout: bool = True

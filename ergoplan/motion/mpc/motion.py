@@ -451,22 +451,19 @@ class MPCMotion:
         past the agents, most cells are never valued — and the choice is the one of valuing every cell."""
         H = self.cfg.horizon
         cells, pts = self._seed_points(target)
-        steps = np.empty((self.N, len(cells)))
-        for j in range(self.N):
-            v_j = self.v_max if self.v_maxes is None else float(self.v_maxes[j, 0])
-            steps[j] = np.ceil(np.linalg.norm(pts - x0[j], axis=1) / v_j - 1e-9)
+        v = [self.v_max if self.v_maxes is None else float(self.v_maxes[j, 0]) for j in range(self.N)]
+        steps = np.stack([np.ceil(np.linalg.norm(pts - x0[j], axis=1) / v[j] - 1e-9) for j in range(self.N)])
+        # every cell some agent reaches within the horizon is valued now: an unknown one is n ≥ H for each
         values = _SeedValues(self, ledger, cells, pts, counts, weights, (steps < H).any(axis=0))
         x = np.zeros((H, self.N, 2))
         for j in range(self.N):
-            v_j = self.v_max if self.v_maxes is None else float(self.v_maxes[j, 0])
-            n = steps[j]
+            v_j, n = v[j], steps[j]
             travel = 0.0 if in_hole[j] else 1.0
             far = H * travel + 2.0 * (n - H)
             while True:
                 per_step, known = values.per_step, values.known
-                score = np.where(n >= H, far, n * travel + (H - n) * per_step)
+                score = np.where(n >= H, far, n * travel + (H - n) * per_step)   # unknown: far, its best
                 score[known & (per_step >= self._useless)] = np.inf   # no ρ* within reach (c̃ = 1; c̃_pos = 0)
-                score[~known] = far[~known]                           # its best: valued, it may be useless
                 i = int(np.argmin(score))
                 if known[i]:
                     break

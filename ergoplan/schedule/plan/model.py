@@ -224,12 +224,18 @@ def step_rates(inputs: PlanInputs, holes, transit, depart) -> np.ndarray:
     return out
 
 
+def model_masses(inputs: PlanInputs, holes, transit, depart) -> tuple[np.ndarray, np.ndarray]:
+    """(Z, k1): the model's team-step masses Z (K − k0 + 1, m+1) of every region at k = k0..K under the
+    schedule (``step_rates`` accumulated from Z0), and k1 = k + 1 (K − k0 + 1,)."""
+    rates = step_rates(inputs, holes, transit, depart)
+    Z = inputs.Z0 + np.concatenate([np.zeros((1, inputs.n_holes + 1)), np.cumsum(rates, axis=0)])
+    return Z, inputs.k0 + 1.0 + np.arange(len(Z))
+
+
 def model_V(inputs: PlanInputs, holes, transit, depart) -> np.ndarray:
     """(K − k0 + 1,) the model's V_k for k = k0..K: Σ_r cost_r(Z_r(k) − t_r(k+1))/(k+1) — the region
     bound Σ_r |Z_r(k) − t_r(k+1)|/(k+1) with the default error model (``PlanInputs.cost``)."""
-    rates = step_rates(inputs, holes, transit, depart)
-    Z = inputs.Z0 + np.concatenate([np.zeros((1, inputs.n_holes + 1)), np.cumsum(rates, axis=0)])
-    k1 = inputs.k0 + 1.0 + np.arange(len(Z))
+    Z, k1 = model_masses(inputs, holes, transit, depart)
     return inputs.cost(Z - inputs.targets * k1[:, None], k1).sum(axis=1) / k1
 
 
@@ -254,10 +260,8 @@ def model_shape_V(inputs: PlanInputs, holes, transit, depart, areas: np.ndarray,
     spread over the region), ``kernel_area`` a the deposit kernel's, 4π·√det Σ^R (the same measure), N the
     team's deposits per step. A motion that sweeps the region in order does better than at random, one that
     returns to the same ground worse."""
-    rates = step_rates(inputs, holes, transit, depart)
-    Z = inputs.Z0 + np.concatenate([np.zeros((1, inputs.n_holes + 1)), np.cumsum(rates, axis=0)])
+    Z, k1 = model_masses(inputs, holes, transit, depart)
     Z = np.maximum(Z, 0.0)
-    k1 = inputs.k0 + 1.0 + np.arange(len(Z))
     lam = float(n_agents) * Z * (float(kernel_area) / np.asarray(areas, dtype=float))[None, :]
     owed = np.minimum(Z, inputs.targets[None, :] * k1[:, None])
     return (owed * poisson_spread(lam)).sum(axis=1) / k1
