@@ -275,7 +275,7 @@ def test_a_forked_nlp_solves_as_a_build_of_its_own(tiny_problem):
     in_hole = np.array([True, True])
 
     def chain(mover, nlp, n=3):
-        p, w, lx, lg = mover._initial_guess(nlp, ledger, x0, grid.means[0], mover._enclosing[0], in_hole, 1)
+        (p, w, lx, lg), _ = mover._initial_guess(nlp, ledger, x0, grid.means[0], mover._enclosing[0], in_hole, 1)
         out = []
         for _ in range(n):
             w, lx, lg, ok, status = nlp.solve(p, w, lx, lg)
@@ -295,11 +295,77 @@ def test_a_forked_nlp_solves_as_a_build_of_its_own(tiny_problem):
             np.testing.assert_array_equal(a, b)
     first = MPCMotion(problem, grid, 2)
     nlp = first._solver()
-    p, w, lx, lg = first._initial_guess(nlp, ledger, x0, grid.means[0], first._enclosing[0], in_hole, 1)
-    sol = nlp.sqp(x0=w, p=p, lbx=nlp.lbx, ubx=nlp.ubx, lbg=nlp.lbg, ubg=nlp.ubg, lam_x0=lx, lam_g0=lg)
-    np.testing.assert_array_equal(want[0][0], np.array(sol["x"]).ravel())
-    np.testing.assert_array_equal(want[0][2], np.array(sol["lam_g"]).ravel())
+    (p, w, lx, lg), _ = first._initial_guess(nlp, ledger, x0, grid.means[0], first._enclosing[0], in_hole, 1)
     assert nlp.score(w, p) == float(nlp.objective(w, p))
+    for _ in range(3):          # a fresh guess: max_iter = 3 iterations, as three chained one-iteration calls
+        sol = nlp.sqp(x0=w, p=p, lbx=nlp.lbx, ubx=nlp.ubx, lbg=nlp.lbg, ubg=nlp.ubg, lam_x0=lx, lam_g0=lg)
+        w, lx, lg = (np.array(sol[k]).ravel() for k in ("x", "lam_x", "lam_g"))
+        if nlp.sqp.stats()["return_status"] != "Maximum_Iterations_Exceeded":
+            break
+    np.testing.assert_array_equal(want[0][0], w)
+    np.testing.assert_array_equal(want[0][2], lg)
+
+
+def _solve_setup(tiny_problem, **options):
+    problem = _with_mpc(tiny_problem, horizon=3)
+    grid = Grid.from_problem(problem)
+    ledger = DensityLedger(grid, 2)
+    for _ in range(40):
+        ledger.deposit(grid.means[0] + np.array([[1.0, 0.5], [-1.0, -0.5]]))
+    x0 = grid.means[0] + np.array([[2.0, 1.0], [-2.0, 0.0]])
+    mover = MPCMotion(problem, grid, 2, **options)
+    nlp = mover._solver()
+    guess, _ = mover._initial_guess(nlp, ledger, x0, grid.means[0], mover._enclosing[0], np.array([True, True]), 1)
+    return nlp, guess
+
+
+def _iterations(nlp, monkeypatch):
+    """Wrap the NLP's sqp memory so that every call's SQP iterations (CasADi's own count) are recorded."""
+    counts = []
+    real = nlp._sqp
+
+    class Counted:
+        def __call__(self, *args):
+            out = real(*args)
+            counts.append(int(real.stats()["iter_count"]))
+            return out
+
+        def stats(self):
+            return real.stats()
+
+    monkeypatch.setattr(nlp, "_sqp", Counted())
+    return counts
+
+
+def test_a_warm_start_gets_warm_iter_iterations_a_fresh_guess_max_iter(tiny_problem, monkeypatch):
+    """The iteration schedule, counted by sqpmethod itself: one SQP iteration from the shifted previous
+    solution (warm), three after a fresh guess (three calls of one, each from the last one's point and
+    multipliers); with warm_iter = max_iter = 3 one call of three either way — the schedule before it."""
+    nlp, (p, w, lx, lg) = _solve_setup(tiny_problem)
+    counts = _iterations(nlp, monkeypatch)
+    w1, lx1, lg1, ok, status = nlp.solve(p, w, lx, lg)
+    assert ok and counts == [1, 1, 1] and status == "sqp:Maximum_Iterations_Exceeded"
+    counts.clear()
+    nlp.solve(p, w1, lx1, lg1, warm=True)
+    assert counts == [1]
+
+    nlp3, (p, w, lx, lg) = _solve_setup(tiny_problem, warm_iter=3, polish=True)
+    counts = _iterations(nlp3, monkeypatch)
+    nlp3.solve(p, w, lx, lg)
+    nlp3.solve(p, w, lx, lg, warm=True)
+    assert counts == [3, 3]
+
+
+def test_one_warm_iteration_keeps_the_applied_step_feasible_along_a_run(tiny_problem):
+    """With one SQP iteration after most steps' warm start, every applied step is still within v_max
+    (the trace, recomputed), a quarter of the solves and more were warm (the schedule is exercised) and few fell
+    back to the paper law."""
+    problem = _with_mpc(tiny_problem, horizon=3)
+    trace = simulate(problem, schedule="greedy", motion="mpc", steps=150, agents=2, progress=False)
+    steps = np.linalg.norm(np.diff(trace.positions, axis=0), axis=2)
+    assert steps.max() <= problem.agents.v_max * (1 + 1e-12)
+    assert trace.extra["mpc_guess_shifted"] > trace.extra["mpc_solves"] / 4
+    assert trace.extra["mpc_fallbacks"] <= trace.extra["mpc_solves"] // 20
 
 
 def test_lookahead_counts_follow_the_holes_measured_absence(tiny_problem, monkeypatch):
@@ -433,6 +499,9 @@ def test_options_are_validated(tiny_problem):
         MPCMotion(tiny_problem, grid, 2, solver="qpoases")
     with pytest.raises(ValueError, match="trust_radius"):
         MPCMotion(tiny_problem, grid, 2, trust_radius=0.0)
+    for bad in (0, 4):
+        with pytest.raises(ValueError, match="warm_iter"):
+            MPCMotion(tiny_problem, grid, 2, warm_iter=bad)
     with pytest.raises(TypeError):
         MPCMotion(tiny_problem, grid, 2, horizon=3)      # problem settings come from [mpc], not options
 

@@ -14,7 +14,12 @@ class MPCConfig:
     control_weight: λ (units of one deposit's cost); trust_radius: Δ (grid units); seed_radius: the seed's
     candidate cells lie within this distance of the target hole's mean (grid units; 0 = the circle
     enclosing the hole plus the deposit window, ``[mpc] window`` of the problem); solver: "sqp"
-    (sqpmethod + osqp, ipopt when it fails) or "ipopt"; max_iter: solver iterations per solve; seed_every:
+    (sqpmethod + osqp, ipopt when it fails) or "ipopt"; max_iter: solver iterations per solve after a fresh
+    initial guess (the best step or the seed); warm_iter: the sqp solver's iterations after the shifted
+    previous solution (its warm start is close: one SQP iteration there, ``max_iter`` rounded up to whole
+    calls of ``warm_iter`` after a fresh guess; ``warm_iter = max_iter`` is one call of max_iter iterations
+    either way); polish: osqp's polishing of each QP (off: the QP's own solution to eps_abs = eps_rel = 1e-5);
+    seed_every:
     try the deficit seed at least every this many steps (0 = only when the plan needs it); shortcut: skip
     the solver in far transit; lookahead: value deposits over their memory until the hole's next visit
     (see ``MPCMotion._counts``), not only at the horizon's counts. zone_slots: half-plane constraints
@@ -33,6 +38,8 @@ class MPCConfig:
     seed_radius: float = 0.0
     solver: str = "sqp"
     max_iter: int = 3
+    warm_iter: int = 1
+    polish: bool = False
     seed_every: int = 10
     shortcut: bool = True
     lookahead: bool = True
@@ -53,6 +60,8 @@ class MPCConfig:
             raise ValueError(f"solver must be 'ipopt' or 'sqp', got {self.solver!r}")
         if self.max_iter < 1:
             raise ValueError(f"max_iter must be >= 1, got {self.max_iter}")
+        if not 1 <= self.warm_iter <= self.max_iter:
+            raise ValueError(f"warm_iter must be in [1, max_iter], got {self.warm_iter}")
         if self.seed_every < 0:
             raise ValueError(f"seed_every must be >= 0, got {self.seed_every}")
         if self.zone_slots < 0:

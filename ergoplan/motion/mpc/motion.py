@@ -39,7 +39,7 @@ _POS_PLATEAU = 0.05
 class MPCMotion:
     """``step(ledger, positions, in_hole, target)`` by the team MPC; the paper's ``law`` when it fails.
 
-    Options: solver ("ipopt" | "sqp"), max_iter, trust_radius (grid units, default 2σ of Σ^R),
+    Options: solver ("ipopt" | "sqp"), max_iter, warm_iter, polish, trust_radius (grid units, default 2σ of Σ^R),
     seed_every, shortcut (see MPCConfig); ``v_max`` (n_agents,): the agents' own speed limits (a split
     group of a mixed team), default the first n_agents starts'.
     """
@@ -48,7 +48,8 @@ class MPCMotion:
     stateful = True   # warm starts and look-ahead memory: a Mission with this motion cannot be cloned
 
     def __init__(self, problem, grid, n_agents: int, law: str = "combined", *, solver: str = "sqp",
-                 max_iter: int | None = None, trust_radius: float | None = None, seed_every: int = 10,
+                 max_iter: int | None = None, warm_iter: int = 1, polish: bool = False,
+                 trust_radius: float | None = None, seed_every: int = 10,
                  shortcut: bool = True, lookahead: bool = True, nlps: dict | None = None, v_max=None,
                  hole_edge: bool = False):
         s = problem.mpc
@@ -76,6 +77,7 @@ class MPCMotion:
         self.cfg = MPCConfig(horizon=s.horizon, separation=s.separation, control_weight=s.control_weight,
                              trust_radius=2.0 * sigma if trust_radius is None else float(trust_radius),
                              seed_radius=s.window, solver=solver, max_iter=int(max_iter),
+                             warm_iter=int(warm_iter), polish=bool(polish),
                              seed_every=int(seed_every), shortcut=bool(shortcut), lookahead=bool(lookahead),
                              objective=s.objective, **zone)
         self.fallback = PaperMotion(grid, self.v_max if self.v_maxes is None else self.v_maxes[:, 0], law)
@@ -158,9 +160,9 @@ class MPCMotion:
             return self._guard(x0, self._straight(x0, mean))
         nlp = self._solver()
         radius = self._enclosing[target - 1]
-        p, w0, lx0, lg0 = self._initial_guess(nlp, ledger, x0, mean, radius, in_hole, target)
+        (p, w0, lx0, lg0), shifted = self._initial_guess(nlp, ledger, x0, mean, radius, in_hole, target)
         t0 = time.perf_counter()
-        w, lam_x, lam_g, ok, status = nlp.solve(p, w0, lx0, lg0)
+        w, lam_x, lam_g, ok, status = nlp.solve(p, w0, lx0, lg0, warm=shifted)
         good = ok and bool(np.all(np.isfinite(w)))
         violation = nlp.violation(w, x0, p) if good else math.inf
         if good and violation > _VIOLATION_TOL:
@@ -288,7 +290,8 @@ class MPCMotion:
         """Parameters and initial guess, the models taken at the guess: the lowest objective among the
         shifted previous solution, the best single step (then hold) and — when there is no previous
         solution, when it deposits into surplus (c̃ > 0: an agent may sit on a plateau its local model
-        cannot see past), or every ``seed_every`` steps — the deficit seed."""
+        cannot see past), or every ``seed_every`` steps — the deficit seed. Returns (p, w, lam_x, lam_g) of
+        the chosen guess and whether it is the shifted solution (a warm start: fewer solver iterations)."""
         counts, weights = self._counts(ledger, target)
         candidates = []
 
@@ -324,8 +327,9 @@ class MPCMotion:
             add(nlp.encode(*self._seed(ledger, x0, in_hole, target, counts[0], weights)), *zeros)
         scores = [nlp.score(c[1], c[0]) for c in candidates]
         best = int(np.argmin(scores))
-        self.guesses[best if self._warm is not None and self._warm_target == target else best + 1] += 1
-        return candidates[best]
+        warm = self._warm is not None and self._warm_target == target
+        self.guesses[best if warm else best + 1] += 1
+        return candidates[best], warm and best == 0
 
     def _coast(self, nlp: TeamNLP, x0: np.ndarray, w: np.ndarray) -> np.ndarray:
         """The guess ``w`` with every stage that holds its position (after a first move) carrying on at

@@ -182,11 +182,11 @@ class TeamNLP:
         if cfg.solver == "sqp":
             # 'regularize', not 'eigen-clip': with eigen-clip osqp's first update fails on this Hessian
             opts = {"qpsol": "osqp", "print_time": False, "print_header": False, "print_iteration": False,
-                    "print_status": False, "error_on_fail": False, "max_iter": cfg.max_iter,
+                    "print_status": False, "error_on_fail": False, "max_iter": cfg.warm_iter,
                     "convexify_strategy": "regularize", "convexify_margin": 1e-4,
                     "qpsol_options": {"error_on_fail": False, "warm_start_primal": True, "warm_start_dual": True,
                                       "osqp": {"verbose": False, "eps_abs": 1e-5, "eps_rel": 1e-5,
-                                               "max_iter": 400, "polishing": True}}}
+                                               "max_iter": 400, "polishing": cfg.polish}}}
             self.sqp, how = compiled("mpc_sqp", lambda o: ca.nlpsol("team_mpc_sqp", "sqpmethod", nlp, {**opts, **o}),
                                      (graph, repr(sorted(opts.items()))))
             self.jit = how_j if how_j.startswith("interpreted") else how
@@ -354,16 +354,23 @@ class TeamNLP:
         """The objective J(w; p), as ``objective`` gives it."""
         return float(self._objective(w, p)[0][0])
 
-    def solve(self, p: np.ndarray, w0: np.ndarray, lam_x0: np.ndarray, lam_g0: np.ndarray):
-        """One solve: (w, lam_x, lam_g, ok, status)."""
+    def solve(self, p: np.ndarray, w0: np.ndarray, lam_x0: np.ndarray, lam_g0: np.ndarray, warm: bool = False):
+        """One solve: (w, lam_x, lam_g, ok, status). sqp: ``cfg.warm_iter`` iterations from a ``warm`` start
+        (the shifted previous solution), else ``cfg.max_iter`` (in calls of ``warm_iter`` iterations, each
+        from the last one's point and multipliers, until one converges)."""
         args = (w0, p, self.lbx, self.ubx, self.lbg, self.ubg, lam_x0, lam_g0)
         if self._sqp is not None:
-            with sigint_held():   # its QPs are OSQP's, which would take a Ctrl-C itself and fail the call
-                x, _, _, lam_x, lam_g, _ = self._sqp(*args)
-            try:
-                status = "sqp:" + str(self._sqp.stats().get("return_status", ""))
-            except RuntimeError:   # casadi 3.8: stats() fails when sqpmethod stopped without a status
-                status = "sqp:no_status"
+            calls = 1 if warm else -(-self.cfg.max_iter // self.cfg.warm_iter)
+            x, lam_x, lam_g = w0, lam_x0, lam_g0
+            for _ in range(calls):
+                with sigint_held():   # its QPs are OSQP's, which would take a Ctrl-C itself and fail the call
+                    x, _, _, lam_x, lam_g, _ = self._sqp(x, p, self.lbx, self.ubx, self.lbg, self.ubg, lam_x, lam_g)
+                try:
+                    status = "sqp:" + str(self._sqp.stats().get("return_status", ""))
+                except RuntimeError:   # casadi 3.8: stats() fails when sqpmethod stopped without a status
+                    status = "sqp:no_status"
+                if status != "sqp:Maximum_Iterations_Exceeded":
+                    break
             if status in ("sqp:Solve_Succeeded", "sqp:Maximum_Iterations_Exceeded"):
                 return x, lam_x, lam_g, True, status
         x, _, _, lam_x, lam_g, _ = self._ipopt(*args)   # Ipopt leaves SIGINT to Python
