@@ -442,6 +442,37 @@ def test_path_cached_and_coarsened():
     assert not zones.segments_blocked(p.points[:-1], p.points[1:]).any()
 
 
+@pytest.mark.parametrize("coarsen", [None, 2])
+def test_a_paths_walk_from_its_entry_cell_is_kept_and_the_paths_stay_those_of_a_fresh_space(coarsen):
+    """Two points entering the graph at the same cell share the walk down the predecessors (kept once);
+    each path is still exactly what a space that never walked it gives, and starts at its own point."""
+    _, space = _wall_space(coarsen)
+    target = np.zeros((20, 20), dtype=bool)
+    target[17, 2] = True
+    points = [(2.2, 2.7), (2.8, 2.3), (5.5, 12.5), (2.2, 2.7)]
+    paths = [space.path(p, target, key="h") for p in points]
+    assert len(space._tails) < len(points)              # a walk per entry cell, not per path
+    for p, got in zip(points, paths):
+        want = _wall_space(coarsen)[1].path(p, target, key="h")
+        assert np.array_equal(got.points, want.points) and got.length == want.length
+        assert np.array_equal(got.points[0], p)
+
+
+def test_hole_masks_are_made_once_read_only_and_not_pickled(paper_problem):
+    import pickle
+
+    from ergoplan.density import Grid
+
+    grid = Grid.from_problem(paper_problem)
+    for hole in range(1, grid.n_holes + 1):
+        mask = grid.hole_mask_2d(hole)
+        bits = (grid.hole_mask >> np.uint64(hole - 1)) & np.uint64(1)   # the bit field, read directly
+        assert np.array_equal(mask.ravel(), bits.astype(bool)) and mask.sum() == len(grid.hole_cell_indices(hole))
+        assert grid.hole_mask_2d(hole) is mask and not mask.flags.writeable
+    copy = pickle.loads(pickle.dumps(grid))
+    assert "_hole_masks" not in copy.__dict__ and np.array_equal(copy.hole_mask_2d(2), grid.hole_mask_2d(2))
+
+
 def test_path_inside_target_is_empty():
     _, space = _wall_space()
     target = np.zeros((20, 20), dtype=bool)

@@ -60,3 +60,31 @@ def test_a_replan_from_a_count_that_no_longer_fits_finds_a_feasible_plan():
         Z += h * transit_rate + dwell * dwell_rate
         prev = hole
     assert dec.depart[-1] == inp.horizon and np.all(np.diff(dec.depart) > 0)
+
+
+def _near_the_horizon(k0: int, transit_first: float) -> PlanInputs:
+    """The departure state above moved to step ``k0`` of 3,000, Ω's masses scaled with it (a unchanged)."""
+    inp = _departure_state()
+    return PlanInputs(**{**inp.__dict__, "k0": k0, "Z0": inp.Z0 * (k0 + 1) / (inp.k0 + 1),
+                         "transit_first": transit_first})
+
+
+def test_a_replan_with_no_room_for_a_departure_plans_the_horizon_visit():
+    """``problems/sar_map.toml``'s planned run (look-ahead on, K = 3,000) leaves a hole at step 2,958: 42
+    steps are left, a transit of 14 and the dwell Theorem 1 asks of it (a/(1−a)·14 ≈ 80 steps) do not fit,
+    so no plan of any count is feasible — once an "infeasible re-plan". The re-plan is now the visit the
+    horizon ends: tour[0] until K, its dwell the steps left after the transit (0 when the transit outlasts
+    them: the run ends in transit)."""
+    from ergoplan.schedule.plan.planner import horizon_visit
+
+    for transit, dwell in ((14.0, 28.0), (50.0, 0.0)):
+        inp = _near_the_horizon(2958, transit)
+        a = inp.Z0[1:].sum() / (inp.k0 + 1)
+        assert 0.84 < a < 0.86 and a / (1 - a) * transit > inp.remaining - transit   # no room, by eq. 9
+        found = search_visits(PlanSolver(inp.n_holes, PlanSettings()), inp, 3, step=1)
+        assert found.score == np.inf                                  # the state the fallback is for
+        out = horizon_visit(inp)
+        dec = out.decoded
+        assert out.status == "horizon" and out.n_visits == 1 and dec.feasible
+        assert dec.holes.tolist() == [inp.tour[0]] and dec.depart.tolist() == [3000]
+        assert dec.dwell.tolist() == [dwell] and np.isfinite(out.score)

@@ -218,9 +218,24 @@ class Grid:
         return self.hole_cells[self.hole_ptr[hole - 1]:self.hole_ptr[hole]]
 
     def hole_mask_2d(self, hole: int) -> np.ndarray:
-        """(nx, ny) bool: the cells of hole ``hole`` (1-based)."""
-        bit = (self.hole_mask >> np.uint64(hole - 1)) & np.uint64(1)
-        return bit.astype(bool).reshape(self.shape)
+        """(nx, ny) bool, read-only: the cells of hole ``hole`` (1-based). Made once per grid and hole (a
+        look-ahead's clones ask for it at every transit they begin; on a million-cell map it costs ms)."""
+        masks = self.__dict__.get("_hole_masks")
+        if masks is None:
+            masks = {}
+            object.__setattr__(self, "_hole_masks", masks)   # a cache, not a field: frozen otherwise
+        mask = masks.get(hole)
+        if mask is None:
+            bit = (self.hole_mask >> np.uint64(hole - 1)) & np.uint64(1)
+            mask = masks[hole] = bit.astype(bool).reshape(self.shape)
+            mask.setflags(write=False)
+        return mask
+
+    def __getstate__(self):
+        """Pickled (a sweep's or the report's workers) without the masks' cache: each process makes its own."""
+        state = dict(self.__dict__)
+        state.pop("_hole_masks", None)
+        return state
 
     def cell_index(self, points: np.ndarray) -> np.ndarray:
         """(..., 2) int64: the (ix, iy) of the cell holding each point (..., 2), clamped to the grid (a point

@@ -385,6 +385,7 @@ class FreeSpace:
         self.cell = self.fine_cell * f
         self.graph = self._build()
         self._cache: dict = {}
+        self._tails: dict = {}   # (target key, entry cell) → the path's cell centres from that cell on
 
     # -- geometry -------------------------------------------------------------------------------
     def centre(self, ix, iy) -> np.ndarray:
@@ -490,19 +491,26 @@ class FreeSpace:
         if (0 <= q[0] < self.fine_shape[0] and 0 <= q[1] < self.fine_shape[1]
                 and np.asarray(target_mask, bool)[q[0], q[1]] and not self.fine_blocked[q[0], q[1]]):
             return FreePath(points=point[None].copy(), length=0.0)     # already in a target cell
+        key = np.packbits(np.asarray(target_mask, bool)).tobytes() if key is None else key
         dist, pred = self.distances(target_mask, key)
-        cy = self.shape[1]
         start = self._entry(point, dist)
         if start is None:
             return None
-        chain = [start]
-        while pred[chain[-1]] >= 0:
-            chain.append(int(pred[chain[-1]]))
-        chain = np.array(chain)
-        pts = self.centre(chain // cy, chain % cy)
-        if self.factor > 1:
-            pts = np.vstack([pts, self._fine_target(pts[-1], chain[-1], target_mask)])
-        pts = np.vstack([point[None], pts])
+        tail = self._tails.get((key, start))
+        if tail is None:   # the walk down the predecessors from the entry cell: the same for every point
+            cy = self.shape[1]
+            chain = [start]
+            while pred[chain[-1]] >= 0:
+                chain.append(int(pred[chain[-1]]))
+            chain = np.array(chain)
+            tail = self.centre(chain // cy, chain % cy)
+            if self.factor > 1:
+                tail = np.vstack([tail, self._fine_target(tail[-1], chain[-1], target_mask)])
+            tail.setflags(write=False)
+            if len(self._tails) >= 4096:
+                self._tails.clear()
+            self._tails[(key, start)] = tail
+        pts = np.vstack([point[None], tail])
         if np.allclose(pts[0], pts[1]):
             pts = pts[1:]
         length = float(np.hypot(*np.diff(pts, axis=0).T).sum()) if len(pts) > 1 else 0.0

@@ -38,7 +38,7 @@ class PlannedSchedule:
         self.plan: Outcome | None = None          # the rest of the plan, its first visit the current one
         self.initial_plan: Outcome | None = None
         self.initial_seconds = self.replan_seconds = 0.0
-        self.replans = self.infeasible_replans = 0
+        self.replans = self.infeasible_replans = self.horizon_replans = 0
         self._visit_start_masses: np.ndarray | None = None   # region team-step masses at the last departure
         self._previous = 0                        # hole the current visit came from (0: the starts)
         self._continuations: Continuations | None = None
@@ -134,6 +134,7 @@ class PlannedSchedule:
             resume = again_out.score < on_out.score
         self.sortie_choices.append([int(k), "resume" if resume else "on"])
         out = again_out if resume else on_out
+        self.horizon_replans += out.status == "horizon"
         if out.decoded is None or not out.decoded.feasible:
             self.infeasible_replans += 1
             out = self.plan if resume else _shifted(self.plan)
@@ -176,6 +177,7 @@ class PlannedSchedule:
         out = self.planner.replan(k, ledger, rotated, hole, self.plan)
         self.replan_seconds += time.perf_counter() - t0
         self.replans += 1
+        self.horizon_replans += out.status == "horizon"
         if out.decoded is None or not out.decoded.feasible:
             self.infeasible_replans += 1
             out = _shifted(self.plan)
@@ -257,6 +259,8 @@ class PlannedSchedule:
             "plan_replans": self.replans,
             "plan_replan_seconds": self.replan_seconds,
             "plan_infeasible_replans": self.infeasible_replans,
+            # re-plans where no departure fits the steps left: the horizon ends the visit (``horizon_visit``)
+            "plan_horizon_replans": self.horizon_replans,
             "plan_calibration": self.planner.calibration.to_json(),
             **({"plan_sortie_choices": self.sortie_choices} if self.sortie_choices else {}),
             **self.look_ahead.stats(),

@@ -77,7 +77,7 @@ def _chains(guide, pos: np.ndarray, in_hole: np.ndarray, target: int, visit: int
         key = (int(target), int(visit))
         leg = guide.legs.get(j)
         if leg is None or leg[0] != key:
-            wps = guide.zones.transit_waypoints(pos[j], _hole_mask(guide.grid, target), target, guide.v_of(j))
+            wps = guide.zones.transit_waypoints(pos[j], guide.grid.hole_mask_2d(target), target, guide.v_of(j))
             leg = guide.legs[j] = (key, wps, 0)
         _, wps, i = leg
         if wps is None or i >= len(wps):
@@ -90,17 +90,8 @@ def _chains(guide, pos: np.ndarray, in_hole: np.ndarray, target: int, visit: int
     return chain, first, steps
 
 
-_MASKS: dict = {}
 _CHAINS: dict = {}
 _CACHED = 4096   # legs kept (a look-ahead's clones share their legs' waypoint arrays)
-
-
-def _hole_mask(grid, hole: int) -> np.ndarray:
-    """``grid.hole_mask_2d(hole)``, made once per grid and hole."""
-    hit = _MASKS.get((id(grid), hole))
-    if hit is None or hit[0] is not grid:
-        hit = _MASKS[(id(grid), hole)] = (grid, grid.hole_mask_2d(hole))
-    return hit[1]
 
 
 def _chain(guide, wps: np.ndarray, i: int, p: np.ndarray, j: int = 0) -> np.ndarray:

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -20,8 +20,8 @@ from ...errors import FlagError
 from ..base import team_holes
 from ..tours import candidate_tours, tour_length
 from .calibration import Calibration, region_areas, region_targets, team_fill_efficiency_prior, team_kernel_area
-from .model import (Decoded, PlanInputs, free_transit_deposits, free_transit_matrix, model_shape_V, transit_deposits,
-                    transit_matrix)
+from .model import (Decoded, PlanInputs, decode, free_transit_deposits, free_transit_matrix, make_slots, model_shape_V,
+                    transit_deposits, transit_matrix)
 from .settings import PlanSettings
 from .solver import Outcome, PlanSolver, map_dwell, search_visits
 
@@ -268,8 +268,23 @@ class Planner:
             guess = max(previous.n_visits - 1, 1)
             D0 = previous.D[1:] if len(previous.D) > 1 else previous.D
         out = search_visits(solver, inp, guess, iterations=self.settings.search_iterations, D0=D0, step=1)
+        if not math.isfinite(out.score):
+            out = horizon_visit(inp)
         self.solve_seconds += time.perf_counter() - t0
         return out
+
+
+def horizon_visit(inputs: PlanInputs) -> Outcome:
+    """The re-plan when no plan with a departure fits the steps left: the team goes to ``tour[0]`` and the
+    horizon ends the visit (status "horizon"). A plan of one visit is judged as a visit that ends in a
+    departure — least dwell, Theorem 1 — and ``search_visits`` found none (its fewest visits is one): near
+    the horizon, a transit and the dwell Theorem 1 asks of it no longer fit, or Theorem 1 cannot hold
+    (a ≥ 1). Its visit never departs, so neither binds it; the decoded dwell may be short (or, if the
+    transit outlasts the horizon, the team ends in transit: dwell 0)."""
+    slots = make_slots(inputs, 1)
+    dec = decode(inputs, slots, np.array([max(float(inputs.remaining) - float(slots.transit[0]), 0.0)]))
+    dec = replace(dec, dwell=np.maximum(dec.dwell, 0.0), feasible=True)
+    return Outcome(dec, np.array([float(dec.dwell[0])]), "horizon", 0, 1, inputs)
 
 
 def solve_plan(problem, steps: int | None = None, agents: int | None = None, mode: str = "theorem1",
