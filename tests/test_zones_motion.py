@@ -6,6 +6,7 @@ along the free path. Oracles: hand-computed contacts, normals and detours, areas
 clip counted from outside (``Zones.constrain`` wrapped)."""
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -368,3 +369,19 @@ def test_the_leash_holds_only_agents_a_zone_cuts_off(tmp_path):
     assert leash.astray(np.array([30.0, 40.0]), 1)
     assert not leash.astray(np.array([50.0, 55.0]), 1) and not leash.astray(np.array([55.0, 40.0]), 1)
     assert not leash.astray(np.array([40.0, 79.0]), 1)    # above the wall's end: the way is straight
+
+
+def test_with_zones_every_mpc_solve_runs_its_full_iterations_polished(tmp_path):
+    """The iteration schedule's one warm iteration is for maps without zones: with them (half-planes
+    re-linearised at each guess) the default is max_iter iterations for every solve, polished — the
+    schedule the zone maps' figures were measured with — and a map without zones gets one, unpolished."""
+    problem = _small(tmp_path)
+    grid = Grid.from_problem(problem)
+    cfg = MPCMotion(problem, grid, 1).cfg
+    assert (cfg.warm_iter, cfg.max_iter, cfg.polish) == (3, 3, True)
+    bare = dataclasses.replace(problem, nogo=())
+    assert Grid.from_problem(bare).zones is None
+    cfg = MPCMotion(bare, Grid.from_problem(bare), 1).cfg
+    assert (cfg.warm_iter, cfg.max_iter, cfg.polish) == (1, 3, False)
+    cfg = MPCMotion(problem, grid, 1, warm_iter=1, polish=False).cfg     # asked for: as asked
+    assert (cfg.warm_iter, cfg.polish) == (1, False)

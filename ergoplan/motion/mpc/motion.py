@@ -39,7 +39,8 @@ _POS_PLATEAU = 0.05
 class MPCMotion:
     """``step(ledger, positions, in_hole, target)`` by the team MPC; the paper's ``law`` when it fails.
 
-    Options: solver ("ipopt" | "sqp"), max_iter, warm_iter, polish, trust_radius (grid units, default 2σ of Σ^R),
+    Options: solver ("ipopt" | "sqp"), max_iter, warm_iter and polish (default: 1 and off, with no-go zones
+    max_iter and on), trust_radius (grid units, default 2σ of Σ^R),
     seed_every, shortcut (see MPCConfig); ``v_max`` (n_agents,): the agents' own speed limits (a split
     group of a mixed team), default the first n_agents starts'.
     """
@@ -48,7 +49,7 @@ class MPCMotion:
     stateful = True   # warm starts and look-ahead memory: a Mission with this motion cannot be cloned
 
     def __init__(self, problem, grid, n_agents: int, law: str = "combined", *, solver: str = "sqp",
-                 max_iter: int | None = None, warm_iter: int = 1, polish: bool = False,
+                 max_iter: int | None = None, warm_iter: int | None = None, polish: bool | None = None,
                  trust_radius: float | None = None, seed_every: int = 10,
                  shortcut: bool = True, lookahead: bool = True, nlps: dict | None = None, v_max=None,
                  hole_edge: bool = False):
@@ -64,6 +65,13 @@ class MPCMotion:
         if max_iter is None:
             max_iter = 3 if solver == "sqp" else 30
         self.zones = getattr(grid, "zones", None)       # maps.zones.Zones or None
+        # the iteration schedule (MPCConfig): one SQP iteration after the shifted warm start, no polishing —
+        # but with no-go zones, whose half-planes are re-linearised at every guess, the warm start is not
+        # near enough: there every solve runs max_iter iterations, polished (measured, docs/mpc.md)
+        if warm_iter is None:
+            warm_iter = 1 if self.zones is None else max_iter
+        if polish is None:
+            polish = self.zones is not None
         self._pieces = None
         self.leash = None                               # maps.zones.Leash: the way back round a zone
         zone = {}
