@@ -263,15 +263,20 @@ def test_objective_counts_the_horizons_own_deposits(tiny_problem):
     assert J["piled"] > J["spread"] + 0.05
 
 
-def test_a_forked_nlp_solves_as_a_build_of_its_own(tiny_problem):
-    """Solves depend on the solver memory's earlier solves; a fork of a used NLP (its own memories) gives,
-    solve for solve, what a fresh build gives, and its first solve what CasADi's own call gives."""
+def _solve_state(tiny_problem):
+    """(problem with H = 3, grid, ledger, x0): two agents by hole 1 after 40 steps of deposits beside it."""
     problem = _with_mpc(tiny_problem, horizon=3)
     grid = Grid.from_problem(problem)
     ledger = DensityLedger(grid, 2)
     for _ in range(40):
         ledger.deposit(grid.means[0] + np.array([[1.0, 0.5], [-1.0, -0.5]]))
-    x0 = grid.means[0] + np.array([[2.0, 1.0], [-2.0, 0.0]])
+    return problem, grid, ledger, grid.means[0] + np.array([[2.0, 1.0], [-2.0, 0.0]])
+
+
+def test_a_forked_nlp_solves_as_a_build_of_its_own(tiny_problem):
+    """Solves depend on the solver memory's earlier solves; a fork of a used NLP (its own memories) gives,
+    solve for solve, what a fresh build gives, and its first solve what CasADi's own call gives."""
+    problem, grid, ledger, x0 = _solve_state(tiny_problem)
     in_hole = np.array([True, True])
 
     def chain(mover, nlp, n=3):
@@ -307,12 +312,8 @@ def test_a_forked_nlp_solves_as_a_build_of_its_own(tiny_problem):
 
 
 def _solve_setup(tiny_problem, **options):
-    problem = _with_mpc(tiny_problem, horizon=3)
-    grid = Grid.from_problem(problem)
-    ledger = DensityLedger(grid, 2)
-    for _ in range(40):
-        ledger.deposit(grid.means[0] + np.array([[1.0, 0.5], [-1.0, -0.5]]))
-    x0 = grid.means[0] + np.array([[2.0, 1.0], [-2.0, 0.0]])
+    """A built NLP and its chosen initial guess (p, w, lam_x, lam_g) at ``_solve_state``."""
+    problem, grid, ledger, x0 = _solve_state(tiny_problem)
     mover = MPCMotion(problem, grid, 2, **options)
     nlp = mover._solver()
     guess, _ = mover._initial_guess(nlp, ledger, x0, grid.means[0], mover._enclosing[0], np.array([True, True]), 1)
