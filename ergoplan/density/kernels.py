@@ -366,18 +366,40 @@ def _first_at_least(cells, lo, value):
     return lo
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _nearest_in_rows(S, rs, M, cells, lo, ix, ra, rb, px, py, lx, ly, res, ny, best, bc):
+    """The cells of column ``ix`` in rows [ra, rb] (found from position ``lo`` of the ascending ``cells``):
+    the least (distance², flat index) with S < M·ρ* among them and (``best``, ``bc``). Returns (best, bc,
+    the position after the column's rows)."""
+    lo = _first_at_least(cells, lo, ix * ny + ra)
+    hi = _first_at_least(cells, lo, ix * ny + rb + 1)
+    for t in range(lo, hi):
+        c = cells[t]
+        if S[c] < M * rs[c]:
+            cx = lx + (c // ny + 0.5) * res
+            cy = ly + (c % ny + 0.5) * res
+            d2 = (cx - px) ** 2 + (cy - py) ** 2
+            if d2 < best or (d2 == best and c < bc):
+                best = d2
+                bc = c
+    return best, bc, hi
+
+
 @njit(cache=True, nogil=True)
 def nearest_deficit(S, rs, M, cells, px, py, lx, ly, res, ny):
     """Nearest cell centre among ``cells`` with φ_k < 0 (eq. 11); (nan, nan) if there is none. Among
     cells at the same distance the lowest flat index wins. ``cells`` are flat indices ``ix·ny + iy``,
     strictly ascending (as Grid builds them).
 
-    The result is that of scanning every cell, found in growing windows of the cells around the
-    agent's: in a window of columns [a, b] × rows [r0, r1] each column's hole cells are one contiguous
-    run of ``cells`` (binary search). A cell outside the window lies beyond one of its sides, whose
-    centre line is at least ``gap`` away (e.g. columns < a: centre x ≤ lx + (a − ½)·res), so once the
-    best found is nearer than the least gap (less a rounding margin) no cell outside can beat or tie it.
-    The search ends with a plain scan once the window spans all of the hole's columns."""
+    The result is that of scanning every cell — the least (distance², flat index), which does not depend
+    on the order cells are met in — found in growing windows of the cells around the agent's: in a window
+    of columns [a, b] × rows [r0, r1] each column's hole cells are one contiguous run of ``cells`` (binary
+    search). A cell outside the window lies beyond one of its sides, whose centre line is at least ``gap``
+    away (e.g. columns < a: centre x ≤ lx + (a − ½)·res), so once the best found is nearer than the least
+    gap (less a rounding margin) no cell outside can beat or tie it. Each window scans only the cells the
+    last one did not, and is the last one's doubled while nothing is found, else just wide enough for the
+    best found to be proven (one cell more than its distance). The search ends with a plain scan once the
+    window spans all of the hole's columns."""
     n = cells.shape[0]
     if n == 0:
         return np.nan, np.nan
@@ -392,33 +414,36 @@ def nearest_deficit(S, rs, M, cells, px, py, lx, ly, res, ny):
         ay = int(math.floor(min(max(uy, 0.0), float(ny - 1))))
     # absolute rounding margin on coordinates (grid units): far above the few ulps of the centres
     err = 1e-12 * (abs(lx) + abs(ly) + abs(px) + abs(py) + (ix_hi + ny + 2) * res)
+    best, bc = np.inf, -1
+    pa, pb, p0, p1 = 1, 0, 1, 0   # the window scanned before (none yet: empty)
     w = 4
     while True:
         a, b = max(ax - w, ix_lo), min(ax + w, ix_hi)
         r0, r1 = max(ay - w, 0), min(ay + w, ny - 1)
         full = full or (a == ix_lo and b == ix_hi)
-        if full:
-            a = b = ix_lo
-        best, bx, by = np.inf, np.nan, np.nan
-        lo = 0
-        for ix in range(a, b + 1):
-            hi = n
-            if not full:   # this column's cells in rows [r0, r1]: positions [lo, hi)
-                lo = _first_at_least(cells, lo, ix * ny + r0)
-                hi = _first_at_least(cells, lo, ix * ny + r1 + 1)
-            for t in range(lo, hi):   # in order, strictly nearer only: the lowest index wins a tie
+        if full:   # every cell (those scanned before again: the least pair does not change)
+            for t in range(n):
                 c = cells[t]
                 if S[c] < M * rs[c]:
                     cx = lx + (c // ny + 0.5) * res
                     cy = ly + (c % ny + 0.5) * res
                     d2 = (cx - px) ** 2 + (cy - py) ** 2
-                    if d2 < best:
+                    if d2 < best or (d2 == best and c < bc):
                         best = d2
-                        bx = cx
-                        by = cy
-            lo = hi
-        if full:
-            return bx, by
+                        bc = c
+            break
+        lo = 0
+        for ix in range(a, b + 1):
+            if pa <= ix <= pb:   # this column's rows [p0, p1] were scanned: the rows below and above them
+                if r0 < p0:
+                    best, bc, lo = _nearest_in_rows(S, rs, M, cells, lo, ix, r0, p0 - 1, px, py, lx, ly, res, ny,
+                                                    best, bc)
+                if p1 < r1:
+                    best, bc, lo = _nearest_in_rows(S, rs, M, cells, lo, ix, p1 + 1, r1, px, py, lx, ly, res, ny,
+                                                    best, bc)
+            else:
+                best, bc, lo = _nearest_in_rows(S, rs, M, cells, lo, ix, r0, r1, px, py, lx, ly, res, ny, best, bc)
+        pa, pb, p0, p1 = a, b, r0, r1
         if best < np.inf:
             gap = np.inf   # the least distance from the agent to a cell centre outside the window
             if a > ix_lo:
@@ -431,5 +456,11 @@ def nearest_deficit(S, rs, M, cells, px, py, lx, ly, res, ny):
                 gap = min(gap, ly + (r1 + 1.5) * res - py)
             gap -= err
             if gap > 0.0 and best < gap * gap * (1.0 - 1e-9):
-                return bx, by
-        w *= 2
+                break
+            # wide enough that the centre lines lie past the best distance: one cell more than it
+            w = max(w + 1, int(math.ceil(math.sqrt(best) / res)) + 2)
+        else:
+            w *= 2
+    if bc < 0:
+        return np.nan, np.nan
+    return lx + (bc // ny + 0.5) * res, ly + (bc % ny + 0.5) * res
