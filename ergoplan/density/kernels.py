@@ -367,12 +367,8 @@ def _first_at_least(cells, lo, value):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _nearest_in_rows(S, rs, M, cells, lo, ix, ra, rb, px, py, lx, ly, res, ny, best, bc):
-    """The cells of column ``ix`` in rows [ra, rb] (found from position ``lo`` of the ascending ``cells``):
-    the least (distance², flat index) with S < M·ρ* among them and (``best``, ``bc``). Returns (best, bc,
-    the position after the column's rows)."""
-    lo = _first_at_least(cells, lo, ix * ny + ra)
-    hi = _first_at_least(cells, lo, ix * ny + rb + 1)
+def _nearest_in_range(S, rs, M, cells, lo, hi, px, py, lx, ly, res, ny, best, bc):
+    """The least (distance², flat index) with S < M·ρ* among ``cells[lo:hi]`` and (``best``, ``bc``)."""
     for t in range(lo, hi):
         c = cells[t]
         if S[c] < M * rs[c]:
@@ -382,6 +378,16 @@ def _nearest_in_rows(S, rs, M, cells, lo, ix, ra, rb, px, py, lx, ly, res, ny, b
             if d2 < best or (d2 == best and c < bc):
                 best = d2
                 bc = c
+    return best, bc
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _nearest_in_rows(S, rs, M, cells, lo, ix, ra, rb, px, py, lx, ly, res, ny, best, bc):
+    """``_nearest_in_range`` over the cells of column ``ix`` in rows [ra, rb] (found from position ``lo`` of
+    the ascending ``cells``). Returns (best, bc, the position after the column's rows)."""
+    lo = _first_at_least(cells, lo, ix * ny + ra)
+    hi = _first_at_least(cells, lo, ix * ny + rb + 1)
+    best, bc = _nearest_in_range(S, rs, M, cells, lo, hi, px, py, lx, ly, res, ny, best, bc)
     return best, bc, hi
 
 
@@ -422,15 +428,7 @@ def nearest_deficit(S, rs, M, cells, px, py, lx, ly, res, ny):
         r0, r1 = max(ay - w, 0), min(ay + w, ny - 1)
         full = full or (a == ix_lo and b == ix_hi)
         if full:   # every cell (those scanned before again: the least pair does not change)
-            for t in range(n):
-                c = cells[t]
-                if S[c] < M * rs[c]:
-                    cx = lx + (c // ny + 0.5) * res
-                    cy = ly + (c % ny + 0.5) * res
-                    d2 = (cx - px) ** 2 + (cy - py) ** 2
-                    if d2 < best or (d2 == best and c < bc):
-                        best = d2
-                        bc = c
+            best, bc = _nearest_in_range(S, rs, M, cells, 0, n, px, py, lx, ly, res, ny, best, bc)
             break
         lo = 0
         for ix in range(a, b + 1):
