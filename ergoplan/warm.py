@@ -20,11 +20,13 @@ from pathlib import Path
 
 #: (problem file, simulate's arguments): every kernel family a run or report uses — the paper laws and
 #: the ledger (greedy, planned with its look-ahead's compiled stretches), the MPC's cost kernels for one
-#: group and for a split team's groups, the SMC peer, and a raster map with no-go zones.
+#: group and for a split team's groups (25 steps: far enough for agents to reach their holes, whose best
+#: step reads the cost models on discs), the SMC peer, and a raster map with no-go zones. A report adds no
+#: kernel to these (checked with a fresh NUMBA_CACHE_DIR: a 30-step report after this compiles nothing).
 MISSIONS = (
     ("paper_4holes.toml", dict(schedule="planned", steps=300)),
-    ("paper_4holes.toml", dict(motion="mpc", steps=3)),
-    ("paper_4holes.toml", dict(schedule="planned", motion="mpc", split=True, steps=3)),
+    ("paper_4holes.toml", dict(motion="mpc", steps=25)),
+    ("paper_4holes.toml", dict(schedule="planned", motion="mpc", split=True, steps=25)),
     ("paper_4holes.toml", dict(motion="smc", steps=3)),
     ("paper_4holes.toml", dict(split=True, steps=50)),
     ("sar_map.toml", dict(steps=50)),

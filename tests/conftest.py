@@ -30,19 +30,17 @@ PROBLEMS = ROOT / "problems"
 
 
 @pytest.fixture(scope="session", autouse=True)
-def compiled_kernels(tmp_path_factory):
+def compiled_kernels():
     """Compile (or load) numba's kernels once before any test runs, as ``make install`` does
-    (``python -m ergoplan.warm``), and a tiny report through the CLI: on a fresh clone the first compile
-    takes ~30 s, during which a process cannot take the Ctrl-C / SIGTERM the signal tests send it, and
-    their time limits would measure numba, not ergoplan."""
+    (``python -m ergoplan.warm``, which covers a report's kernels too: ``tests/test_warm.py``): on a fresh
+    clone the first compile takes ~30 s, during which a process cannot take the Ctrl-C / SIGTERM the signal
+    tests send it, and their time limits would measure numba, not ergoplan. With the caches loaded it takes
+    a few seconds."""
     import subprocess
     import sys
 
-    out = tmp_path_factory.mktemp("warm")
     subprocess.run([sys.executable, "-m", "ergoplan.warm", "--problems", str(PROBLEMS)], check=True,
                    capture_output=True, timeout=600)
-    subprocess.run([sys.executable, "-m", "ergoplan", "report", str(PROBLEMS / "paper_4holes.toml"), "--steps", "30",
-                    "--workers", "2", "--out", str(out / "report.pdf")], check=True, capture_output=True, timeout=600)
 
 TINY_TOML = """
 name = "tiny"

@@ -58,9 +58,17 @@ class SweepState(NamedTuple):
     Z: np.ndarray          # (steps,) Z_k by step k
 
 
+def _read_only(a: np.ndarray) -> np.ndarray:
+    view = a.view()
+    view.setflags(write=False)
+    return view
+
+
 def _off() -> SweepState:
     e = np.zeros(0)
-    return SweepState(e, e, 1.0, e, np.zeros((0, 2)), np.zeros(0, dtype=np.bool_), np.zeros(3), e, e)
+    # ρ* read only as in a tracked search's state: numba then compiles deposit_step (and the loops that
+    # inline it) for one SweepState type, not one per flag
+    return SweepState(e, _read_only(e), 1.0, e, np.zeros((0, 2)), np.zeros(0, dtype=np.bool_), np.zeros(3), e, e)
 
 
 #: The state of a ledger that tracks no search (a look-ahead copy, the benchmark's baseline).
@@ -77,7 +85,7 @@ class SearchAccumulator:
         if widths.ndim != 1 or widths.size < 1 or not np.all(np.isfinite(widths)) or np.any(widths < 0):
             raise ValueError(f"sweep widths must be finite and >= 0, one per agent, got {widths!r}")
         n = len(widths)
-        self.state = SweepState(np.ones(grid.n_cells), grid.rho_star.ravel(), float(grid.cell_area), widths,
+        self.state = SweepState(np.ones(grid.n_cells), _read_only(grid.rho_star.ravel()), float(grid.cell_area), widths,
                                 np.zeros((n, 2)), np.ones(n, dtype=np.bool_), np.zeros(3),
                                 np.full(max(int(steps), 1), np.nan), np.full(max(int(steps), 1), np.nan))
 

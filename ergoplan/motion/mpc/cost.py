@@ -341,15 +341,16 @@ class LocalModels:
     @staticmethod
     def _counts(ledger, counts, weights, n):
         if (type(counts) is np.ndarray and counts.dtype == np.float64 and counts.shape[:1] == (n,)
-                and counts.ndim == 2 and counts.flags.c_contiguous and type(weights) is np.ndarray
-                and weights.dtype == np.float64 and weights.shape == counts.shape[1:]
+                and counts.ndim == 2 and counts.flags.c_contiguous and counts.flags.writeable
+                and type(weights) is np.ndarray and weights.dtype == np.float64 and weights.shape == counts.shape[1:]
                 and weights.flags.c_contiguous):
             return counts, weights                        # already as the kernels take them
         if counts is None:
             counts = ledger.M + ledger.n_agents
         counts = np.asarray(counts, dtype=float)
         counts = counts.reshape(-1, 1) if counts.ndim == 1 and n > 1 else np.atleast_2d(counts)
-        counts = np.ascontiguousarray(np.broadcast_to(counts, (n, counts.shape[1])))
+        # a writable copy: a read-only counts (a broadcast view) would be a second numba specialisation
+        counts = np.array(np.broadcast_to(counts, (n, counts.shape[1])), order="C")
         k = counts.shape[1]
         weights = np.full(k, 1.0 / k) if weights is None else np.asarray(weights, float)
         if weights.shape != (counts.shape[1],):
