@@ -199,18 +199,6 @@ def may_arrive(new, in_hole, hole_kind, mean, hole_inv_cov, radius, mask, bit, l
     return False
 
 
-def _step_arrays(ledger):
-    """(S, ρ*, M) for ``paper_step``: a ledger's own arrays as its compiled loops pass them
-    (``deposit_state``: S writable, ρ* read only), so that numba compiles ``paper_step`` and its kernels once,
-    not again for the read-only S of ``kernel_view``; a ledger without a deposit state (the benchmark's, a
-    worker's view of the parent's) gives its ``kernel_view``. ``paper_step`` writes neither."""
-    state = getattr(ledger, "deposit_state", None)
-    if state is None:
-        return ledger.kernel_view()
-    dep = state()
-    return dep.S, dep.rs, ledger.M
-
-
 class PaperMotion:
     """The paper's laws as a motion model: ``step(ledger, positions, in_hole, target)``."""
 
@@ -271,7 +259,7 @@ class PaperMotion:
         (1-based), the team's, or an (N,) array of each agent's (a split team; agents move independently,
         so each group sharing a hole takes the same compiled step)."""
         lx, ly, ux, uy, res, nx, ny = self._geometry
-        S, rho_star, M = _step_arrays(ledger)
+        S, rho_star, M = ledger.kernel_view()
         if not isinstance(target, np.ndarray) or target.ndim == 0:   # the whole team's hole
             mean, cells = self._hole(int(target))
             return paper_step(S, rho_star, M, positions, in_hole, mean, cells, self._law,
