@@ -357,13 +357,14 @@ def cmd_export(args) -> int:
 def cmd_run(args) -> int:
     from .io import check_writable
     from .problem import load_problem
-    from .records import problem_record
-    from .sim import run
-    from .trace import write_run
 
     problem = load_problem(args.problem, max_cells=args.max_cells or MAX_CELLS)
     spec = _spec(args)
     check_writable(args.out, folder=True, names=("summary.json", "trace.npz", "waypoints.csv", "problem.json"))
+    from .records import problem_record    # the mission's modules (numba's kernels) once the input is good
+    from .sim import run
+    from .trace import write_run
+
     trace = run(problem, spec, progress=_progress(args), max_cells=args.max_cells or MAX_CELLS)
     s = write_run(trace, args.out, problem=problem_record(problem, trace.agents))
     if str(s.get("mpc_jit") or "").startswith("interpreted:") and "requested" in s["mpc_jit"]:
@@ -378,12 +379,12 @@ def cmd_run(args) -> int:
 def cmd_plan(args) -> int:
     from .io import check_writable, write_json_atomic
     from .problem import load_problem
-    from .schedule.plan import solve_plan
 
     problem = load_problem(args.problem)
     check_writable(args.out, folder=False)
     if args.split == "on":
         return _plan_split(args, problem)
+    from .schedule.plan import solve_plan
     from .sim.sorties import make_state
     result = solve_plan(problem, args.steps, args.agents, args.mode,
                         sortie_state=lambda grid, n, K: make_state(problem, grid, n, K, split=False))
@@ -419,10 +420,8 @@ def _plan_split(args, problem) -> int:
 
 
 def cmd_compare(args) -> int:
-    from .compare import compare, format_table
     from .io import check_writable, write_json_atomic
     from .problem import load_problem
-    from .trace import write_run
 
     problem = load_problem(args.problem)
     out = Path(args.out)
@@ -432,6 +431,9 @@ def cmd_compare(args) -> int:
         if getattr(args, flag) is not None:
             raise FlagError("--" + flag.replace("_", "-"), "applies only with --ensemble M")
     check_writable(args.out, folder=True)   # the string given: Path('') would be '.'
+    from .compare import compare, format_table
+    from .trace import write_run
+
     comparison = compare(problem, args.steps, args.agents, motion=args.motion or "paper", law=args.law, peers=args.peers,
                          split=args.split == "on", progress=_progress(args),
                          on_trace=lambda method, trace: write_run(trace, out / method))

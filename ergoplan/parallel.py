@@ -275,8 +275,10 @@ def run_jobs(fn, jobs: list[Job], done, *, workers: int | None = None, scheduler
             client = _connect(scheduler, CONNECT_SECONDS)
         stack.callback(_close, client)
         tag = uuid.uuid4().hex[:8]
-        futures = {client.submit(fn, *job.args, pure=False, key=f"ergoplan-{tag}-{i}-{job.name}",
-                                 priority=job.priority): i for i, job in enumerate(jobs)}
+        shared = _scatter_shared(client, jobs)
+        futures = {client.submit(fn, *(shared.get(id(a), a) for a in job.args), pure=False,
+                                 key=f"ergoplan-{tag}-{i}-{job.name}", priority=job.priority): i
+                   for i, job in enumerate(jobs)}
         try:
             for fut in as_completed(futures):
                 try:
@@ -291,6 +293,22 @@ def run_jobs(fn, jobs: list[Job], done, *, workers: int | None = None, scheduler
             logging.disable(logging.CRITICAL)
             _kill_children()
             raise
+
+
+def _scatter_shared(client, jobs: list[Job]) -> dict:
+    """id → Future of each argument object that several jobs pass (the problem, with a map's raster: MiB),
+    sent to the cluster once instead of inside every job's task (Dask warns of such large graphs).
+    Scalars and strings travel in the task as before."""
+    seen: dict[int, list] = {}
+    for job in jobs:
+        for a in job.args:
+            if not isinstance(a, (int, float, str, bytes, bool, type(None))):
+                seen.setdefault(id(a), [a, 0])[1] += 1
+    objects = [a for a, uses in seen.values() if uses > 1]
+    if not objects:
+        return {}
+    # a list of the objects: each one object of the cluster (scatter splits a list or dict given alone)
+    return {id(a): f for a, f in zip(objects, client.scatter(objects, hash=False))}
 
 
 #: Seconds the connection to a scheduler (TCP connect and Dask's handshake) may take.

@@ -14,7 +14,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import ndimage
 
 from ..errors import ProblemError
 
@@ -67,11 +66,13 @@ def _structure(connectivity: int, source: str) -> np.ndarray:
     if connectivity == 8:
         return np.ones((3, 3), dtype=bool)
     if connectivity == 4:
+        from scipy import ndimage        # here: importing scipy.ndimage takes ~0.2 s, a mixture never needs it
         return ndimage.generate_binary_structure(2, 1)
     raise ProblemError(source, "holes.connectivity", f"found {connectivity!r}, expected 4 or 8")
 
 
 def _components(rho: np.ndarray, tau: float, structure, cell_area: float):
+    from scipy import ndimage
     labels, n = ndimage.label(rho >= tau, structure=structure)
     masses = np.bincount(labels.ravel(), weights=rho.ravel(), minlength=n + 1) * cell_area
     return labels, n, masses

@@ -23,11 +23,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 import shapely
-from scipy import sparse
-from scipy.sparse.csgraph import dijkstra
+
+if TYPE_CHECKING:   # annotations only: scipy.sparse is imported where a graph is built
+    from scipy import sparse
 
 from ..errors import ProblemError
 
@@ -434,6 +436,7 @@ class FreeSpace:
         indices = (rows + offsets[slot]).astype(itype)
         indptr = np.zeros(n + 1, dtype=itype)
         np.cumsum(valid.sum(axis=1), out=indptr[1:])
+        from scipy import sparse         # here: scipy.sparse (and its csgraph) take ~0.1 s to import
         return sparse.csr_matrix((lengths[slot], indices, indptr), shape=(n, n))
 
     def _near_zone_edges(self) -> np.ndarray:
@@ -475,6 +478,7 @@ class FreeSpace:
                 n = self.shape[0] * self.shape[1]
                 hit = (np.full(n, np.inf), np.full(n, -9999, dtype=np.int32))
             else:
+                from scipy.sparse.csgraph import dijkstra
                 dist, pred, _ = dijkstra(self.graph, directed=True, indices=cells, min_only=True,
                                          return_predecessors=True)
                 hit = (dist, pred.astype(np.int32))

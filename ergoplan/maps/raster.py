@@ -14,9 +14,12 @@ import math
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy import sparse
+
+if TYPE_CHECKING:   # annotations only: scipy.sparse is imported where a map is resampled
+    from scipy import sparse
 
 from ..errors import ProblemError
 
@@ -273,6 +276,7 @@ def overlap_matrix(src_edges, dst_edges) -> sparse.csr_matrix:
     the destination's span (to rounding: one ulp per entry, so mass is preserved to ~1e-15 relative).
     Edges must be increasing.
     """
+    from scipy import sparse                # here: ~0.1 s to import, and a mixture problem never resamples
     s = np.asarray(src_edges, dtype=float)
     d = np.asarray(dst_edges, dtype=float)
     cuts = np.union1d(s, d)
@@ -290,6 +294,7 @@ def overlap_matrix(src_edges, dst_edges) -> sparse.csr_matrix:
 def uniform_overlap(n_src: int, n_dst: int) -> sparse.csr_matrix:
     """:func:`overlap_matrix` for two uniform partitions of the same interval, in integer units of
     1/(n_src·n_dst): every overlap is an exact integer, so the only rounding is the final division."""
+    from scipy import sparse
     s = np.arange(n_src + 1, dtype=np.int64) * n_dst
     d = np.arange(n_dst + 1, dtype=np.int64) * n_src
     cuts = np.union1d(s, d)
