@@ -14,6 +14,7 @@ cache). The MPC missions also compile the team MPC's CasADi functions into their
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import io
 import time
 from pathlib import Path
@@ -21,11 +22,12 @@ from pathlib import Path
 #: (problem file, simulate's arguments): every kernel family a run or report uses — the paper laws and
 #: the ledger (greedy, planned with its look-ahead's compiled stretches), the MPC's cost kernels for one
 #: group and for a split team's groups (25 steps: far enough for agents to reach their holes, whose best
-#: step reads the cost models on discs), the SMC peer, and a raster map with no-go zones. A report adds no
-#: kernel to these (checked with a fresh NUMBA_CACHE_DIR: a 30-step report after this compiles nothing).
+#: step reads the cost models on discs) and with the POS objective (``"mpc"``: MPCSettings fields replaced),
+#: the SMC peer, and a raster map with no-go zones. A report adds no kernel to these (tests/test_warm.py).
 MISSIONS = (
     ("paper_4holes.toml", dict(schedule="planned", steps=300)),
     ("paper_4holes.toml", dict(motion="mpc", steps=25)),
+    ("paper_4holes.toml", dict(motion="mpc", steps=25, mpc={"objective": "pos"})),
     ("paper_4holes.toml", dict(schedule="planned", motion="mpc", split=True, steps=25)),
     ("paper_4holes.toml", dict(motion="smc", steps=3)),
     ("paper_4holes.toml", dict(split=True, steps=50)),
@@ -42,7 +44,10 @@ def warm(problems: Path, log=print) -> float:
     t0 = time.perf_counter()
     for name, options in MISSIONS:
         t = time.perf_counter()
-        simulate(load_problem(problems / name), progress=False, **options)
+        problem, kw = load_problem(problems / name), dict(options)
+        if "mpc" in kw:
+            problem = dataclasses.replace(problem, mpc=dataclasses.replace(problem.mpc, **kw.pop("mpc")))
+        simulate(problem, progress=False, **kw)
         log(f"warm: {name} {options}: {time.perf_counter() - t:.1f} s")
     import matplotlib
     matplotlib.use("Agg")

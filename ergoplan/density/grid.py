@@ -48,6 +48,13 @@ def mahalanobis2(points: np.ndarray, mean, cov) -> np.ndarray:
 MASS_SAMPLING_TOLERANCE = 0.01
 
 
+def _frozen(a: np.ndarray) -> np.ndarray:
+    """A C-contiguous read-only view of ``a`` (a copy first when ``a`` is not contiguous)."""
+    view = np.ascontiguousarray(a).view()
+    view.setflags(write=False)
+    return view
+
+
 @dataclass(frozen=True, eq=False)
 class Grid:
     """Everything about the domain that never changes during a run (arrays are read-only)."""
@@ -75,12 +82,14 @@ class Grid:
 
     def kernels_of(self, n_agents: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(inv_covs (n_kernels, 2, 2), wx (n_kernels,), wy (n_kernels,), kernel (n_agents,)) for a team
-        of the first ``n_agents`` starts: the deposit kernel's arguments (``kernels.deposit_step``)."""
-        kernel = np.ascontiguousarray(self.agent_kernel[:int(n_agents)])
+        of the first ``n_agents`` starts: the deposit kernel's arguments (``kernels.deposit_step``), read only.
+        Read only whether they are views of the grid's arrays (one kernel) or copies (a mixed team's
+        columns): numba compiles the kernels for one array type, so a mixed team adds no compile."""
+        kernel = self.agent_kernel[:int(n_agents)]
         if kernel.shape[0] < int(n_agents):   # a grid built for fewer starts than the team: one kernel
             kernel = np.zeros(int(n_agents), dtype=np.int64)
-        return (self.kernel_inv_cov, np.ascontiguousarray(self.kernel_window[:, 0]),
-                np.ascontiguousarray(self.kernel_window[:, 1]), kernel)
+        return (self.kernel_inv_cov, _frozen(self.kernel_window[:, 0]), _frozen(self.kernel_window[:, 1]),
+                _frozen(kernel))
 
     def mass_inv_cov_of(self, n_agents: int) -> np.ndarray:
         """(n_agents, 2, 2) (Σ^R_j)⁻¹ of each agent of the team."""

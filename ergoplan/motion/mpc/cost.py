@@ -532,7 +532,11 @@ class SearchModels:
         if self._remaining is None or self._remaining[0] != key:
             rs = ledger.kernel_view().rho_star
             miss = getattr(ledger, "search_miss", lambda: None)()
-            self._remaining = (key, np.ascontiguousarray(rs if miss is None else rs * miss))
+            m = np.ascontiguousarray(rs if miss is None else rs * miss)
+            if m.flags.writeable:       # read only like ρ*: the kernels compile for one array type
+                m = m.view()
+                m.setflags(write=False)
+            self._remaining = (key, m)
         return self._remaining[1]
 
     def __call__(self, ledger, points: np.ndarray, counts=None, weights=None) -> np.ndarray:
