@@ -1,21 +1,25 @@
 """Compile numba's kernels once, into their on-disk cache, so that no later run pays for it.
 
-    python -m ergoplan.warm [--problems DIR]
+    python -m ergoplan.warm [--problems DIR] [--if-needed]
 
 ``make install`` runs this once after installing. On a fresh clone the kernels take about a minute to
 compile on this machine's two cores. Without the warm-up, that minute lands on the first run. There it
 shows in the run's wall time, in the first worker processes of a report (each compiles the same kernels
 side by side), and as a process that cannot take Ctrl-C until numba is done. This runs a few short
 missions in this process, one per motion and schedule kind, and draws one matplotlib page (its font
-cache). The MPC missions also compile the team MPC's CasADi functions into their cache
-(``motion.mpc.jit``: tens of seconds for the paper's team). Nothing is written but the caches. Runs on the repository's problems (``--problems``, default
-``problems/`` beside the package).
+cache). With ``ERGOPLAN_JIT=1`` the MPC missions also compile the team MPC's CasADi functions into their
+cache (``motion.mpc.jit``: tens of seconds for the paper's team). Nothing is written but the caches. Runs on
+the repository's problems (``--problems``, default ``problems/`` beside the package). A completed warm-up leaves ``warm.json`` in numba's cache folder
+(``stamp``: the versions, the missions, each kernel module's mtime and size); ``--if-needed`` does nothing
+when it matches (the test suite's first step, after ``make install``'s).
 """
 from __future__ import annotations
 
 import argparse
 import dataclasses
 import io
+import json
+import os
 import time
 from pathlib import Path
 
@@ -60,12 +64,47 @@ def warm(problems: Path, log=print) -> float:
     return time.perf_counter() - t0
 
 
+def stamp() -> dict:
+    """What a warm-up compiled for: the Python and numba versions, the missions, and each kernel module's
+    (mtime, size) — numba keys its cache on them, so a module touched, even unchanged, is compiled again."""
+    import platform
+    from importlib import metadata
+
+    from . import KERNEL_SOURCES
+    here = Path(__file__).resolve().parent
+    return {"python": platform.python_version(), "numba": metadata.version("numba"), "missions": repr(MISSIONS),
+            "jit": os.environ.get("ERGOPLAN_JIT", ""),        # with it, the CasADi functions' cache too
+            "sources": {name: [(here / name).stat().st_mtime_ns, (here / name).stat().st_size]
+                        for name in KERNEL_SOURCES}}
+
+
+def marker() -> Path:
+    """The record of the last complete warm-up, in numba's cache folder (one per kernel source hash)."""
+    return Path(os.environ["NUMBA_CACHE_DIR"]) / "warm.json"
+
+
+def is_warm() -> bool:
+    """Whether a warm-up of these sources, missions and versions completed into this cache folder."""
+    try:
+        return json.loads(marker().read_text(encoding="utf-8")) == stamp()
+    except (OSError, ValueError):
+        return False
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m ergoplan.warm", description=__doc__.splitlines()[0])
     ap.add_argument("--problems", type=Path, default=Path(__file__).resolve().parents[1] / "problems",
                     help="folder holding paper_4holes.toml and sar_map.toml (default: the repository's)")
+    ap.add_argument("--if-needed", action="store_true",
+                    help="do nothing if a warm-up of these kernel sources completed into this cache already")
     args = ap.parse_args(argv)
-    print(f"warm: numba's kernels compiled or loaded in {warm(args.problems):.1f} s")
+    if args.if_needed and is_warm():
+        print(f"warm: the kernels' caches are warm ({marker()}): nothing to do")
+        return 0
+    seconds = warm(args.problems)
+    from .io import write_json_atomic
+    write_json_atomic(marker(), stamp())
+    print(f"warm: numba's kernels compiled or loaded in {seconds:.1f} s")
     return 0
 
 

@@ -34,12 +34,12 @@ def compiled_kernels():
     """Compile (or load) numba's kernels once before any test runs, as ``make install`` does
     (``python -m ergoplan.warm``, which covers a report's kernels too: ``tests/test_warm.py``): on a fresh
     clone the first compile takes ~30 s, during which a process cannot take the Ctrl-C / SIGTERM the signal
-    tests send it, and their time limits would measure numba, not ergoplan. With the caches loaded it takes
-    a few seconds."""
+    tests send it, and their time limits would measure numba, not ergoplan. ``--if-needed``: nothing when a
+    warm-up of these kernel sources completed already (``make install``'s), else the whole warm-up."""
     import subprocess
     import sys
 
-    subprocess.run([sys.executable, "-m", "ergoplan.warm", "--problems", str(PROBLEMS)], check=True,
+    subprocess.run([sys.executable, "-m", "ergoplan.warm", "--problems", str(PROBLEMS), "--if-needed"], check=True,
                    capture_output=True, timeout=600)
 
 TINY_TOML = """
