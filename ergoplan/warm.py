@@ -8,10 +8,11 @@ shows in the run's wall time, in the first worker processes of a report (each co
 side by side), and as a process that cannot take Ctrl-C until numba is done. This runs a few short
 missions in this process, one per motion and schedule kind, and draws one matplotlib page (its font
 cache). With ``ERGOPLAN_JIT=1`` the MPC missions also compile the team MPC's CasADi functions into their
-cache (``motion.mpc.jit``: tens of seconds for the paper's team). Nothing is written but the caches. Runs on
-the repository's problems (``--problems``, default ``problems/`` beside the package). A completed warm-up leaves ``warm.json`` in numba's cache folder
-(``stamp``: the versions, the missions, each kernel module's mtime and size); ``--if-needed`` does nothing
-when it matches (the test suite's first step, after ``make install``'s).
+cache (``motion.mpc.jit``: tens of seconds for the paper's team). Runs on the repository's problems
+(``--problems``, default ``problems/`` beside the package). Nothing is written but the caches and, once the
+warm-up is complete, its record ``warm.json`` in numba's cache folder (``stamp``: the versions, the missions,
+each kernel module's mtime and size); ``--if-needed`` does nothing when that matches (the test suite's first
+step, after ``make install``'s).
 """
 from __future__ import annotations
 

@@ -48,8 +48,10 @@ def mahalanobis2(points: np.ndarray, mean, cov) -> np.ndarray:
 MASS_SAMPLING_TOLERANCE = 0.01
 
 
-def _frozen(a: np.ndarray) -> np.ndarray:
-    """A C-contiguous read-only view of ``a`` (a copy first when ``a`` is not contiguous)."""
+def read_only(a: np.ndarray) -> np.ndarray:
+    """A C-contiguous read-only view of ``a`` (of a copy when ``a`` is not contiguous). numba compiles a
+    kernel once per argument type, and a read-only array is another type than a writable one: the arrays
+    the kernels read keep this one."""
     view = np.ascontiguousarray(a).view()
     view.setflags(write=False)
     return view
@@ -88,8 +90,8 @@ class Grid:
         kernel = self.agent_kernel[:int(n_agents)]
         if kernel.shape[0] < int(n_agents):   # a grid built for fewer starts than the team: one kernel
             kernel = np.zeros(int(n_agents), dtype=np.int64)
-        return (self.kernel_inv_cov, _frozen(self.kernel_window[:, 0]), _frozen(self.kernel_window[:, 1]),
-                _frozen(kernel))
+        return (self.kernel_inv_cov, read_only(self.kernel_window[:, 0]),
+                read_only(self.kernel_window[:, 1]), read_only(kernel))
 
     def mass_inv_cov_of(self, n_agents: int) -> np.ndarray:
         """(n_agents, 2, 2) (Σ^R_j)⁻¹ of each agent of the team."""

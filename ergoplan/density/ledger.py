@@ -11,7 +11,7 @@ from typing import NamedTuple
 import numpy as np
 
 from . import kernels as K
-from .grid import Grid
+from .grid import Grid, read_only as _read_only
 from .search import SWEEP_OFF, SearchAccumulator, SweepState
 
 
@@ -54,12 +54,6 @@ class DepositState(NamedTuple):
     cell_area: float
     hole_target: np.ndarray
     sweep: SweepState          # the search accumulator (``kernels.deposit_step``'s last argument)
-
-
-def _read_only(a: np.ndarray) -> np.ndarray:
-    view = a.view()
-    view.setflags(write=False)
-    return view
 
 
 class DensityLedger:

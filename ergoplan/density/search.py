@@ -22,6 +22,7 @@ from typing import NamedTuple
 import numpy as np
 
 from .. import libm
+from .grid import read_only
 from .kernels import ergodic_series
 
 #: The POS levels whose first step summary.json reports (``steps_to_POS``).
@@ -58,17 +59,11 @@ class SweepState(NamedTuple):
     Z: np.ndarray          # (steps,) Z_k by step k
 
 
-def _read_only(a: np.ndarray) -> np.ndarray:
-    view = a.view()
-    view.setflags(write=False)
-    return view
-
-
 def _off() -> SweepState:
     e = np.zeros(0)
     # ρ* read only as in a tracked search's state: numba then compiles deposit_step (and the loops that
     # inline it) for one SweepState type, not one per flag
-    return SweepState(e, _read_only(e), 1.0, e, np.zeros((0, 2)), np.zeros(0, dtype=np.bool_), np.zeros(3), e, e)
+    return SweepState(e, read_only(e), 1.0, e, np.zeros((0, 2)), np.zeros(0, dtype=np.bool_), np.zeros(3), e, e)
 
 
 #: The state of a ledger that tracks no search (a look-ahead copy, the benchmark's baseline).
@@ -85,8 +80,8 @@ class SearchAccumulator:
         if widths.ndim != 1 or widths.size < 1 or not np.all(np.isfinite(widths)) or np.any(widths < 0):
             raise ValueError(f"sweep widths must be finite and >= 0, one per agent, got {widths!r}")
         n = len(widths)
-        self.state = SweepState(np.ones(grid.n_cells), _read_only(grid.rho_star.ravel()), float(grid.cell_area), widths,
-                                np.zeros((n, 2)), np.ones(n, dtype=np.bool_), np.zeros(3),
+        self.state = SweepState(np.ones(grid.n_cells), read_only(grid.rho_star.ravel()), float(grid.cell_area),
+                                widths, np.zeros((n, 2)), np.ones(n, dtype=np.bool_), np.zeros(3),
                                 np.full(max(int(steps), 1), np.nan), np.full(max(int(steps), 1), np.nan))
 
     def grow(self, steps: int) -> None:

@@ -11,6 +11,7 @@ import numpy as np
 from numba import njit
 
 from ... import libm
+from ...density.grid import read_only
 
 
 def deposit_peak(grid) -> float:
@@ -532,11 +533,8 @@ class SearchModels:
         if self._remaining is None or self._remaining[0] != key:
             rs = ledger.kernel_view().rho_star
             miss = getattr(ledger, "search_miss", lambda: None)()
-            m = np.ascontiguousarray(rs if miss is None else rs * miss)
-            if m.flags.writeable:       # read only like ρ*: the kernels compile for one array type
-                m = m.view()
-                m.setflags(write=False)
-            self._remaining = (key, m)
+            # read only like ρ*, with or without a search: the kernels compile for one array type
+            self._remaining = (key, read_only(rs if miss is None else rs * miss))
         return self._remaining[1]
 
     def __call__(self, ledger, points: np.ndarray, counts=None, weights=None) -> np.ndarray:
