@@ -73,10 +73,10 @@ def stamp() -> dict:
 
     from . import KERNEL_SOURCES
     here = Path(__file__).resolve().parent
+    stats = {name: (here / name).stat() for name in KERNEL_SOURCES}
     return {"python": platform.python_version(), "numba": metadata.version("numba"), "missions": repr(MISSIONS),
             "jit": os.environ.get("ERGOPLAN_JIT", ""),        # with it, the CasADi functions' cache too
-            "sources": {name: [(here / name).stat().st_mtime_ns, (here / name).stat().st_size]
-                        for name in KERNEL_SOURCES}}
+            "sources": {name: [st.st_mtime_ns, st.st_size] for name, st in stats.items()}}
 
 
 def marker() -> Path:

@@ -100,6 +100,7 @@ def test_unknown_law_is_refused(grid):
 SHAVE_SCRIPT = """
 import types
 import numpy as np
+from ergoplan.density.grid import read_only as ro   # as a run passes rho* and the hole's arrays: no compile
 from ergoplan.maps.zones import TransitGuide
 from ergoplan.motion.mpc.motion import MPCMotion
 from ergoplan.motion.paper import paper_step
@@ -109,11 +110,6 @@ from ergoplan.motion.paper import paper_step
 v = 422.6 * float(np.spacing(100.0))
 p = np.array([[100.0, 100.0]])
 out = np.empty((1, 2))
-
-def ro(a):   # read only, as a run passes rho* and the hole's arrays: the kernel's cached type, no compile
-    a.setflags(write=False)
-    return a
-
 paper_step(np.zeros(4), ro(np.zeros(4)), 1.0, p, np.array([False]), ro(np.array([200.0, 100.0])),
            ro(np.zeros(0, dtype=np.int64)), 2, np.array([v]), 0.0, 0.0, 400.0, 400.0, 1.0, 2, 2, out)
 ns = types.SimpleNamespace(grid=types.SimpleNamespace(lower=np.zeros(2), upper=np.full(2, 400.0)), v_max=v,

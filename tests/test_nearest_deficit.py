@@ -8,19 +8,14 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from ergoplan.density import Grid
+from ergoplan.density.grid import read_only
 from ergoplan.density.kernels import nearest_deficit as _nearest_deficit
 
 
 def nearest_deficit(S, rs, M, cells, px, py, lx, ly, res, ny):
     """The kernel with ρ* and the cells read only, as a run passes them (the type numba has cached: no
     compile of another specialisation in the test)."""
-    return _nearest_deficit(S, _read_only(rs), M, _read_only(cells), px, py, lx, ly, res, ny)
-
-
-def _read_only(a):
-    view = np.ascontiguousarray(a).view()
-    view.setflags(write=False)
-    return view
+    return _nearest_deficit(S, read_only(rs), M, read_only(cells), px, py, lx, ly, res, ny)
 
 
 def brute_force(S, rs, M, cells, px, py, lx, ly, res, ny):

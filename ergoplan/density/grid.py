@@ -238,8 +238,7 @@ class Grid:
         mask = masks.get(hole)
         if mask is None:
             bit = (self.hole_mask >> np.uint64(hole - 1)) & np.uint64(1)
-            mask = masks[hole] = bit.astype(bool).reshape(self.shape)
-            mask.setflags(write=False)
+            mask = masks[hole] = read_only(bit.astype(bool).reshape(self.shape))
         return mask
 
     def __getstate__(self):

@@ -11,7 +11,7 @@ from typing import NamedTuple
 import numpy as np
 
 from . import kernels as K
-from .grid import Grid, read_only as _read_only
+from .grid import Grid, read_only
 from .search import SWEEP_OFF, SearchAccumulator, SweepState
 
 
@@ -108,7 +108,7 @@ class DensityLedger:
 
     def _views(self) -> None:
         """The read-only views ``kernel_view`` hands out, made once per array."""
-        self._S_view, self._rs_view = _read_only(self._S), _read_only(self._rs)
+        self._S_view, self._rs_view = read_only(self._S), read_only(self._rs)
 
     def track_search(self, widths) -> SearchAccumulator:
         """Keep the search metrics from the first deposit on, for agents of sweep widths ``widths`` (N,),
@@ -249,7 +249,7 @@ class DensityLedger:
     @property
     def deposits(self) -> np.ndarray:
         """(nx, ny) read-only view of S = Σ f (each f has unit mass): ρ_k = S/M."""
-        return _read_only(self._S.reshape(self.grid.shape))
+        return read_only(self._S.reshape(self.grid.shape))
 
     def kernel_view(self) -> KernelView:
         """The flat arrays a compiled motion kernel reads (read-only views, no copy)."""
@@ -258,7 +258,7 @@ class DensityLedger:
     def search_miss(self) -> np.ndarray | None:
         """(cells,) read-only view of the search's q_c = e^{−z_c} (the probability a target in cell c is
         still missed), flat like ``kernel_view``'s arrays; None when the ledger tracks no search."""
-        return None if self.search is None else _read_only(self.search.state.miss)
+        return None if self.search is None else read_only(self.search.state.miss)
 
     @property
     def rho_star(self) -> np.ndarray:
