@@ -6,13 +6,19 @@ STAMP := $(VENV)/.installed
 
 .PHONY: install test test-all report fig4 bench clean
 
+# Python writes the bytecode of the modules make's processes import (the warm-up's, the suite's, a report's)
+# into .venv and this repository's __pycache__/: with PYTHONDONTWRITEBYTECODE set (as on the machine this was
+# measured on) every process would compile its imports again, and pip's --compile compiles every file it
+# installs, serially — pymavlink's dialects alone, which the tests never import, 10 s of 20
+unexport PYTHONDONTWRITEBYTECODE
+
 install: $(STAMP)
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet --no-compile -e '.[test]'
-	$(BIN)/python -m compileall -q -j 0 ergoplan "$$($(BIN)/python -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')"   # the bytecode, on every core (pip's is serial)
+	$(BIN)/python -m compileall -q -j 0 ergoplan   # ergoplan's bytecode; the libraries' is written as they are imported
 	$(BIN)/python -m ergoplan.warm   # numba's kernels into their cache, once (~1 min on a fresh clone)
 	touch $(STAMP)
 
