@@ -241,17 +241,18 @@ def _progress(args) -> bool | None:
 
 # ---------------------------------------------------------------------------------------------
 def cmd_check(args) -> int:
-    import numpy as np
-
-    from .density import Grid
     from .problem import load_problem
-    from .resources import check_resources
 
     if args.out is not None:
         from .io import check_writable
         from .records import CHECK_FILES, GEO_CHECK_FILES
         check_writable(args.out, folder=True, names=CHECK_FILES + GEO_CHECK_FILES)
     problem = load_problem(args.problem)
+    import numpy as np   # the grid's modules (numba's kernels) once the input is good
+
+    from .density import Grid
+    from .resources import check_resources
+
     nx, ny = problem.domain.shape
     for motion in ("paper", "smc", "mpc"):   # the guard `run` applies, with the file's run.steps and team
         check_resources(problem, problem.run.steps, problem.team_size, motion=motion)
@@ -477,11 +478,13 @@ def _compare_ensemble(args, problem, out: Path) -> int:
 
 
 def cmd_report(args) -> int:
-    from .report import build_report, check_report_out
+    from .io import check_report_out
 
     check_report_out(args.out)
     if args.seed is not None and args.ensemble is None:
         raise FlagError("--seed", "applies only with --ensemble M")
+    from .report import build_report   # matplotlib and the mission's modules once the flags are good
+
     build_report(args.problem, args.out, steps=args.steps, workers=args.workers, command=_command_line(),
                  ensemble=args.ensemble, seed=args.seed, split=args.split == "on",
                  log=_stderr_line if sys.stderr.isatty() else None)
@@ -494,13 +497,15 @@ def _stderr_line(text: str) -> None:
 
 
 def cmd_animate(args) -> int:
+    from .io import check_file_out
     from .problem import load_problem
-    from .report.animate import animate
 
     spec = _spec(args)
-    gif, trace = animate(load_problem(args.problem, max_cells=args.max_cells or MAX_CELLS), spec, args.out,
-                         progress=_progress(args),
-                         max_cells=args.max_cells or MAX_CELLS)
+    problem = load_problem(args.problem, max_cells=args.max_cells or MAX_CELLS)
+    check_file_out(args.out, ".gif")
+    from .report.animate import animate   # matplotlib and the mission's modules once the input is good
+
+    gif, trace = animate(problem, spec, args.out, progress=_progress(args), max_cells=args.max_cells or MAX_CELLS)
     print(f"animate: {gif.frames} frames, one every {gif.stride} steps, of {spec.label}, law "
           f"{trace.law or '-'} N={trace.agents} K={trace.steps} -> {gif.path} ({gif.bytes / 1e6:.2f} MB)")
     return 0

@@ -158,6 +158,29 @@ def _check_name_lengths(path: Path, probe: Path, *, folder: bool, flag: str) -> 
                               f"{path_max - TEMP_NAME_EXTRA}")
 
 
+def check_file_out(path: str | Path, suffix: str, flag: str = "--out") -> None:
+    """A file output with its own kind (``suffix``, e.g. ".pdf", ".gif": case aside, the path must end in
+    it), then ``check_writable`` as a file. Light on purpose: the commands call it before their heavy imports."""
+    if Path(path).suffix.lower() != suffix:   # the path as given: Path('') would show as '.'
+        raise FlagError(flag, f"found {str(path)!r}, expected a path ending in {suffix}")
+    check_writable(path, folder=False, flag=flag)
+
+
+def report_runs_dir(out_pdf: str | Path) -> Path:
+    """A report's runs folder: ``<stem>_runs`` beside the PDF."""
+    out_pdf = Path(out_pdf)
+    return out_pdf.with_name(out_pdf.stem + "_runs")
+
+
+def check_report_out(out_pdf: str | Path, runs_dir: str | Path | None = None) -> None:
+    """``--out`` of a report, before any work: the PDF path is nothing or a regular file (an earlier
+    report), and the runs folder beside it (``report_runs_dir``) nothing or a folder an earlier report wrote."""
+    check_file_out(out_pdf, ".pdf")
+    runs_dir = Path(runs_dir) if runs_dir is not None else report_runs_dir(out_pdf)
+    if runs_dir.exists() or runs_dir.is_symlink():
+        check_folder_replaceable(runs_dir)
+
+
 def check_folder_replaceable(path: str | Path, flag: str = "--out") -> None:
     """Refuse a ``path`` that a staged folder may not replace: anything but nothing or a folder
     ergoplan wrote (its marker file, or only run folders inside)."""

@@ -12,12 +12,14 @@ from __future__ import annotations
 
 import os
 import tempfile
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .density import Grid
-from .density.search import sweep_widths
 from .problem import Problem
+
+if TYPE_CHECKING:   # the density core (numba) is imported where a grid is built: `check` reads CHECK_FILES first
+    from .density import Grid
 
 #: The files ``check --out`` writes (the geo ones only for a [geo] problem).
 CHECK_FILES = ("reference.npy", "holes.npy")
@@ -55,7 +57,9 @@ def hole_geometries(problem: Problem, grid: Grid | None = None) -> list:
     if problem.map is not None:
         return [(i, float(h.mass), mask_polygons(h.mask, lower, res))
                 for i, h in enumerate(problem.map.holes.holes, start=1)]
-    grid = Grid.from_problem(problem) if grid is None else grid
+    if grid is None:
+        from .density import Grid
+        grid = Grid.from_problem(problem)
     return [(i, float(grid.hole_target[i - 1]), mask_polygons(grid.hole_mask_2d(i), lower, res))
             for i in range(1, grid.n_holes + 1)]
 
@@ -122,6 +126,8 @@ def problem_record(problem: Problem, n_agents: int, grid: Grid | None = None) ->
     every coordinate in the frame (metres with units, else grid units). The zones and holes (as polygons)
     only for a [geo] problem, whose flight plans need them; a mixture's holes need ``grid`` (built when
     not given)."""
+    from .density.search import sweep_widths
+
     u = problem.units
     starts = problem.starts(n_agents)
     land = getattr(problem.agents, "land", None) or problem.agents.start

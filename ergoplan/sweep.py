@@ -59,8 +59,6 @@ from .parallel import Job, run_jobs
 from .checks import Checker, clip, read_file, show, toml_document
 from .problem import Problem, load_problem
 from .resources import MAX_SWEEP_RUNS, check_runs
-from .sim import run
-from .trace import write_run
 
 GRID_CHOICES = {"schedule": SCHEDULES[:2], "motion": MOTIONS, "law": LAWS, "mode": MODES, "split": ("off", "on")}
 GRID_DEFAULTS = {"schedule": ("greedy",), "motion": ("paper",), "law": ("combined",), "mode": ("theorem1",),
@@ -245,6 +243,8 @@ def _cross(problem_file: str, agents: int, steps: int, lists: dict) -> list[Swee
 def execute_run(problem: Problem, spec: RunSpec):
     """Simulate one run as ``ergoplan run`` would. Returns (Trace, None), or (None, error dict) on failure:
     the failure never propagates, so one bad run cannot stop a sweep."""
+    from .sim import run   # the mission's modules (numba's kernels) in the process that runs it
+
     try:
         return run(problem, spec), None
     except Exception as exc:  # noqa: BLE001 - reported in the run's row
@@ -284,6 +284,8 @@ def run_sweep(sweep_path: str | Path, out_dir: str | Path, workers: int | None =
     out_dir = Path(out_dir)
     check_sweep_out(out_dir)
     check_sweep_resources(sweep, workers or 1)
+    from .trace import write_run   # once the sweep is good
+
     t0 = time.perf_counter()
     rows: list[dict | None] = [None] * len(sweep.runs)
     # a redraw per finished run (runs are seconds apart, so no throttling is needed)

@@ -5,6 +5,7 @@ a FIFO, a device or over the size cap is refused without blocking; a request too
 the field; SIGTERM and SIGINT give exit 130, one line, nothing in ``--out``, no child process left."""
 from __future__ import annotations
 
+import json
 import os
 import signal
 import stat
@@ -105,6 +106,29 @@ def test_a_bad_out_is_refused_before_any_work(command, probe, tmp_path, problem_
         assert os.lstat(out).st_mode == before   # still a FIFO, a link, a folder, a file
     assert not list(tmp_path.glob("**/*.part*")) and not list(tmp_path.glob("*_runs"))
     assert os.path.exists("/dev/null") and stat.S_ISCHR(os.stat("/dev/null").st_mode)
+
+
+#: what a command refusing its --out must not have imported yet: numba (its kernels) and matplotlib
+HEAVY = ("numba", "matplotlib", "ergoplan.density", "ergoplan.sim")
+
+
+def test_a_bad_out_is_refused_before_the_heavy_imports(tmp_path, problem_file):
+    """Each command checks its --out (here a FIFO) before it imports numba, matplotlib or the mission's
+    modules, so bad input is a prompt exit 2: every command in one process, the modules it holds after each."""
+    problem = problem_file(steps=20)
+    argvs = {c: argv_of(c, inputs(tmp_path, c, problem, 20), 20, _fifo(tmp_path / f"{c}.out")) for c in WRITERS}
+    argvs["check"] = ["check", problem, "--out", _fifo(tmp_path / "check.out")]   # check's --out is optional
+    probe = ("import json, sys\nfrom ergoplan.cli import main\nout = {}\n"
+             "for command, argv in json.loads(sys.argv[1]).items():\n"
+             "    code = main(argv)\n"
+             f"    out[command] = [code, [m for m in {HEAVY!r} if m in sys.modules]]\n"
+             "print(json.dumps(out))\n")
+    done = subprocess.run([sys.executable, "-c", probe, json.dumps({c: list(map(str, a)) for c, a in argvs.items()})],
+                          capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert done.returncode == 0, done.stderr
+    got = json.loads(done.stdout.strip().splitlines()[-1])
+    assert got == {c: [2, []] for c in argvs}, got
+    assert done.stderr.count("--out") == len(argvs), done.stderr
 
 
 @pytest.mark.parametrize("command", WRITERS)

@@ -20,9 +20,8 @@ from pathlib import Path
 
 
 from ..density import Grid
-from ..errors import FlagError
 from ..problem import Problem, load_problem
-from ..io import atomic_path, check_folder_replaceable, check_writable, staged_folder
+from ..io import atomic_path, check_report_out, report_runs_dir, staged_folder
 from ..resources import check_runs, resolve_steps
 from . import figures as F
 from .geo import MapFrame, step_seconds, title_lines
@@ -70,7 +69,7 @@ def build_report(problem_path: str | Path, out_pdf: str | Path, steps: int | Non
     budgets (its four split + MPC runs)."""
     t0 = time.perf_counter()
     out_pdf = Path(out_pdf)
-    runs_dir = Path(runs_dir) if runs_dir is not None else default_runs_dir(out_pdf)
+    runs_dir = Path(runs_dir) if runs_dir is not None else report_runs_dir(out_pdf)
     check_report_out(out_pdf, runs_dir)
     problem = load_problem(problem_path)
     K = resolve_steps(problem, steps)
@@ -104,24 +103,6 @@ def build_report(problem_path: str | Path, out_pdf: str | Path, steps: int | Non
         pages = write_pdf(tmp_pdf, problem, grid, plan, results, command=command, workers=workers,
                           runs_seconds=runs_seconds, runs_dir=runs_dir, ensemble=ens)
     return ReportInfo(out_pdf, runs_dir, pages, runs_seconds, time.perf_counter() - t0)
-
-
-def default_runs_dir(out_pdf: str | Path) -> Path:
-    """``<stem>_runs`` beside the PDF."""
-    out_pdf = Path(out_pdf)
-    return out_pdf.with_name(out_pdf.stem + "_runs")
-
-
-def check_report_out(out_pdf: str | Path, runs_dir: str | Path | None = None) -> None:
-    """``--out`` of a report, before any work: the PDF path is nothing or a regular file (an earlier
-    report), and the runs folder beside it nothing or a folder an earlier report wrote."""
-    if Path(out_pdf).suffix.lower() != ".pdf":
-        raise FlagError("--out", f"found {str(out_pdf)!r}, expected a path ending in .pdf")
-    out_pdf = Path(out_pdf)
-    check_writable(out_pdf, folder=False)
-    runs_dir = Path(runs_dir) if runs_dir is not None else default_runs_dir(out_pdf)
-    if runs_dir.exists() or runs_dir.is_symlink():
-        check_folder_replaceable(runs_dir)
 
 
 # ---------------------------------------------------------------------------------------------

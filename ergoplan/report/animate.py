@@ -12,8 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ..density import DensityLedger, Grid
-from ..errors import FlagError
-from ..io import atomic_path, check_writable, progress_bar
+from ..io import atomic_path, check_file_out, progress_bar
 from ..options import RunSpec
 from ..problem import Problem
 from ..resources import MAX_CELLS
@@ -144,9 +143,7 @@ class Animation:
 def animate(problem: Problem, spec: RunSpec, out: str | Path, progress: bool | None = None,
             max_cells: int = MAX_CELLS) -> tuple[Animation, "Trace"]:
     """Simulate ``spec`` (the flags of ``ergoplan run``) and write its GIF to ``out``."""
-    if Path(out).suffix.lower() != ".gif":   # the path as given: Path('') would show as '.'
-        raise FlagError("--out", f"found {str(out)!r}, expected a path ending in .gif")
-    check_writable(out, folder=False)
+    check_file_out(out, ".gif")
     out = Path(out)
     trace = run(problem, spec, progress=progress, max_cells=max_cells)
     grid = Grid.from_problem(problem)
