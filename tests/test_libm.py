@@ -84,8 +84,11 @@ points = np.random.default_rng(0).uniform(grid.lower, grid.upper, (50, 2))
 arrays = [grid.rho_star, models.kernel_c, models.kernel_w, basis.weights, basis.values(points),
           basis.weighted_gradient(basis.weights, points), draw_start_sets(start_region(problem), 3, 4, 0, kind="jitter", radius=5.0)]
 out = {"arrays": hashlib.sha256(b"".join(np.ascontiguousarray(a).tobytes() for a in arrays)).hexdigest()}
-for key, kw in [("greedy", {}), ("split", {"split": True}), ("smc", {"motion": "smc"}),
-                ("planned", {"schedule": "planned", "steps": 1500}), ("mpc", {"motion": "mpc", "steps": 100})]:
+# short runs: a value read from numpy's functions shows in every one of them (ergoplan.libm's exp and cos swapped
+# for numpy's moved all five; the arrays' hash too)
+for key, kw in [("greedy", {"steps": 2000}), ("split", {"split": True, "steps": 2000}),
+                ("smc", {"motion": "smc", "steps": 2000}), ("planned", {"schedule": "planned", "steps": 800}),
+                ("mpc", {"motion": "mpc", "steps": 100})]:
     out[key] = float(simulate(problem, progress=False, **kw).V.sum())
 print(json.dumps(out))
 """
