@@ -15,8 +15,10 @@ unexport PYTHONDONTWRITEBYTECODE
 install: $(STAMP)
 
 $(STAMP): pyproject.toml
-	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install --quiet --upgrade pip
+	test -x $(BIN)/python || $(PYTHON) -m venv --without-pip $(VENV)
+# pip into the venv by the system's pip (ensurepip's copy, compiled then replaced, took 4 s); ensurepip where that fails
+	$(PYTHON) -m pip --python $(BIN)/python install --quiet --no-compile --upgrade pip \
+	  || { $(BIN)/python -m ensurepip --upgrade && $(BIN)/python -m pip install --quiet --upgrade pip; }
 	$(BIN)/python -m pip install --quiet --no-compile -e '.[test]'
 	$(BIN)/python -m compileall -q -j 0 ergoplan   # ergoplan's bytecode; the libraries' is written as they are imported
 	$(BIN)/python -m ergoplan.warm   # numba's kernels into their cache, once (~1 min on a fresh clone)
