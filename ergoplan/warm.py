@@ -30,7 +30,8 @@ from pathlib import Path
 #: step reads the cost models on discs) and with the POS objective (``"mpc"``: MPCSettings fields replaced),
 #: the SMC peer, and a raster map with no-go zones. A report adds no kernel to these (tests/test_warm.py).
 MISSIONS = (
-    ("paper_4holes.toml", dict(schedule="planned", steps=300)),
+    # the look-ahead's simulations in this process: forked workers would each compile the same kernels
+    ("paper_4holes.toml", dict(schedule="planned", steps=300, schedule_options={"rollout_workers": 1})),
     ("paper_4holes.toml", dict(motion="mpc", steps=25)),
     ("paper_4holes.toml", dict(motion="mpc", steps=25, mpc={"objective": "pos"})),
     ("paper_4holes.toml", dict(schedule="planned", motion="mpc", split=True, steps=25)),

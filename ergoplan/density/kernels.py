@@ -258,7 +258,9 @@ def deposit_step(S, rs, positive, heap, hpos, key, hsize, sums, hole_S, mask,
         acc[0] += found * sweep.cell_area
         acc[1] += swept
         acc[2] = 1.0
-        sweep.last[:, :] = positions
+        for j in range(positions.shape[0]):   # element by element, as ``motion.paper.take_step`` says why
+            sweep.last[j, 0] = positions[j, 0]
+            sweep.last[j, 1] = positions[j, 1]
         k = step
         if k < sweep.POS.shape[0]:
             sweep.POS[k] = acc[0]

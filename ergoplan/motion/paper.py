@@ -181,11 +181,17 @@ def team_deposit(dep, new, everyone, M_next, n):
 
 @njit(cache=True, nogil=True)
 def take_step(positions, new, V, V_sum, step, keep, V_out, pos_out):
-    """The step made: the positions moved to ``new``, V_k summed and (``keep``) recorded; the new V_sum."""
-    positions[:, :] = new
+    """The step made: the positions moved to ``new``, V_k summed and (``keep``) recorded; the new V_sum.
+    (Element by element: a slice assignment makes numba compile its shape-mismatch message, string
+    formatting included — seconds of every fresh cache's compile, for a copy of (N, 2).)"""
+    for j in range(new.shape[0]):
+        positions[j, 0] = new[j, 0]
+        positions[j, 1] = new[j, 1]
     if keep:
         V_out[step] = V
-        pos_out[step, :, :] = new
+        for j in range(new.shape[0]):
+            pos_out[step, j, 0] = new[j, 0]
+            pos_out[step, j, 1] = new[j, 1]
     return V_sum + V
 
 

@@ -264,12 +264,21 @@ def _disc_values(S, rs, Ms, weights, f_max, centres, disc, lx, ly, res, nx, ny, 
                 pts[r, m, 0], pts[r, m, 1] = px, py
                 flat[r, m] = ix * ny + iy
                 count[r] = m + 1
+    # every disc's cells, sorted, each once (element by element, not np.unique and a slice assignment:
+    # each would add seconds to a fresh cache's compile, numba's shape-error message among them)
     held = np.empty(count.sum(), np.int64)
     i = 0
     for r in range(n):
-        held[i:i + count[r]] = flat[r, :count[r]]
-        i += count[r]
-    unique = np.unique(held)
+        for m in range(count[r]):
+            held[i] = flat[r, m]
+            i += 1
+    held.sort()
+    n_unique = 0
+    for t in range(held.shape[0]):
+        if n_unique == 0 or held[t] != held[n_unique - 1]:
+            held[n_unique] = held[t]
+            n_unique += 1
+    unique = held[:n_unique]
     vals = _cell_values(S, rs, Ms, weights, f_max, unique, ny, nx, wx, wy, kernel_c, kernel_w, area,
                         np.empty((len(unique), 2)))
     out = np.empty((n, D, 2))
