@@ -639,7 +639,11 @@ def test_invariants_on_random_problems(oracle_for, problem, law, K):
         assert (v.transit_steps, v.dwell_steps) == (pytest.approx(h), pytest.approx(hp))
         # no transit: nothing to make up for; a = 1 (every deposit in a hole): no dwell is enough
         bound = 0.0 if h == 0 else (np.inf if a >= 1 else a / (1 - a) * h)
-        assert v.theorem1_ok == (hp > bound)
+        if not np.isfinite(bound) or abs(hp - bound) > 1e-9 * max(1.0, bound):
+            assert v.theorem1_ok == (hp > bound)
+        else:   # on the boundary (hp = 3.5, bound 3.5 here and 3.4999999999999982 there, hypothesis found):
+            # this oracle's a, equal to 1e-9, cannot decide; the visit's verdict must follow its own bound
+            assert v.theorem1_ok == (hp > v.theorem1_bound)
 
 
 def test_sigint_during_the_planned_look_ahead_exits_130_promptly(tmp_path):
