@@ -2,8 +2,8 @@
 
     python -m ergoplan.warm [--problems DIR] [--if-needed]
 
-``make install`` runs this once after installing. On a fresh clone the kernels take about a minute to
-compile on this machine's two cores. Without the warm-up, that minute lands on the first run. There it
+``make install`` runs this once after installing. On a fresh clone the kernels take about 40 s to
+compile on this machine's two cores. Without the warm-up, that time lands on the first run. There it
 shows in the run's wall time, in the first worker processes of a report (each compiles the same kernels
 side by side), and as a process that cannot take Ctrl-C until numba is done. This runs a few short
 missions in this process, one per motion and schedule kind, and draws one matplotlib page (its font

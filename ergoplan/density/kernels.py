@@ -135,6 +135,16 @@ def deposit_window(px, py, lx, ly, res, nx, ny, inv, wx, wy, out):
 
 
 @njit(cache=True, nogil=True)
+def copy_points(dst, src):
+    """dst[j, :] = src[j, :] for (N, 2) points, element by element: a slice assignment makes numba compile its
+    shape-mismatch message, string formatting included — seconds of a fresh cache's compile for each kernel
+    family that holds one."""
+    for j in range(src.shape[0]):
+        dst[j, 0] = src[j, 0]
+        dst[j, 1] = src[j, 1]
+
+
+@njit(cache=True, nogil=True)
 def _sweep_window(miss, rs, a_scale, work, ix0, iy0, nwx, nwy, ny):
     """One agent's sweep of area a over its deposit window (``deposit_window``'s ``work``, f = work·scale,
     ``a_scale`` = a·scale): q_c ← q_c·e^{−a f_c}; returns Σ ρ*_c q_c (1 − e^{−a f_c}), the probability
@@ -258,9 +268,7 @@ def deposit_step(S, rs, positive, heap, hpos, key, hsize, sums, hole_S, mask,
         acc[0] += found * sweep.cell_area
         acc[1] += swept
         acc[2] = 1.0
-        for j in range(positions.shape[0]):   # element by element, as ``motion.paper.take_step`` says why
-            sweep.last[j, 0] = positions[j, 0]
-            sweep.last[j, 1] = positions[j, 1]
+        copy_points(sweep.last, positions)
         k = step
         if k < sweep.POS.shape[0]:
             sweep.POS[k] = acc[0]

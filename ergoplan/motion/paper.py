@@ -18,7 +18,7 @@ import math
 import numpy as np
 from numba import njit
 
-from ..density.kernels import deposit_step, grad_phi_at, nearest_deficit, value_at
+from ..density.kernels import copy_points, deposit_step, grad_phi_at, nearest_deficit, value_at
 from ..options import SHAVES_BEFORE_DOUBLING
 
 LAWS = {"nearest": 0, "gradient": 1, "combined": 2}
@@ -181,17 +181,11 @@ def team_deposit(dep, new, everyone, M_next, n):
 
 @njit(cache=True, nogil=True)
 def take_step(positions, new, V, V_sum, step, keep, V_out, pos_out):
-    """The step made: the positions moved to ``new``, V_k summed and (``keep``) recorded; the new V_sum.
-    (Element by element: a slice assignment makes numba compile its shape-mismatch message, string
-    formatting included — seconds of every fresh cache's compile, for a copy of (N, 2).)"""
-    for j in range(new.shape[0]):
-        positions[j, 0] = new[j, 0]
-        positions[j, 1] = new[j, 1]
+    """The step made: the positions moved to ``new``, V_k summed and (``keep``) recorded; the new V_sum."""
+    copy_points(positions, new)
     if keep:
         V_out[step] = V
-        for j in range(new.shape[0]):
-            pos_out[step, j, 0] = new[j, 0]
-            pos_out[step, j, 1] = new[j, 1]
+        copy_points(pos_out[step], new)
     return V_sum + V
 
 
