@@ -369,6 +369,33 @@ def test_one_warm_iteration_keeps_the_applied_step_feasible_along_a_run(tiny_pro
     assert trace.extra["mpc_fallbacks"] <= trace.extra["mpc_solves"] // 20
 
 
+@pytest.mark.parametrize("every", [False, True])
+def test_the_best_step_is_tried_with_the_seed_or_at_every_solve(tiny_problem, monkeypatch, every):
+    """``best_every_step`` off: the best single step is built exactly at the solves that try the seed (no
+    shifted plan, surplus ahead, or the seed's period), and a solve with the shifted plan alone takes it as
+    its warm start; on: at every solve. Counted by wrapping the two builders, against the run's own
+    solve and guess counts."""
+    calls = {"best": 0, "seed": 0}
+    for name, key in (("_best_step", "best"), ("_seed", "seed")):
+        real = getattr(MPCMotion, name)
+
+        def counted(self, *args, _real=real, _key=key):
+            calls[_key] += 1
+            return _real(self, *args)
+
+        monkeypatch.setattr(MPCMotion, name, counted)
+    problem = _with_mpc(tiny_problem, horizon=3)
+    trace = simulate(problem, schedule="greedy", motion="mpc", steps=150, agents=2, progress=False,
+                     motion_options={"best_every_step": every})
+    x = trace.extra
+    guesses = x["mpc_guess_shifted"] + x["mpc_guess_best_step"] + x["mpc_guess_seed"]
+    assert guesses == x["mpc_solves"] > 0
+    assert calls["best"] == (x["mpc_solves"] if every else calls["seed"])
+    assert 0 < calls["seed"] < x["mpc_solves"]          # both kinds of solve happened
+    if not every:   # a solve without the seed has the shifted plan alone
+        assert x["mpc_guess_shifted"] >= x["mpc_solves"] - calls["seed"]
+
+
 def test_lookahead_counts_follow_the_holes_measured_absence(tiny_problem, monkeypatch):
     """The look-ahead values deposits at M_t, M_t + NT/2, M_t + NT with T the hole's last absence, read
     here independently off the trace's target switches."""

@@ -19,7 +19,9 @@ class MPCConfig:
     previous solution (its warm start is close: one SQP iteration there, ``max_iter`` rounded up to whole
     calls of ``warm_iter`` after a fresh guess; ``warm_iter = max_iter`` is one call of max_iter iterations
     either way); polish: osqp's polishing of each QP (off: the QP's own solution to eps_abs = eps_rel = 1e-5);
-    seed_every:
+    best_every_step: try the best single step (see ``MPCMotion._initial_guess``) at every solve; off, only
+    where the shifted previous solution is not there or the seed is tried (the shifted plan deposits into
+    surplus, or every ``seed_every`` steps); seed_every:
     try the deficit seed at least every this many steps (0 = only when the plan needs it); shortcut: skip
     the solver in far transit; lookahead: value deposits over their memory until the hole's next visit
     (see ``MPCMotion._counts``), not only at the horizon's counts. zone_slots: half-plane constraints
@@ -40,6 +42,7 @@ class MPCConfig:
     max_iter: int = 3
     warm_iter: int = 1
     polish: bool = False
+    best_every_step: bool = True
     seed_every: int = 10
     shortcut: bool = True
     lookahead: bool = True

@@ -1,7 +1,8 @@
 """The ledger's cost maps for the team MPC (``docs/mpc.md``): c̃, the exact change of V one deposit at x
 causes, and W, the weight of the horizon's overlapping deposits on deep deficits — their values, gradients
-and Hessians at points as exact Gaussian sums over the ledger's cells (numba), and the first-order
-convolution map around a hole used by the benchmark's deficit-seeking motion."""
+and Hessians at points as exact Gaussian sums over the ledger's cells (numba), the deficit seed's choice
+among its lattice cells (compiled), and the first-order convolution map around a hole used by the
+benchmark's deficit-seeking motion."""
 from __future__ import annotations
 
 import math
@@ -334,6 +335,12 @@ class LocalModels:
         return _cell_values(view.S, view.rho_star, counts[0], weights, self.f_max, cells, g.shape[1],
                             g.shape[0], g.window[0], g.window[1], self.kernel_c, self.kernel_w, g.cell_area, out)
 
+    def floor(self, weights) -> float:
+        """A lower bound of c̃ at every cell centre (``at_cells``) for the count ``weights``: one deposit
+        lowers Σ|e|·dA by at most its mass on the grid, Σ_c w·N(x_c − x)·dA ≤ Σ weights · Σ ``kernel_c``;
+        shaved by 0.1 % for the sums' rounding."""
+        return -1.001 * float(np.sum(weights)) * float(self.kernel_c.sum())
+
     def on_discs(self, ledger, centres: np.ndarray, disc: np.ndarray, reach: float, counts, weights):
         """[c̃, W] at the cell centres within ``reach`` (grid units) of each of ``centres`` (n, 2), among
         the cells at the integer offsets ``disc`` (D, 2) from the centre's cell, in ``disc`` order: (count
@@ -409,6 +416,57 @@ def cost_window(ledger, hole: int, half_cells: tuple[int, int], models: LocalMod
                       c=np.clip(fftconvolve(s, models.kernel_c, mode="valid"), -1.0, 1.0),
                       W=np.maximum(fftconvolve(w, models.kernel_w, mode="valid"), 0.0), inside=inside[core])
 
+
+
+# -- the deficit seed's choice (``MPCMotion._seed``) ------------------------------------------------
+
+@njit(cache=True, nogil=True)
+def lattice_steps(pts, px, py, v, out):
+    """out[c]: the whole steps at ``v`` from (px, py) to ``pts[c]``, ⌈‖pts[c] − p‖/v − 1e-9⌉ — numpy's
+    ``np.ceil(np.linalg.norm(pts − p, axis=1)/v − 1e-9)`` operation for operation."""
+    for c in range(pts.shape[0]):
+        dx, dy = pts[c, 0] - px, pts[c, 1] - py
+        out[c] = np.ceil(math.sqrt(dx * dx + dy * dy) / v - 1e-9)
+
+
+@njit(cache=True, nogil=True)
+def seed_pick(n, travel, H, floor, per_step, known, useless, want):
+    """``MPCMotion._seed``'s choice for one agent among its lattice cells, ``n`` steps away: the least score,
+    lowest index first — n·travel + (H − n)·c̃ per step for n < H (+inf where useless), H·travel + 2(n − H) beyond (+inf
+    where useless and valued) — where an unvalued near cell counts at its bound n·travel + (H − n)·floor.
+    Returns (i, its score, 0) once the least belongs to a valued cell (no unvalued one can then beat or tie
+    it); else (−1, nan, m) with ``want[:m]`` the unvalued cells to value before asking again: those whose
+    bound is within one step's worth (1.0) of the least and at most the least valued score (a shell at a
+    time, and only cells that may beat or tie a valued one)."""
+    P = n.shape[0]
+    best, at = np.inf, 0
+    best_known = np.inf
+    for c in range(P):
+        nc = n[c]
+        if nc < H:
+            if known[c]:
+                s = np.inf if per_step[c] >= useless else nc * travel + (H - nc) * per_step[c]
+            else:
+                s = nc * travel + (H - nc) * floor
+        else:
+            s = np.inf if known[c] and per_step[c] >= useless else H * travel + 2.0 * (nc - H)
+        if s < best:
+            best, at = s, c
+        if known[c] and s < best_known:
+            best_known = s
+    if known[at]:
+        return at, best, 0
+    limit = min(best_known, best + 1.0)
+    m = 0
+    for c in range(P):
+        if known[c]:
+            continue
+        nc = n[c]
+        s = nc * travel + (H - nc) * floor if nc < H else H * travel + 2.0 * (nc - H)
+        if s <= limit:
+            want[m] = c
+            m += 1
+    return -1, np.nan, m
 
 
 # -- the POS objective ([mpc] objective = "pos") -------------------------------------------------------
@@ -563,6 +621,11 @@ class SearchModels:
         return _search_cell_values(self.remaining(ledger), cells, int(g.shape[1]), int(g.shape[0]),
                                    int(g.window[0]), int(g.window[1]), self.kernel_g, self.kernel_w,
                                    np.empty((len(cells), 2)))
+
+    def floor(self, weights=None) -> float:
+        """A lower bound of c̃_pos at every cell centre (``at_cells``): −Σ m_c·``kernel_g`` with m_c ≤ the grid's
+        peak ρ*, shaved by 0.1 % for the sums' rounding."""
+        return -1.001 * float(self.grid.rho_star.max()) * float(self.kernel_g.sum())
 
     def on_discs(self, ledger, centres: np.ndarray, disc: np.ndarray, reach: float, counts=None, weights=None):
         """As ``LocalModels.on_discs``: (count (n,), cell centres (n, D, 2), [c̃_pos, W_pos] (n, D, 2)) of the

@@ -24,7 +24,7 @@ from ...density.search import sweep_widths
 from ...options import SHAVES_BEFORE_DOUBLING
 from ..paper import PaperMotion
 from .config import MPCConfig
-from .cost import LocalModels, SearchModels
+from .cost import LocalModels, SearchModels, lattice_steps, seed_pick
 from .nlp import TeamNLP, ZonePieces, zone_planes
 
 #: constraint violation accepted from the solver, relative to v_max (then clipped onto the limits).
@@ -40,7 +40,9 @@ class MPCMotion:
     """``step(ledger, positions, in_hole, target)`` by the team MPC; the paper's ``law`` when it fails.
 
     Options: solver ("ipopt" | "sqp"), max_iter, warm_iter and polish (default: 1 and off, with no-go zones
-    max_iter and on), trust_radius (grid units, default 2σ of Σ^R),
+    max_iter and on), best_every_step (default on; off, the best single step only where the seed is tried or
+    there is no shifted plan: about half the time, Σ V +0.7 % for greedy + MPC, docs/mpc.md), trust_radius
+    (grid units, default 2σ of Σ^R),
     seed_every, shortcut (see MPCConfig); ``v_max`` (n_agents,): the agents' own speed limits (a split
     group of a mixed team), default the first n_agents starts'.
     """
@@ -50,7 +52,7 @@ class MPCMotion:
 
     def __init__(self, problem, grid, n_agents: int, law: str = "combined", *, solver: str = "sqp",
                  max_iter: int | None = None, warm_iter: int | None = None, polish: bool | None = None,
-                 trust_radius: float | None = None, seed_every: int = 10,
+                 best_every_step: bool = True, trust_radius: float | None = None, seed_every: int = 10,
                  shortcut: bool = True, lookahead: bool = True, nlps: dict | None = None, v_max=None,
                  hole_edge: bool = False):
         s = problem.mpc
@@ -85,7 +87,7 @@ class MPCMotion:
         self.cfg = MPCConfig(horizon=s.horizon, separation=s.separation, control_weight=s.control_weight,
                              trust_radius=2.0 * sigma if trust_radius is None else float(trust_radius),
                              seed_radius=s.window, solver=solver, max_iter=int(max_iter),
-                             warm_iter=int(warm_iter), polish=bool(polish),
+                             warm_iter=int(warm_iter), polish=bool(polish), best_every_step=bool(best_every_step),
                              seed_every=int(seed_every), shortcut=bool(shortcut), lookahead=bool(lookahead),
                              objective=s.objective, **zone)
         self.fallback = PaperMotion(grid, self.v_max if self.v_maxes is None else self.v_maxes[:, 0], law)
@@ -296,10 +298,12 @@ class MPCMotion:
 
     def _initial_guess(self, nlp: TeamNLP, ledger, x0, mean, radius, in_hole, target):
         """Parameters and initial guess, the models taken at the guess: the lowest objective among the
-        shifted previous solution, the best single step (then hold) and — when there is no previous
-        solution, when it deposits into surplus (c̃ > 0: an agent may sit on a plateau its local model
-        cannot see past), or every ``seed_every`` steps — the deficit seed. Returns (p, w, lam_x, lam_g) of
-        the chosen guess and whether it is the shifted solution (a warm start: fewer solver iterations)."""
+        shifted previous solution, the best single step (then hold) and the deficit seed. The seed and —
+        unless ``best_every_step`` tries it at every solve — the best step are tried when there is no
+        previous solution, when it deposits into surplus (c̃ > 0: an agent may sit on a plateau its local
+        model cannot see past), or every ``seed_every`` steps; else the shifted solution is the guess.
+        Returns (p, w, lam_x, lam_g) of the chosen guess and whether it is the shifted solution (a warm
+        start: fewer solver iterations)."""
         counts, weights = self._counts(ledger, target)
         candidates = []
 
@@ -329,12 +333,16 @@ class MPCMotion:
             every = self.cfg.seed_every
             plateau = -_POS_PLATEAU if self.cfg.objective == "pos" else 0.0
             seed = models[:, 0].max() > plateau or bool(every and self._since_seed >= every)
-        add(nlp.encode(*self._best_step(ledger, x0, in_hole, target, counts[0], weights)), *zeros)
+        if seed or self.cfg.best_every_step:
+            add(nlp.encode(*self._best_step(ledger, x0, in_hole, target, counts[0], weights)), *zeros)
         if seed:
             self._since_seed = 0
             add(nlp.encode(*self._seed(ledger, x0, in_hole, target, counts[0], weights)), *zeros)
-        scores = [nlp.score(c[1], c[0]) for c in candidates]
-        best = int(np.argmin(scores))
+        if len(candidates) == 1:     # the shifted solution alone: nothing to compare it with
+            best = 0
+        else:
+            scores = [nlp.score(c[1], c[0]) for c in candidates]
+            best = int(np.argmin(scores))
         warm = self._warm is not None and self._warm_target == target
         self.guesses[best if warm else best + 1] += 1
         return candidates[best], warm and best == 0
@@ -457,30 +465,30 @@ class MPCMotion:
         adding their overlap terms — and stays there: (u, x) of shape (H, N, 2). With no cell of c̃ < 1
         an agent holds (in the hole) or heads for the hole's mean (in transit).
 
-        A cell no agent reaches within the horizon (n ≥ H steps away from each) scores H·travel + 2(n − H)
-        whatever its c̃, unless it is useless (no ρ* within reach: excluded); so its values are taken only
-        when no cell of known score beats that (``_SeedValues``) — on a map, whose holes' lattices reach far
-        past the agents, most cells are never valued — and the choice is the one of valuing every cell."""
+        Cells are valued only where they could win (``_SeedValues``), and the choice is the one of valuing
+        every cell: a cell n < H steps away scores at least n·travel + (H − n)·floor (the models' lower
+        bound of c̃; the stays' overlap terms only add), one no agent reaches within the horizon (n ≥ H from
+        each) H·travel + 2(n − H) whatever its c̃, unless it is useless (no ρ* within reach: excluded).
+        Each agent takes the least score, lowest index first, once it belongs to a valued cell: no cell
+        unvalued can then beat or tie it before it. A hole's lattice holds up to tens of thousands of cells
+        on a map, of which an agent in the hole needs those a step or two away."""
         H = self.cfg.horizon
         cells, pts = self._seed_points(target)
-        v = [self.v_max if self.v_maxes is None else float(self.v_maxes[j, 0]) for j in range(self.N)]
-        steps = np.stack([np.ceil(np.linalg.norm(pts - x0[j], axis=1) / v[j] - 1e-9) for j in range(self.N)])
-        # every cell some agent reaches within the horizon is valued now: an unknown one is n ≥ H for each
-        values = _SeedValues(self, ledger, cells, pts, counts, weights, (steps < H).any(axis=0))
+        values = _SeedValues(self, ledger, cells, pts, counts, weights, np.zeros(len(cells), dtype=bool))
+        floor = self.models.floor(weights)
         x = np.zeros((H, self.N, 2))
+        n = np.empty(len(cells))
+        want = np.empty(len(cells), dtype=np.int64)
         for j in range(self.N):
-            v_j, n = v[j], steps[j]
+            v_j = self.v_max if self.v_maxes is None else float(self.v_maxes[j, 0])
+            lattice_steps(pts, float(x0[j, 0]), float(x0[j, 1]), v_j, n)
             travel = 0.0 if in_hole[j] else 1.0
-            far = H * travel + 2.0 * (n - H)
             while True:
-                per_step, known = values.per_step, values.known
-                score = np.where(n >= H, far, n * travel + (H - n) * per_step)   # unknown: far, its best
-                score[known & (per_step >= self._useless)] = np.inf   # no ρ* within reach (c̃ = 1; c̃_pos = 0)
-                i = int(np.argmin(score))
-                if known[i]:
+                i, score, m = seed_pick(n, travel, H, floor, values.per_step, values.known, self._useless, want)
+                if m == 0:
                     break
-                values.value(~known & (far == score[i]))               # the unknown cells of that score
-            if np.isinf(score[i]):
+                values.value_at(want[:m])
+            if np.isinf(score):
                 tgt, stay = (x0[j] if in_hole[j] else self.grid.means[target - 1]), 0
             else:
                 tgt, stay = pts[i], max(H - int(n[i]), 0)
@@ -496,14 +504,15 @@ class MPCMotion:
 
 class _SeedValues:
     """The seed's c̃ per step and W at its lattice ``cells`` (centres ``pts``), valued on demand: at first the
-    cells of ``first`` (those some agent reaches within the horizon), then whichever ``value`` is asked for.
+    cells of ``first``, then whichever ``value`` is asked for.
     A cell's values do not depend on which others are valued with it (``LocalModels.at_cells``), and the
     earlier agents' overlap terms (``stay``) are added to a cell valued late in the order they came, so
     every valued cell holds the numbers of valuing all of them at once."""
 
     def __init__(self, motion, ledger, cells, pts, counts, weights, first):
         self.motion, self.ledger, self.cells, self.pts = motion, ledger, cells, pts
-        self.counts, self.weights = counts, weights
+        # once in the form the kernels take (``LocalModels._counts``): each ``value`` passes them as they are
+        self.counts, self.weights = LocalModels._counts(ledger, counts, weights, 1)
         self.per_step = np.zeros(len(cells))
         self.W = np.zeros(len(cells))
         self.known = np.zeros(len(cells), dtype=bool)
@@ -511,7 +520,11 @@ class _SeedValues:
         self.value(first)
 
     def value(self, which) -> None:
-        idx = np.flatnonzero(which & ~self.known)
+        """Value the cells of the mask ``which`` not yet valued."""
+        self.value_at(np.flatnonzero(which & ~self.known))
+
+    def value_at(self, idx: np.ndarray) -> None:
+        """Value the cells ``idx`` (positions in ``cells``, none of them valued yet)."""
         if not len(idx):
             return
         maps = self.motion.models.at_cells(self.ledger, self.cells[idx], self.counts, self.weights)
@@ -532,3 +545,4 @@ class _SeedValues:
         dd = pts - tgt
         q = np.einsum("pi,ij,pj->p", dd, m._n2_inv, dd)
         return stay * m._n2_0 * libm.exp(-0.5 * q) * (W + Wi)
+
