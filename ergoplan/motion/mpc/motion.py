@@ -367,6 +367,9 @@ class MPCMotion:
         """The guess ``w`` with each stage's step shortened to just before the zones (stage by stage,
         from x_0), so that its steps miss every zone and the half-planes separate them."""
         u, x = nlp.decode(w)
+        starts = np.concatenate([np.asarray(x0, float)[None], x[:-1]])
+        if not self.zones.segments_blocked(starts.reshape(-1, 2), x.reshape(-1, 2)).any():
+            return w          # every stage's step free as it is (the usual guess): one test for them all
         x = x.copy()
         prev = x0
         changed = False
