@@ -1,6 +1,7 @@
 """The MPC's deficit seed values its lattice's cells on demand (``motion.mpc.motion._SeedValues``): the cells
 no agent reaches within the horizon score by their distance alone unless useless, so they are valued only
-when no cell of known score beats them. The choice must be the one of valuing every cell — here against the
+when no cell of known score beats them; those within reach are valued only while their bound (the models'
+floor of c̃) could beat a valued one. The choice must be the one of valuing every cell — here against the
 seed written eagerly (every cell valued, as before), on a small map whose holes' lattices reach past the
 agents, bit for bit, in states where the reachable cells have deficits and where they are all full."""
 from __future__ import annotations
@@ -65,7 +66,7 @@ def test_the_seed_valued_on_demand_is_the_eager_seed(problem):
         return at_cells(ledger, cells, *a)
 
     motion.models.at_cells = counting
-    saved = fell_back = 0
+    saved = fell_back = bounded = 0
     for trial in range(16):
         ledger = DensityLedger(grid, 2, max_steps=4000)
         target = 1 + trial % grid.n_holes
@@ -95,10 +96,14 @@ def test_the_seed_valued_on_demand_is_the_eager_seed(problem):
         lazy, n_cells = list(valued), len(motion._seed_points(target)[0])
         assert sum(lazy) <= n_cells   # no cell valued twice
         saved += sum(lazy) < n_cells
+        pts = motion._seed_points(target)[1]
+        reached = (np.stack([np.ceil(np.linalg.norm(pts - p, axis=1) / motion.v_max - 1e-9) for p in x0])
+                   < motion.cfg.horizon).any(axis=0)
+        bounded += sum(lazy) < int(reached.sum())   # cells within reach left unvalued: the floor's bound
         fell_back += len(lazy) > 1
         u0, x_0 = _eager_seed(motion, ledger, x0, in_hole, target, counts[0], weights)
         assert np.array_equal(x, x_0) and np.array_equal(u, u0), trial
-    assert saved >= 4 and fell_back >= 2   # both paths taken
+    assert saved >= 4 and fell_back >= 2 and bounded >= 4   # every path taken
 
 
 def test_cells_valued_late_get_the_earlier_stays_overlaps_in_order(problem):
@@ -129,3 +134,30 @@ def test_cells_valued_late_get_the_earlier_stays_overlaps_in_order(problem):
         per_step += stay * motion._n2_0 * libm.exp(-0.5 * q) * (W + Wi)
     assert values.known.all()
     assert np.array_equal(values.per_step, per_step) and np.array_equal(values.W, W)
+
+
+@pytest.mark.parametrize("objective", ["ergodic", "pos"])
+def test_the_floor_bounds_every_cells_value_from_below(problem, objective):
+    """``floor`` is a lower bound of c̃ (and c̃_pos) at every cell centre, the look-ahead's counts included,
+    against every cell of the grid, valued; and for c̃ not a loose one: within 1 % of the least value one
+    deposit can reach, −Σ of its window's kernel (a deposit wholly on deficit: an empty ledger's first).
+    (c̃_pos's is the value at a window all of the peak ρ*, which this map does not hold.)"""
+    import dataclasses
+
+    rng = np.random.default_rng(11)
+    p = dataclasses.replace(problem, mpc=dataclasses.replace(problem.mpc, objective=objective))
+    grid = Grid.from_problem(p)
+    motion = MPCMotion(p, grid, 2)
+    ledger = DensityLedger(grid, 2, max_steps=4000)
+    cells = np.arange(grid.shape[0] * grid.shape[1])
+    least = []
+    for burst in range(3):
+        counts, weights = motion._counts(ledger, 1)
+        values = motion.models.at_cells(ledger, cells, counts[0], weights)[:, 0]
+        floor = motion.models.floor(weights)
+        assert values.min() >= floor
+        least.append(values.min())
+        for q in np.clip(grid.means[burst % grid.n_holes] + rng.normal(0.0, 6.0, size=(400, 2, 2)), 0.5, 79.5):
+            ledger.deposit(q)
+    if objective == "ergodic":
+        assert min(least) <= 0.99 * floor   # the first burst's empty ledger: a deposit wholly on deficit
