@@ -417,9 +417,7 @@ def cost_window(ledger, hole: int, half_cells: tuple[int, int], models: LocalMod
                       W=np.maximum(fftconvolve(w, models.kernel_w, mode="valid"), 0.0), inside=inside[core])
 
 
-
 # -- the deficit seed's choice (``MPCMotion._seed``) ------------------------------------------------
-
 @njit(cache=True, nogil=True)
 def lattice_steps(pts, px, py, v, out):
     """out[c]: the whole steps at ``v`` from (px, py) to ``pts[c]``, ⌈‖pts[c] − p‖/v − 1e-9⌉ — numpy's
@@ -432,8 +430,9 @@ def lattice_steps(pts, px, py, v, out):
 @njit(cache=True, nogil=True)
 def seed_pick(n, travel, H, floor, per_step, known, useless, want):
     """``MPCMotion._seed``'s choice for one agent among its lattice cells, ``n`` steps away: the least score,
-    lowest index first — n·travel + (H − n)·c̃ per step for n < H (+inf where useless), H·travel + 2(n − H) beyond (+inf
-    where useless and valued) — where an unvalued near cell counts at its bound n·travel + (H − n)·floor.
+    lowest index first — n·travel + (H − n)·c̃ per step for n < H (+inf where useless), H·travel + 2(n − H)
+    beyond (+inf where useless and valued) — where an unvalued near cell counts at its bound
+    n·travel + (H − n)·floor.
     Returns (i, its score, 0) once the least belongs to a valued cell (no unvalued one can then beat or tie
     it); else (−1, nan, m) with ``want[:m]`` the unvalued cells to value before asking again: those whose
     bound is within one step's worth (1.0) of the least and at most the least valued score (a shell at a

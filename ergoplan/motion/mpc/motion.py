@@ -548,4 +548,3 @@ class _SeedValues:
         dd = pts - tgt
         q = np.einsum("pi,ij,pj->p", dd, m._n2_inv, dd)
         return stay * m._n2_0 * libm.exp(-0.5 * q) * (W + Wi)
-
