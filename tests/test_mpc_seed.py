@@ -93,10 +93,10 @@ def test_the_seed_valued_on_demand_is_the_eager_seed(problem):
         counts, weights = motion._counts(ledger, target)
         valued.clear()
         u, x = motion._seed(ledger, x0, in_hole, target, counts[0], weights)
-        lazy, n_cells = list(valued), len(motion._seed_points(target)[0])
+        cells, pts = motion._seed_points(target)
+        lazy, n_cells = list(valued), len(cells)
         assert sum(lazy) <= n_cells   # no cell valued twice
         saved += sum(lazy) < n_cells
-        pts = motion._seed_points(target)[1]
         reached = (np.stack([np.ceil(np.linalg.norm(pts - p, axis=1) / motion.v_max - 1e-9) for p in x0])
                    < motion.cfg.horizon).any(axis=0)
         bounded += sum(lazy) < int(reached.sum())   # cells within reach left unvalued: the floor's bound

@@ -308,6 +308,7 @@ class LocalModels:
         #: the two kernels on the deposit window's offsets, times dA (for convolutions on cell centres)
         self.kernel_c = self.norm_c * libm.exp(-0.5 * np.einsum("...i,ij,...j->...", d, self.inv_c, d))
         self.kernel_w = self.norm_w * libm.exp(-0.5 * np.einsum("...i,ij,...j->...", d, self.inv_w, d))
+        self._kernel_mass = float(self.kernel_c.sum())   # one deposit's mass on its window (``floor``)
 
     def __call__(self, ledger, points: np.ndarray, counts=None, weights=None) -> np.ndarray:
         """(n, 12) rows [c̃, c̃_x, c̃_y, c̃_xx, c̃_xy, c̃_yy, W, W_x, …, W_yy] at ``points`` (n, 2).
@@ -339,7 +340,7 @@ class LocalModels:
         """A lower bound of c̃ at every cell centre (``at_cells``) for the count ``weights``: one deposit
         lowers Σ|e|·dA by at most its mass on the grid, Σ_c w·N(x_c − x)·dA ≤ Σ weights · Σ ``kernel_c``;
         shaved by 0.1 % for the sums' rounding."""
-        return -1.001 * float(np.sum(weights)) * float(self.kernel_c.sum())
+        return -1.001 * float(np.sum(weights)) * self._kernel_mass
 
     def on_discs(self, ledger, centres: np.ndarray, disc: np.ndarray, reach: float, counts, weights):
         """[c̃, W] at the cell centres within ``reach`` (grid units) of each of ``centres`` (n, 2), among
@@ -427,6 +428,12 @@ def lattice_steps(pts, px, py, v, out):
         out[c] = np.ceil(math.sqrt(dx * dx + dy * dy) / v - 1e-9)
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _seed_bound(nc, travel, H, floor):
+    """An unvalued lattice cell's least score n·travel + (H − n)·floor (n < H), else its distance's."""
+    return nc * travel + (H - nc) * floor if nc < H else H * travel + 2.0 * (nc - H)
+
+
 @njit(cache=True, nogil=True)
 def seed_pick(n, travel, H, floor, per_step, known, useless, want):
     """``MPCMotion._seed``'s choice for one agent among its lattice cells, ``n`` steps away: the least score,
@@ -442,13 +449,12 @@ def seed_pick(n, travel, H, floor, per_step, known, useless, want):
     best_known = np.inf
     for c in range(P):
         nc = n[c]
-        if nc < H:
-            if known[c]:
-                s = np.inf if per_step[c] >= useless else nc * travel + (H - nc) * per_step[c]
-            else:
-                s = nc * travel + (H - nc) * floor
+        if not known[c]:
+            s = _seed_bound(nc, travel, H, floor)
+        elif per_step[c] >= useless:
+            s = np.inf
         else:
-            s = np.inf if known[c] and per_step[c] >= useless else H * travel + 2.0 * (nc - H)
+            s = nc * travel + (H - nc) * per_step[c] if nc < H else H * travel + 2.0 * (nc - H)
         if s < best:
             best, at = s, c
         if known[c] and s < best_known:
@@ -458,11 +464,7 @@ def seed_pick(n, travel, H, floor, per_step, known, useless, want):
     limit = min(best_known, best + 1.0)
     m = 0
     for c in range(P):
-        if known[c]:
-            continue
-        nc = n[c]
-        s = nc * travel + (H - nc) * floor if nc < H else H * travel + 2.0 * (nc - H)
-        if s <= limit:
+        if not known[c] and _seed_bound(n[c], travel, H, floor) <= limit:
             want[m] = c
             m += 1
     return -1, np.nan, m
@@ -591,6 +593,7 @@ class SearchModels:
         self.kernel_g = self.value_scale * (1.0 - libm.exp(-self.sweep_area * kernel_c / grid.cell_area)) \
             * grid.cell_area
         self.kernel_w = self.w_scale * kernel_w
+        self._floor = -1.001 * peak * float(self.kernel_g.sum())   # see ``floor``
         self._remaining = None
 
     def remaining(self, ledger) -> np.ndarray:
@@ -624,7 +627,7 @@ class SearchModels:
     def floor(self, weights=None) -> float:
         """A lower bound of c̃_pos at every cell centre (``at_cells``): −Σ m_c·``kernel_g`` with m_c ≤ the grid's
         peak ρ*, shaved by 0.1 % for the sums' rounding."""
-        return -1.001 * float(self.grid.rho_star.max()) * float(self.kernel_g.sum())
+        return self._floor
 
     def on_discs(self, ledger, centres: np.ndarray, disc: np.ndarray, reach: float, counts=None, weights=None):
         """As ``LocalModels.on_discs``: (count (n,), cell centres (n, D, 2), [c̃_pos, W_pos] (n, D, 2)) of the
