@@ -9,7 +9,8 @@ made: agents on the ground make none), so that
 so with the four sums S_P, R_P = Σ_P ρ*, S_N, R_N the value is (S_P − M R_P + M R_N − S_N)·dA/M.
 A deposit changes S only in its window, where the cells are re-classified directly. Between
 deposits a cell of P with ρ* > 0 leaves P exactly when M exceeds its threshold S/ρ*; those thresholds
-live in an indexed min-heap, so each step costs O(window·N + crossings·log cells), not O(grid).
+live in a calendar of buckets by their integer part (M only grows), so each step costs
+O(window·N + crossings), not O(grid).
 """
 from __future__ import annotations
 
@@ -23,82 +24,122 @@ SP, RP, SN, RN, OMEGA2 = 0, 1, 2, 3, 4
 
 
 # ---------------------------------------------------------------------------------------------
-# indexed binary min-heap over cells: heap[pos] = cell, hpos[cell] = pos (or -1), key[cell]
+# the thresholds' calendar: the cells of P that may leave it, bucketed by their threshold's integer part
 # ---------------------------------------------------------------------------------------------
-@njit(cache=True, nogil=True)
-def _sift_up(heap, hpos, key, pos):
-    cell = heap[pos]
-    k = key[cell]
-    while pos > 0:
-        parent = (pos - 1) >> 1
-        pc = heap[parent]
-        if key[pc] <= k:
-            break
-        heap[pos] = pc
-        hpos[pc] = pos
-        pos = parent
-    heap[pos] = cell
-    hpos[cell] = pos
+# A tracked cell c has a key (``key[c]``, a lower bound of its threshold S_c/ρ*_c while it is in P; a
+# cell that left P may stay tracked until its key comes due) and sits in a doubly linked list (``nxt``,
+# ``prv``) at ``slot[c]`` (−1: not tracked). Slot ⌊key⌋ mod R of a ring of R buckets holds the keys with
+# ⌊key⌋ in [cursor, cursor + R) (R = len(head) − 1, a power of two), slot R (the spill) the keys beyond; ``head[s]`` is the first cell of slot s (−1: none). ``cal`` holds the
+# cursor (every key below it has been taken) and ⌊the least key⌋ in the spill (``_NO_SPILL``: none).
+# M only grows, so a step takes the buckets from the cursor up to ⌊M⌋: each insertion and taking is
+# O(1), where a binary heap's were O(log cells) and missed the cache on a large grid.
+CAL_CURSOR, CAL_SPILL = 0, 1
+_NO_SPILL = 2**62
+
+
+def calendar_arrays(n_cells: int, buckets: int = 4096):
+    """A fresh, empty calendar over ``n_cells`` cells with a ring of ``buckets`` (a power of two):
+    (key, nxt, prv, slot, head, cal)."""
+    if buckets < 2 or buckets & (buckets - 1):
+        raise ValueError(f"buckets must be a power of two >= 2, got {buckets}")
+    cal = np.array([0, _NO_SPILL], dtype=np.int64)
+    # key, nxt and prv are read only at tracked cells, which wrote them: left unwritten (a large grid's
+    # pages are then not resident until used)
+    return (np.empty(n_cells), np.empty(n_cells, dtype=np.int64), np.empty(n_cells, dtype=np.int64),
+            np.full(n_cells, -1, dtype=np.int64), np.full(buckets + 1, -1, dtype=np.int64), cal)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _cal_link(nxt, prv, slot, head, c, s):
+    h = head[s]
+    nxt[c] = h
+    prv[c] = -1
+    if h >= 0:
+        prv[h] = c
+    head[s] = c
+    slot[c] = s
 
 
 @njit(cache=True, nogil=True)
-def _sift_down(heap, hpos, key, pos, size):
-    cell = heap[pos]
-    k = key[cell]
-    while True:
-        child = 2 * pos + 1
-        if child >= size:
-            break
-        if child + 1 < size and key[heap[child + 1]] < key[heap[child]]:
-            child += 1
-        cc = heap[child]
-        if key[cc] >= k:
-            break
-        heap[pos] = cc
-        hpos[cc] = pos
-        pos = child
-    heap[pos] = cell
-    hpos[cell] = pos
-
-
-@njit(cache=True, nogil=True)
-def _heap_remove(heap, hpos, key, hsize, cell):
-    pos = hpos[cell]
-    size = hsize[0] - 1
-    hsize[0] = size
-    hpos[cell] = -1
-    if pos == size:
-        return
-    last = heap[size]
-    heap[pos] = last
-    hpos[last] = pos
-    _sift_down(heap, hpos, key, pos, size)
-    _sift_up(heap, hpos, key, hpos[last])
-
-
-@njit(cache=True, nogil=True)
-def _heap_set(heap, hpos, key, hsize, cell, value):
-    pos = hpos[cell]
-    if pos < 0:
-        key[cell] = value
-        pos = hsize[0]
-        hsize[0] = pos + 1
-        heap[pos] = cell
-        hpos[cell] = pos
-        _sift_up(heap, hpos, key, pos)
+def _cal_insert(key, nxt, prv, slot, head, cal, c, value):
+    """Track cell c (untracked) with key ``value``, at its bucket or (beyond the ring) in the spill."""
+    key[c] = value
+    R = head.shape[0] - 1
+    cursor = cal[CAL_CURSOR]
+    if value < cursor + R:
+        _cal_link(nxt, prv, slot, head, c, max(int(value), cursor) & (R - 1))
     else:
-        old = key[cell]
-        key[cell] = value
-        if value < old:
-            _sift_up(heap, hpos, key, pos)
-        else:
-            _sift_down(heap, hpos, key, pos, hsize[0])
+        _cal_link(nxt, prv, slot, head, c, R)
+        least = int(min(value, 4e18))
+        if least < cal[CAL_SPILL]:
+            cal[CAL_SPILL] = least
 
 
 @njit(cache=True, nogil=True)
-def heap_push_all(heap, hpos, key, hsize, cells, S, rs):
+def _cal_spill_in(key, nxt, prv, slot, head, cal):
+    """Move the spill's keys below cursor + R into the ring; the spill's least key anew."""
+    R = head.shape[0] - 1
+    cursor = cal[CAL_CURSOR]
+    c = head[R]
+    head[R] = -1
+    least = _NO_SPILL
+    while c >= 0:
+        after = nxt[c]
+        v = key[c]
+        if v < cursor + R:
+            _cal_link(nxt, prv, slot, head, c, max(int(v), cursor) & (R - 1))
+        else:
+            _cal_link(nxt, prv, slot, head, c, R)
+            least = min(least, int(min(v, 4e18)))
+        c = after
+    cal[CAL_SPILL] = least
+
+
+@njit(cache=True, nogil=True)
+def _cal_due(S, rs, positive, key, nxt, prv, slot, head, cal, M, M_last, popped):
+    """Take every tracked cell whose key is below M. A cell no longer in P (``positive``) is dropped; one
+    whose threshold S/ρ* is still ≥ M (its key a stale lower bound) is tracked again at its threshold, or
+    dropped past the horizon ``M_last``; the others leave P now: they are written to ``popped``, in no
+    particular order. Returns their count."""
+    R = head.shape[0] - 1
+    n_out = 0
+    while True:
+        cursor = cal[CAL_CURSOR]
+        if cal[CAL_SPILL] < cursor + R // 2:   # the spill's least bucket is near: into the ring
+            _cal_spill_in(key, nxt, prv, slot, head, cal)
+        if cursor >= M:
+            break
+        s = cursor & (R - 1)
+        c = head[s]
+        head[s] = -1
+        while c >= 0:
+            after = nxt[c]
+            slot[c] = -1
+            if key[c] < M:
+                if not positive[c]:   # it left P in a deposit's window: nothing to take
+                    c = after
+                    continue
+                threshold = S[c] / rs[c]
+                if threshold >= M:   # a stale lower bound: raise it (or drop it past the horizon)
+                    if threshold < M_last:
+                        _cal_insert(key, nxt, prv, slot, head, cal, c, threshold)
+                else:
+                    popped[n_out] = c
+                    n_out += 1
+            else:   # bucket ⌊M⌋ itself: a key in [⌊M⌋, M) is due, the rest stays
+                _cal_link(nxt, prv, slot, head, c, s)
+            c = after
+        if cursor + 1 > M:
+            break
+        cal[CAL_CURSOR] = cursor + 1
+    return n_out
+
+
+@njit(cache=True, nogil=True)
+def calendar_track_all(key, nxt, prv, slot, head, cal, cells, S, rs):
+    """Track each of ``cells`` (untracked, ρ* > 0) at its threshold S/ρ*."""
     for c in cells:
-        _heap_set(heap, hpos, key, hsize, c, S[c] / rs[c])
+        _cal_insert(key, nxt, prv, slot, head, cal, c, S[c] / rs[c])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -163,14 +204,14 @@ def _sweep_window(miss, rs, a_scale, work, ix0, iy0, nwx, nwy, ny):
 
 
 @njit(cache=True, nogil=True)
-def deposit_step(S, rs, positive, heap, hpos, key, hsize, sums, hole_S, mask,
+def deposit_step(S, rs, positive, key, nxt, prv, slot, head, cal, sums, hole_S, mask,
                  positions, active, step, lx, ly, res, nx, ny, inv, wx, wy, kernel, M, M_last, work, popped, sweep):
     """Add one step's deposits of the agents with ``active[j]`` (all of them but those on the ground, DESIGN
     "Endurance, sorties and landing"; M is the count of deposits *after* this step, ``step`` the step k they
     make) and restore the P/N split for the new M. Returns M·V_k/dA's numerator (S_P − M R_P + M R_N − S_N).
 
     ``M_last`` is the largest M the run will reach: a cell whose threshold exceeds it can never
-    leave P (until its next deposit re-classifies it), so it is kept out of the heap.
+    leave P (until its next deposit re-classifies it), so it is kept out of the calendar.
     ``sweep`` (``density.search.SweepState``; zero-length ``width``: none) gets the step's search effort
     on the same windows: agent j, if airborne, sweeps W_j·|p_{k+1} − p_k| (nothing on the first deposit),
     and POS_k, Z_k are recorded at ``step``. V_k does not depend on it.
@@ -226,33 +267,17 @@ def deposit_step(S, rs, positive, heap, hpos, key, hsize, sums, hole_S, mask,
                     positive[c] = True
                     sp += s_new
                     rp += r
-                    # a deposit only raises the threshold: a key already in the heap stays as a
-                    # lower bound and is corrected lazily when it reaches the top
-                    if hpos[c] < 0 and s_new < M_last * r:
-                        _heap_set(heap, hpos, key, hsize, c, s_new / r)
-                else:
-                    positive[c] = False
+                    # a deposit only raises the threshold: a key already tracked stays as a lower
+                    # bound and is corrected lazily when its bucket comes due
+                    if slot[c] < 0 and s_new < M_last * r:
+                        _cal_insert(key, nxt, prv, slot, head, cal, c, s_new / r)
+                else:   # a cell leaving P stays tracked: dropped when its bucket comes due, or still
+                    positive[c] = False   # tracked, its key a lower bound, if it comes back first
                     sn += s_new
                     rn += r
-                    if hpos[c] >= 0:
-                        _heap_remove(heap, hpos, key, hsize, c)
     # cells whose threshold S/ρ* has been passed by M move from P to N; applied in cell order so
-    # that the sums (and so V_k to the last bit) do not depend on the heap's layout
-    n_out = 0
-    while hsize[0] > 0:
-        c = heap[0]
-        if key[c] >= M:
-            break
-        threshold = S[c] / rs[c]
-        if threshold >= M:  # a stale lower bound: raise it (or drop it past the horizon)
-            if threshold < M_last:
-                _heap_set(heap, hpos, key, hsize, c, threshold)
-            else:
-                _heap_remove(heap, hpos, key, hsize, c)
-            continue
-        _heap_remove(heap, hpos, key, hsize, c)
-        popped[n_out] = c
-        n_out += 1
+    # that the sums (and so V_k to the last bit) do not depend on the calendar's layout
+    n_out = _cal_due(S, rs, positive, key, nxt, prv, slot, head, cal, M, M_last, popped)
     if n_out > 1:
         popped[:n_out].sort()
     for t in range(n_out):

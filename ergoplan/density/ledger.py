@@ -32,10 +32,12 @@ class DepositState(NamedTuple):
     S: np.ndarray
     rs: np.ndarray
     positive: np.ndarray
-    heap: np.ndarray
-    hpos: np.ndarray
-    key: np.ndarray
-    hsize: np.ndarray
+    key: np.ndarray            # the thresholds' calendar (``kernels.calendar_arrays``)
+    nxt: np.ndarray
+    prv: np.ndarray
+    slot: np.ndarray
+    head: np.ndarray
+    cal: np.ndarray
     sums: np.ndarray
     hole_S: np.ndarray
     mask: np.ndarray
@@ -61,8 +63,8 @@ class DensityLedger:
 
     After ``deposit`` has been called k+1 times (positions[0..k]), the ledger holds step k:
     ρ_k = S/M with M = N(k+1) (eq. 4), φ_k = ρ_k − ρ* (eq. 5), V_k = Σ|φ_k|·dA (eq. 6).
-    Memory is O(grid): S, ρ*, the P/N flags and the threshold heap. ``max_steps`` (K, optional)
-    lets the ledger skip heap work for cells that cannot change sign within K steps; depositing past
+    Memory is O(grid): S, ρ*, the P/N flags and the thresholds' calendar. ``max_steps`` (K, optional)
+    lets the ledger skip the calendar's work for cells that cannot change sign within K steps; depositing past
     it is still exact (the bound is then lifted).
 
     ``track_search(widths)`` before the first deposit also keeps the search metrics in the same pass
@@ -81,12 +83,9 @@ class DensityLedger:
         self._S = np.zeros(n)
         self._shared = None          # the mapping S lives in after share_deposits()
         self._shared_miss = None     # the mapping the search's q_c lives in after share_deposits()
-        # untouched cells: S = 0 ≥ M ρ* only where ρ* = 0, and those never need the heap
+        # untouched cells: S = 0 ≥ M ρ* only where ρ* = 0, and those never need the calendar
         self._positive = self._rs <= 0.0
-        self._heap = np.zeros(n, dtype=np.int64)
-        self._hpos = np.full(n, -1, dtype=np.int64)
-        self._key = np.zeros(n)
-        self._hsize = np.zeros(1, dtype=np.int64)
+        self._key, self._nxt, self._prv, self._slot, self._head, self._cal = K.calendar_arrays(n)
         self._popped = np.zeros(n, dtype=np.int64)
         self._sums = np.zeros(5)
         self._sums[K.RN] = self._rs[~self._positive].sum()
@@ -138,8 +137,7 @@ class DensityLedger:
         if self._M > self._M_last:
             self._lift_bound()
         lx, ly, res, nx, ny, inv_cov, wx, wy, kernel = self._geometry
-        num = K.deposit_step(self._S, self._rs, self._positive, self._heap, self._hpos, self._key,
-                             self._hsize, self._sums, self._hole_S, g.hole_mask, positions, self._everyone,
+        num = K.deposit_step(self._S, self._rs, self._positive, *self._calendar(), self._sums, self._hole_S, g.hole_mask, positions, self._everyone,
                              int(self._M + 0.5) // self.n_agents - 1,
                              lx, ly, res, nx, ny, inv_cov, wx, wy, kernel, self._M, self._M_last,
                              self._work, self._popped, self._sweep)
@@ -174,8 +172,7 @@ class DensityLedger:
         if self._M > self._M_last:
             self._lift_bound()
         lx, ly, res, nx, ny, inv_cov, wx, wy, kernel = self._geometry
-        num = K.deposit_step(self._S, self._rs, self._positive, self._heap, self._hpos, self._key,
-                             self._hsize, self._sums, self._hole_S, g.hole_mask, positions, active, self.k + 1,
+        num = K.deposit_step(self._S, self._rs, self._positive, *self._calendar(), self._sums, self._hole_S, g.hole_mask, positions, active, self.k + 1,
                              lx, ly, res, nx, ny, inv_cov, wx, wy, kernel, self._M, self._M_last,
                              self._work, self._popped, self._sweep)
         if num != num:
@@ -190,8 +187,7 @@ class DensityLedger:
         ``kernels.deposit_step`` and the same clamp of V_k as ``deposit``; it must then call
         ``deposited``. The loop must stop before M would pass ``M_last`` (``deposit`` lifts the bound there)."""
         g = self.grid
-        return DepositState(self._S, self._rs, self._positive, self._heap, self._hpos, self._key, self._hsize,
-                            self._sums, self._hole_S, g.hole_mask, *self._geometry, self._M_last, self._work,
+        return DepositState(self._S, self._rs, self._positive, *self._calendar(), self._sums, self._hole_S, g.hole_mask, *self._geometry, self._M_last, self._work,
                             self._popped, float(g.cell_area), g.hole_target, self._sweep)
 
     def deposited(self, steps: int, V: float) -> None:
@@ -203,16 +199,20 @@ class DensityLedger:
             self.V = V
 
     def _lift_bound(self) -> None:
-        """Past the announced horizon: put every positive cell with ρ* > 0 back into the heap."""
+        """Past the announced horizon: track every positive cell with ρ* > 0 again."""
         self._M_last = np.inf
-        cells = np.flatnonzero(self._positive & (self._rs > 0.0) & (self._hpos < 0))
-        K.heap_push_all(self._heap, self._hpos, self._key, self._hsize, cells, self._S, self._rs)
+        cells = np.flatnonzero(self._positive & (self._rs > 0.0) & (self._slot < 0))
+        K.calendar_track_all(*self._calendar(), cells, self._S, self._rs)
+
+    def _calendar(self) -> tuple:
+        """The thresholds' calendar, in the kernels' order (key, nxt, prv, slot, head, cal)."""
+        return self._key, self._nxt, self._prv, self._slot, self._head, self._cal
 
     def copy(self) -> "DensityLedger":
         """An independent copy (for look-ahead); the grid is shared (it is read-only)."""
         new = object.__new__(DensityLedger)
         new.__dict__.update(self.__dict__)
-        for name in ("_S", "_positive", "_heap", "_hpos", "_key", "_hsize", "_sums", "_hole_S"):
+        for name in ("_S", "_positive", "_key", "_nxt", "_prv", "_slot", "_head", "_cal", "_sums", "_hole_S"):
             setattr(new, name, getattr(self, name).copy())
         new._shared = new._shared_miss = None                # a copy's S is its own
         new.search, new._sweep = None, SWEEP_OFF             # a look-ahead predicts V, not the search
