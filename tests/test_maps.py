@@ -516,3 +516,50 @@ def test_check_nogo_errors():
     # each start cut off from one hole but not from all: accepted, and which it reaches is returned
     reach = check_nogo(space, [above, below], [(5, 18), (5, 2)], zones)
     np.testing.assert_array_equal(reach, [[True, False], [False, True]])
+
+
+def _walk_by_numpy(pts, v_max, nogo):
+    """The walk of ``waypoints`` written with numpy's 2-vectors and searchsorted (its formula before it
+    was written in Python floats): the oracle of the next test."""
+    seg = np.hypot(*np.diff(pts, axis=0).T)
+    pts = pts[np.concatenate([[True], seg > 0])]
+    seg = seg[seg > 0]
+    arc = np.concatenate([[0.0], np.cumsum(seg)])
+    total = float(arc[-1])
+    out, pos, s = [], pts[0], 0.0
+    while s < total - 1e-12 * max(total, 1.0):
+        s_next = min(s + v_max, total)
+        k = min(int(np.searchsorted(arc, s_next, side="right")) - 1, len(seg) - 1)
+        nxt = pts[k] + (s_next - arc[k]) / seg[k] * (pts[k + 1] - pts[k])
+        corner = int(np.searchsorted(arc, s, side="right"))
+        if arc[corner] < s_next - 1e-12 and nogo is not None and nogo.segments_blocked(pos[None], nxt[None])[0]:
+            s_next, nxt = float(arc[corner]), pts[corner]
+        out.append(nxt)
+        pos, s = nxt, s_next
+    return np.array(out).reshape(-1, 2)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(st.floats(0, 20), st.floats(0, 20)), min_size=2, max_size=8),
+       st.floats(0.05, 4.0), st.booleans())
+def test_the_walk_is_numpys_to_the_bit(points, v_max, walled):
+    """``waypoints`` (pull off) walks the polyline in Python floats: every position is the numpy
+    formula's to the last bit, with and without a zone whose corners make steps stop at vertices."""
+    zones = _wall_space()[0] if walled else None
+    pts = np.array(points, dtype=float)
+    got = waypoints(pts, v_max, zones, pull=False)
+    want = _walk_by_numpy(pts, v_max, zones)
+    assert got.shape == want.shape and got.tobytes() == want.tobytes()
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.tuples(st.floats(-1e6, 1e6), st.floats(-1e6, 1e6)),
+       st.tuples(st.floats(-1e-5, 1e-5), st.floats(-1e-5, 1e-5)), st.booleans())
+def test_a_points_closeness_is_numpys(a, d, scaled):
+    """The free path's test for a start on its first centre is ``np.allclose``'s, near its tolerance too."""
+    from ergoplan.maps.nogo import _close
+
+    a = np.array(a)
+    b = a + np.array(d) * (np.abs(a) if scaled else 1.0)
+    assert _close(a, b) == bool(np.allclose(a, b))
+    assert _close(np.array([np.inf, 0.0]), np.array([np.inf, 0.0])) == bool(np.allclose([np.inf, 0.0], [np.inf, 0.0]))

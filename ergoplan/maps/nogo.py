@@ -22,6 +22,7 @@ Theorem 1's h.
 from __future__ import annotations
 
 import math
+from bisect import bisect_right
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
@@ -337,6 +338,15 @@ def mask_density(rho, blocked, cell_area: float, source: str = "", field: str = 
 # ---------------------------------------------------------------------------------------------
 # shortest free paths
 # ---------------------------------------------------------------------------------------------
+def _close(a, b) -> bool:
+    """``np.allclose(a, b)`` of two finite points (2,), in Python floats: |a − b| ≤ 1e-8 + 1e-5·|b| for
+    both coordinates, numpy's arithmetic, without its ~30 µs a call."""
+    (ax, ay), (bx, by) = a.tolist(), b.tolist()
+    if not (math.isfinite(ax) and math.isfinite(ay) and math.isfinite(bx) and math.isfinite(by)):
+        return bool(np.allclose(a, b))
+    return abs(ax - bx) <= 1e-8 + 1e-5 * abs(bx) and abs(ay - by) <= 1e-8 + 1e-5 * abs(by)
+
+
 @dataclass(frozen=True)
 class FreePath:
     """A free polyline ``points`` (n, 2) world units from the start point to a target cell centre, and
@@ -515,7 +525,7 @@ class FreeSpace:
                 self._tails.clear()
             self._tails[(key, start)] = tail
         pts = np.vstack([point[None], tail])
-        if np.allclose(pts[0], pts[1]):
+        if _close(pts[0], pts[1]):
             pts = pts[1:]
         length = float(np.hypot(*np.diff(pts, axis=0).T).sum()) if len(pts) > 1 else 0.0
         return FreePath(points=pts, length=length)
@@ -633,23 +643,30 @@ def waypoints(path, v_max: float, obstacles=None, pull: bool = True) -> np.ndarr
         return np.zeros((0, 2))
     arc = np.concatenate([[0.0], np.cumsum(seg)])
     total = float(arc[-1])
+    # the walk in Python floats (numpy's scalar and 2-vector calls cost more than the arithmetic): the
+    # same operations in the same order as pts[k] + (s − arc[k]) / seg[k] · (pts[k+1] − pts[k]), and
+    # bisect_right for searchsorted(side="right")
+    arc_, seg_, pts_ = arc.tolist(), seg.tolist(), [tuple(p) for p in pts.tolist()]
+    last = len(seg_) - 1
 
-    def at(s: float) -> np.ndarray:
-        k = min(int(np.searchsorted(arc, s, side="right")) - 1, len(seg) - 1)
-        return pts[k] + (s - arc[k]) / seg[k] * (pts[k + 1] - pts[k])
+    def at(s: float) -> tuple:
+        k = min(bisect_right(arc_, s) - 1, last)
+        f = (s - arc_[k]) / seg_[k]
+        (x0, y0), (x1, y1) = pts_[k], pts_[k + 1]
+        return (x0 + f * (x1 - x0), y0 + f * (y1 - y0))
 
     out = []
-    pos, s = pts[0], 0.0
+    pos, s = pts_[0], 0.0
     while s < total - 1e-12 * max(total, 1.0):
         s_next = min(s + v_max, total)
         nxt = at(s_next)
-        k_now = int(np.searchsorted(arc, s, side="right")) - 1
-        corner = k_now + 1                          # the first vertex after pos
-        if arc[corner] < s_next - 1e-12 and nogo is not None and bool(nogo.segments_blocked(pos[None], nxt[None])[0]):
-            s_next, nxt = float(arc[corner]), pts[corner]
+        corner = bisect_right(arc_, s)              # the first vertex after pos
+        if (arc_[corner] < s_next - 1e-12 and nogo is not None
+                and bool(nogo.segments_blocked(np.array([pos]), np.array([nxt]))[0])):
+            s_next, nxt = arc_[corner], pts_[corner]
         out.append(nxt)
         pos, s = nxt, s_next
-    return np.array(out).reshape(-1, 2)
+    return np.array(out, dtype=float).reshape(-1, 2)
 
 
 # ---------------------------------------------------------------------------------------------

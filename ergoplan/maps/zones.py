@@ -419,13 +419,11 @@ class TransitGuide:
         px, py = float(p[0]), float(p[1])
         dx, dy = float(q[0]) - px, float(q[1]) - py
         ox, oy = px + dx, py + dy
-
-        def length(ox, oy):   # the larger of hypot's and the summary's norm's rounding
-            ex, ey = ox - px, oy - py
-            return max(math.hypot(ex, ey), math.sqrt(ex * ex + ey * ey))
-
         shave, shaves = 1e-15, 0
-        while length(ox, oy) > v_max:
+        while True:   # the step's length: the larger of hypot's and the summary's norm's rounding (inline)
+            ex, ey = ox - px, oy - py
+            if not (math.hypot(ex, ey) > v_max or math.sqrt(ex * ex + ey * ey) > v_max):
+                break
             dx, dy = dx * (1.0 - shave), dy * (1.0 - shave)
             ox, oy = px + dx, py + dy
             shaves += 1
