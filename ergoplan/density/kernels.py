@@ -43,10 +43,12 @@ def calendar_arrays(n_cells: int, buckets: int = 4096):
     if buckets < 2 or buckets & (buckets - 1):
         raise ValueError(f"buckets must be a power of two >= 2, got {buckets}")
     cal = np.array([0, _NO_SPILL], dtype=np.int64)
+    # cells and slots fit int32 (options.MAX_CELLS): less memory for a clone to copy and the cache to hold.
     # key, nxt and prv are read only at tracked cells, which wrote them: left unwritten (a large grid's
     # pages are then not resident until used)
-    return (np.empty(n_cells), np.empty(n_cells, dtype=np.int64), np.empty(n_cells, dtype=np.int64),
-            np.full(n_cells, -1, dtype=np.int64), np.full(buckets + 1, -1, dtype=np.int64), cal)
+    cell = np.int32 if n_cells < 2**31 else np.int64
+    return (np.empty(n_cells), np.empty(n_cells, dtype=cell), np.empty(n_cells, dtype=cell),
+            np.full(n_cells, -1, dtype=np.int32), np.full(buckets + 1, -1, dtype=cell), cal)
 
 
 @njit(cache=True, nogil=True, inline="always")
