@@ -12,9 +12,9 @@ from .errors import FlagError, ResourceError
 from .problem import MAX_CELLS, Problem, SMCSettings
 
 #: Measured peak memory of the grid and ledger per cell (bytes; 77 at 2·10⁷ cells, 98 at 4·10⁶ with the
-#: threshold heap; the thresholds' calendar adds ~2.4 at 4·10⁶: examples/bench_big_map.py --n 2000's run
-#: peaked at 542 MiB against 533).
-BYTES_PER_CELL = 102
+#: threshold heap; the thresholds' calendar takes about as much: examples/bench_big_map.py --n 2000's run
+#: peaked at 529 MiB against the heap's 533).
+BYTES_PER_CELL = 100
 #: Share of the machine's memory a run may plan to use.
 MEMORY_SHARE = 0.8
 #: SMC peer: (modes, modes) float64 arrays alive at once (h, 1/h, Λ, φ, C and a step's temporaries).

@@ -38,22 +38,22 @@ def tracked(slot, key):
     return {int(c): float(key[c]) for c in cells}
 
 
-def lists_consistent(nxt, prv, slot, head):
-    """Every tracked cell is in exactly the list of its slot, linked both ways."""
+def lists_consistent(nxt, slot, head):
+    """Every tracked cell is in exactly the list of its slot."""
     seen = set()
     for s, h in enumerate(head):
-        c, before = int(h), -1
+        c = int(h)
         while c >= 0:
-            assert slot[c] == s and prv[c] == before and c not in seen
+            assert slot[c] == s and c not in seen
             seen.add(c)
-            before, c = c, int(nxt[c])
+            c = int(nxt[c])
     assert seen == set(np.flatnonzero(slot >= 0).tolist())
 
 
 @pytest.mark.parametrize("buckets, M_last", [(2, np.inf), (4, 150.0), (4096, np.inf)])
 def test_the_calendar_takes_what_a_scan_of_every_key_takes(rng, buckets, M_last):
     n = 60
-    key, nxt, prv, slot, head, cal = K.calendar_arrays(n, buckets)
+    key, nxt, slot, head, cal = K.calendar_arrays(n, buckets)
     S, rs = np.zeros(n), np.ones(n)   # a cell's threshold S/ρ* is S
     positive = np.zeros(n, dtype=np.bool_)
     popped = np.zeros(n, dtype=np.int64)
@@ -69,19 +69,19 @@ def test_the_calendar_takes_what_a_scan_of_every_key_takes(rng, buckets, M_last)
                 S[c] = max(S[c], M + float(rng.choice([0.0, rng.uniform(0, 3), rng.uniform(0, 3 * buckets), 1e6])))
                 if slot[c] < 0:
                     value = S[c] - float(rng.choice([0.0, rng.uniform(0, S[c] - M)]))
-                    K._cal_insert(key, nxt, prv, slot, head, cal, c, value)
+                    K._cal_insert(key, nxt, slot, head, cal, c, value)
                     model.keys[c] = value
             elif positive[c] and rng.random() < 0.3:   # out of P: it stays tracked
                 positive[c] = False
             elif positive[c]:   # a deposit raised the threshold; the key stays a lower bound
                 S[c] += float(rng.uniform(0, 5))
-        count = K._cal_due(S, rs, positive, key, nxt, prv, slot, head, cal, M, M_last, popped)
+        count = K._cal_due(S, rs, positive, key, nxt, slot, head, cal, M, M_last, popped)
         taken = set(popped[:count].tolist())
         assert taken == model.due(positive, S, M, M_last)
         positive[list(taken)] = False
         assert tracked(slot, key) == model.keys
         assert cal[K.CAL_CURSOR] == int(np.floor(M))
-        lists_consistent(nxt, prv, slot, head)
+        lists_consistent(nxt, slot, head)
 
 
 def test_a_ring_that_is_not_a_power_of_two_is_refused():
@@ -100,10 +100,10 @@ def test_a_ledger_on_a_tiny_ring_deposits_the_same_bits(tiny_problem, oracle_for
     for k in range(steps):
         positions[k + 1] = np.clip(positions[k] + rng.normal(0, 2, (N, 2)), [0, 0], [60, 40])
     wide, tiny = DensityLedger(grid, N, max_steps=max_steps), DensityLedger(grid, N, max_steps=max_steps)
-    tiny._key, tiny._nxt, tiny._prv, tiny._slot, tiny._head, tiny._cal = K.calendar_arrays(grid.n_cells, 2)
+    tiny._key, tiny._nxt, tiny._slot, tiny._head, tiny._cal = K.calendar_arrays(grid.n_cells, 2)
     V_wide = np.array([wide.deposit(p) for p in positions])
     V_tiny = np.array([tiny.deposit(p) for p in positions])
     assert V_tiny.tobytes() == V_wide.tobytes()
     assert (tiny._cal[K.CAL_SPILL] < 2**62) and np.count_nonzero(tiny._slot == 2) > 0   # the spill was used
     np.testing.assert_allclose(V_tiny, oracle_for(tiny_problem).V_series(positions), rtol=0, atol=1e-12)
-    lists_consistent(tiny._nxt, tiny._prv, tiny._slot, tiny._head)
+    lists_consistent(tiny._nxt, tiny._slot, tiny._head)

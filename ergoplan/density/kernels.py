@@ -27,58 +27,55 @@ SP, RP, SN, RN, OMEGA2 = 0, 1, 2, 3, 4
 # the thresholds' calendar: the cells of P that may leave it, bucketed by their threshold's integer part
 # ---------------------------------------------------------------------------------------------
 # A tracked cell c has a key (``key[c]``, a lower bound of its threshold S_c/ρ*_c while it is in P; a
-# cell that left P may stay tracked until its key comes due) and sits in a doubly linked list (``nxt``,
-# ``prv``) at ``slot[c]`` (−1: not tracked). Slot ⌊key⌋ mod R of a ring of R buckets holds the keys with
-# ⌊key⌋ in [cursor, cursor + R) (R = len(head) − 1, a power of two), slot R (the spill) the keys beyond; ``head[s]`` is the first cell of slot s (−1: none). ``cal`` holds the
-# cursor (every key below it has been taken) and ⌊the least key⌋ in the spill (``_NO_SPILL``: none).
-# M only grows, so a step takes the buckets from the cursor up to ⌊M⌋: each insertion and taking is
-# O(1), where a binary heap's were O(log cells) and missed the cache on a large grid.
+# cell that left P may stay tracked until its key comes due) and sits in a singly linked list (``nxt``) at
+# ``slot[c]`` (−1: not tracked). Slot ⌊key⌋ mod R of a ring of R buckets holds the keys with ⌊key⌋ in
+# [cursor, cursor + R) (R = len(head) − 1, a power of two), slot R (the spill) the keys beyond; ``head[s]``
+# is the first cell of slot s (−1: none). ``cal`` holds the cursor (every key below it has been taken) and
+# ⌊the least key⌋ in the spill (``_NO_SPILL``: none). M only grows, so a step takes the buckets from the
+# cursor up to ⌊M⌋, each list whole: an insertion and a taking are O(1), where a binary heap's were
+# O(log cells) and missed the cache on a large grid, and no cell is ever unlinked from the middle of a list.
 CAL_CURSOR, CAL_SPILL = 0, 1
 _NO_SPILL = 2**62
 
 
 def calendar_arrays(n_cells: int, buckets: int = 4096):
     """A fresh, empty calendar over ``n_cells`` cells with a ring of ``buckets`` (a power of two):
-    (key, nxt, prv, slot, head, cal)."""
+    (key, nxt, slot, head, cal)."""
     if buckets < 2 or buckets & (buckets - 1):
         raise ValueError(f"buckets must be a power of two >= 2, got {buckets}")
     cal = np.array([0, _NO_SPILL], dtype=np.int64)
     # cells and slots fit int32 (options.MAX_CELLS): less memory for a clone to copy and the cache to hold.
-    # key, nxt and prv are read only at tracked cells, which wrote them: left unwritten (a large grid's
-    # pages are then not resident until used)
+    # key and nxt are read only at tracked cells, which wrote them: left unwritten (a large grid's pages
+    # are then not resident until used)
     cell = np.int32 if n_cells < 2**31 else np.int64
-    return (np.empty(n_cells), np.empty(n_cells, dtype=cell), np.empty(n_cells, dtype=cell),
-            np.full(n_cells, -1, dtype=np.int32), np.full(buckets + 1, -1, dtype=cell), cal)
+    return (np.empty(n_cells), np.empty(n_cells, dtype=cell), np.full(n_cells, -1, dtype=np.int32),
+            np.full(buckets + 1, -1, dtype=cell), cal)
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _cal_link(nxt, prv, slot, head, c, s):
-    h = head[s]
-    nxt[c] = h
-    prv[c] = -1
-    if h >= 0:
-        prv[h] = c
+def _cal_link(nxt, slot, head, c, s):
+    nxt[c] = head[s]
     head[s] = c
     slot[c] = s
 
 
 @njit(cache=True, nogil=True)
-def _cal_insert(key, nxt, prv, slot, head, cal, c, value):
+def _cal_insert(key, nxt, slot, head, cal, c, value):
     """Track cell c (untracked) with key ``value``, at its bucket or (beyond the ring) in the spill."""
     key[c] = value
     R = head.shape[0] - 1
     cursor = cal[CAL_CURSOR]
     if value < cursor + R:
-        _cal_link(nxt, prv, slot, head, c, max(int(value), cursor) & (R - 1))
+        _cal_link(nxt, slot, head, c, max(int(value), cursor) & (R - 1))
     else:
-        _cal_link(nxt, prv, slot, head, c, R)
+        _cal_link(nxt, slot, head, c, R)
         least = int(min(value, 4e18))
         if least < cal[CAL_SPILL]:
             cal[CAL_SPILL] = least
 
 
 @njit(cache=True, nogil=True)
-def _cal_spill_in(key, nxt, prv, slot, head, cal):
+def _cal_spill_in(key, nxt, slot, head, cal):
     """Move the spill's keys below cursor + R into the ring; the spill's least key anew."""
     R = head.shape[0] - 1
     cursor = cal[CAL_CURSOR]
@@ -89,16 +86,16 @@ def _cal_spill_in(key, nxt, prv, slot, head, cal):
         after = nxt[c]
         v = key[c]
         if v < cursor + R:
-            _cal_link(nxt, prv, slot, head, c, max(int(v), cursor) & (R - 1))
+            _cal_link(nxt, slot, head, c, max(int(v), cursor) & (R - 1))
         else:
-            _cal_link(nxt, prv, slot, head, c, R)
+            _cal_link(nxt, slot, head, c, R)
             least = min(least, int(min(v, 4e18)))
         c = after
     cal[CAL_SPILL] = least
 
 
 @njit(cache=True, nogil=True)
-def _cal_due(S, rs, positive, key, nxt, prv, slot, head, cal, M, M_last, popped):
+def _cal_due(S, rs, positive, key, nxt, slot, head, cal, M, M_last, popped):
     """Take every tracked cell whose key is below M. A cell no longer in P (``positive``) is dropped; one
     whose threshold S/ρ* is still ≥ M (its key a stale lower bound) is tracked again at its threshold, or
     dropped past the horizon ``M_last``; the others leave P now: they are written to ``popped``, in no
@@ -108,7 +105,7 @@ def _cal_due(S, rs, positive, key, nxt, prv, slot, head, cal, M, M_last, popped)
     while True:
         cursor = cal[CAL_CURSOR]
         if cal[CAL_SPILL] < cursor + R // 2:   # the spill's least bucket is near: into the ring
-            _cal_spill_in(key, nxt, prv, slot, head, cal)
+            _cal_spill_in(key, nxt, slot, head, cal)
         if cursor >= M:
             break
         s = cursor & (R - 1)
@@ -124,12 +121,12 @@ def _cal_due(S, rs, positive, key, nxt, prv, slot, head, cal, M, M_last, popped)
                 threshold = S[c] / rs[c]
                 if threshold >= M:   # a stale lower bound: raise it (or drop it past the horizon)
                     if threshold < M_last:
-                        _cal_insert(key, nxt, prv, slot, head, cal, c, threshold)
+                        _cal_insert(key, nxt, slot, head, cal, c, threshold)
                 else:
                     popped[n_out] = c
                     n_out += 1
             else:   # bucket ⌊M⌋ itself: a key in [⌊M⌋, M) is due, the rest stays
-                _cal_link(nxt, prv, slot, head, c, s)
+                _cal_link(nxt, slot, head, c, s)
             c = after
         if cursor + 1 > M:
             break
@@ -138,10 +135,10 @@ def _cal_due(S, rs, positive, key, nxt, prv, slot, head, cal, M, M_last, popped)
 
 
 @njit(cache=True, nogil=True)
-def calendar_track_all(key, nxt, prv, slot, head, cal, cells, S, rs):
+def calendar_track_all(key, nxt, slot, head, cal, cells, S, rs):
     """Track each of ``cells`` (untracked, ρ* > 0) at its threshold S/ρ*."""
     for c in cells:
-        _cal_insert(key, nxt, prv, slot, head, cal, c, S[c] / rs[c])
+        _cal_insert(key, nxt, slot, head, cal, c, S[c] / rs[c])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -206,7 +203,7 @@ def _sweep_window(miss, rs, a_scale, work, ix0, iy0, nwx, nwy, ny):
 
 
 @njit(cache=True, nogil=True)
-def deposit_step(S, rs, positive, key, nxt, prv, slot, head, cal, sums, hole_S, mask,
+def deposit_step(S, rs, positive, key, nxt, slot, head, cal, sums, hole_S, mask,
                  positions, active, step, lx, ly, res, nx, ny, inv, wx, wy, kernel, M, M_last, work, popped, sweep):
     """Add one step's deposits of the agents with ``active[j]`` (all of them but those on the ground, DESIGN
     "Endurance, sorties and landing"; M is the count of deposits *after* this step, ``step`` the step k they
@@ -272,14 +269,14 @@ def deposit_step(S, rs, positive, key, nxt, prv, slot, head, cal, sums, hole_S, 
                     # a deposit only raises the threshold: a key already tracked stays as a lower
                     # bound and is corrected lazily when its bucket comes due
                     if slot[c] < 0 and s_new < M_last * r:
-                        _cal_insert(key, nxt, prv, slot, head, cal, c, s_new / r)
+                        _cal_insert(key, nxt, slot, head, cal, c, s_new / r)
                 else:   # a cell leaving P stays tracked: dropped when its bucket comes due, or still
                     positive[c] = False   # tracked, its key a lower bound, if it comes back first
                     sn += s_new
                     rn += r
     # cells whose threshold S/ρ* has been passed by M move from P to N; applied in cell order so
     # that the sums (and so V_k to the last bit) do not depend on the calendar's layout
-    n_out = _cal_due(S, rs, positive, key, nxt, prv, slot, head, cal, M, M_last, popped)
+    n_out = _cal_due(S, rs, positive, key, nxt, slot, head, cal, M, M_last, popped)
     if n_out > 1:
         popped[:n_out].sort()
     for t in range(n_out):

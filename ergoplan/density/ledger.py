@@ -34,7 +34,6 @@ class DepositState(NamedTuple):
     positive: np.ndarray
     key: np.ndarray            # the thresholds' calendar (``kernels.calendar_arrays``)
     nxt: np.ndarray
-    prv: np.ndarray
     slot: np.ndarray
     head: np.ndarray
     cal: np.ndarray
@@ -85,7 +84,7 @@ class DensityLedger:
         self._shared_miss = None     # the mapping the search's q_c lives in after share_deposits()
         # untouched cells: S = 0 ≥ M ρ* only where ρ* = 0, and those never need the calendar
         self._positive = self._rs <= 0.0
-        self._key, self._nxt, self._prv, self._slot, self._head, self._cal = K.calendar_arrays(n)
+        self._key, self._nxt, self._slot, self._head, self._cal = K.calendar_arrays(n)
         self._popped = np.zeros(n, dtype=np.int64)
         self._sums = np.zeros(5)
         self._sums[K.RN] = self._rs[~self._positive].sum()
@@ -137,8 +136,8 @@ class DensityLedger:
         if self._M > self._M_last:
             self._lift_bound()
         lx, ly, res, nx, ny, inv_cov, wx, wy, kernel = self._geometry
-        num = K.deposit_step(self._S, self._rs, self._positive, *self._calendar(), self._sums, self._hole_S, g.hole_mask, positions, self._everyone,
-                             int(self._M + 0.5) // self.n_agents - 1,
+        num = K.deposit_step(self._S, self._rs, self._positive, *self._calendar(), self._sums, self._hole_S,
+                             g.hole_mask, positions, self._everyone, int(self._M + 0.5) // self.n_agents - 1,
                              lx, ly, res, nx, ny, inv_cov, wx, wy, kernel, self._M, self._M_last,
                              self._work, self._popped, self._sweep)
         if num != num:  # NaN: a non-finite position; nothing was deposited
@@ -172,7 +171,8 @@ class DensityLedger:
         if self._M > self._M_last:
             self._lift_bound()
         lx, ly, res, nx, ny, inv_cov, wx, wy, kernel = self._geometry
-        num = K.deposit_step(self._S, self._rs, self._positive, *self._calendar(), self._sums, self._hole_S, g.hole_mask, positions, active, self.k + 1,
+        num = K.deposit_step(self._S, self._rs, self._positive, *self._calendar(), self._sums, self._hole_S,
+                             g.hole_mask, positions, active, self.k + 1,
                              lx, ly, res, nx, ny, inv_cov, wx, wy, kernel, self._M, self._M_last,
                              self._work, self._popped, self._sweep)
         if num != num:
@@ -187,8 +187,9 @@ class DensityLedger:
         ``kernels.deposit_step`` and the same clamp of V_k as ``deposit``; it must then call
         ``deposited``. The loop must stop before M would pass ``M_last`` (``deposit`` lifts the bound there)."""
         g = self.grid
-        return DepositState(self._S, self._rs, self._positive, *self._calendar(), self._sums, self._hole_S, g.hole_mask, *self._geometry, self._M_last, self._work,
-                            self._popped, float(g.cell_area), g.hole_target, self._sweep)
+        return DepositState(self._S, self._rs, self._positive, *self._calendar(), self._sums, self._hole_S,
+                            g.hole_mask, *self._geometry, self._M_last, self._work, self._popped,
+                            float(g.cell_area), g.hole_target, self._sweep)
 
     def deposited(self, steps: int, V: float) -> None:
         """Record that a compiled loop deposited ``steps`` steps of all agents through ``deposit_state``
@@ -205,14 +206,14 @@ class DensityLedger:
         K.calendar_track_all(*self._calendar(), cells, self._S, self._rs)
 
     def _calendar(self) -> tuple:
-        """The thresholds' calendar, in the kernels' order (key, nxt, prv, slot, head, cal)."""
-        return self._key, self._nxt, self._prv, self._slot, self._head, self._cal
+        """The thresholds' calendar, in the kernels' order (key, nxt, slot, head, cal)."""
+        return self._key, self._nxt, self._slot, self._head, self._cal
 
     def copy(self) -> "DensityLedger":
         """An independent copy (for look-ahead); the grid is shared (it is read-only)."""
         new = object.__new__(DensityLedger)
         new.__dict__.update(self.__dict__)
-        for name in ("_S", "_positive", "_key", "_nxt", "_prv", "_slot", "_head", "_cal", "_sums", "_hole_S"):
+        for name in ("_S", "_positive", "_key", "_nxt", "_slot", "_head", "_cal", "_sums", "_hole_S"):
             setattr(new, name, getattr(self, name).copy())
         new._shared = new._shared_miss = None                # a copy's S is its own
         new.search, new._sweep = None, SWEEP_OFF             # a look-ahead predicts V, not the search

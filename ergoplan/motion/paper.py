@@ -165,7 +165,7 @@ def step_room(dep, M, n, hole, deficit_above):
 def team_deposit(dep, new, everyone, M_next, n):
     """``deposit_step`` of the team at ``new`` (N, 2) bringing the deposits to ``M_next``: V_{k+1} clamped to
     [0, 2] as ``DensityLedger.deposit``'s min(max(V, 0), 2), or NaN when nothing was deposited."""
-    num = deposit_step(dep.S, dep.rs, dep.positive, dep.key, dep.nxt, dep.prv, dep.slot, dep.head, dep.cal,
+    num = deposit_step(dep.S, dep.rs, dep.positive, dep.key, dep.nxt, dep.slot, dep.head, dep.cal,
                        dep.sums, dep.hole_S, dep.mask, new, everyone, int(M_next + 0.5) // n - 1,
                        dep.lx, dep.ly, dep.res, dep.nx, dep.ny, dep.inv_cov,
                        dep.wx, dep.wy, dep.kernel, M_next, dep.M_last, dep.work, dep.popped, dep.sweep)
