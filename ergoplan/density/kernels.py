@@ -76,22 +76,16 @@ def _cal_insert(key, nxt, slot, head, cal, c, value):
 
 @njit(cache=True, nogil=True)
 def _cal_spill_in(key, nxt, slot, head, cal):
-    """Move the spill's keys below cursor + R into the ring; the spill's least key anew."""
+    """Track the spill's cells again at their keys: those below cursor + R go into the ring, the rest back
+    into the spill, whose least key is found anew."""
     R = head.shape[0] - 1
-    cursor = cal[CAL_CURSOR]
     c = head[R]
     head[R] = -1
-    least = _NO_SPILL
+    cal[CAL_SPILL] = _NO_SPILL
     while c >= 0:
         after = nxt[c]
-        v = key[c]
-        if v < cursor + R:
-            _cal_link(nxt, slot, head, c, max(int(v), cursor) & (R - 1))
-        else:
-            _cal_link(nxt, slot, head, c, R)
-            least = min(least, int(min(v, 4e18)))
+        _cal_insert(key, nxt, slot, head, cal, c, key[c])
         c = after
-    cal[CAL_SPILL] = least
 
 
 @njit(cache=True, nogil=True)
@@ -114,10 +108,9 @@ def _cal_due(S, rs, positive, key, nxt, slot, head, cal, M, M_last, popped):
         while c >= 0:
             after = nxt[c]
             slot[c] = -1
-            if key[c] < M:
-                if not positive[c]:   # it left P in a deposit's window: nothing to take
-                    c = after
-                    continue
+            if key[c] >= M:   # bucket ⌊M⌋ itself: a key in [⌊M⌋, M) is due, the rest stays
+                _cal_link(nxt, slot, head, c, s)
+            elif positive[c]:   # (a cell that left P in a deposit's window is dropped: nothing to take)
                 threshold = S[c] / rs[c]
                 if threshold >= M:   # a stale lower bound: raise it (or drop it past the horizon)
                     if threshold < M_last:
@@ -125,8 +118,6 @@ def _cal_due(S, rs, positive, key, nxt, slot, head, cal, M, M_last, popped):
                 else:
                     popped[n_out] = c
                     n_out += 1
-            else:   # bucket ⌊M⌋ itself: a key in [⌊M⌋, M) is due, the rest stays
-                _cal_link(nxt, slot, head, c, s)
             c = after
         if cursor + 1 > M:
             break
@@ -270,8 +261,10 @@ def deposit_step(S, rs, positive, key, nxt, slot, head, cal, sums, hole_S, mask,
                     # bound and is corrected lazily when its bucket comes due
                     if slot[c] < 0 and s_new < M_last * r:
                         _cal_insert(key, nxt, slot, head, cal, c, s_new / r)
-                else:   # a cell leaving P stays tracked: dropped when its bucket comes due, or still
-                    positive[c] = False   # tracked, its key a lower bound, if it comes back first
+                else:
+                    # a cell leaving P stays tracked: dropped when its bucket comes due, or still
+                    # tracked, its key a lower bound, if it comes back first
+                    positive[c] = False
                     sn += s_new
                     rn += r
     # cells whose threshold S/ρ* has been passed by M move from P to N; applied in cell order so
