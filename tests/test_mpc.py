@@ -396,6 +396,65 @@ def test_the_best_step_is_tried_with_the_seed_or_at_every_solve(tiny_problem, mo
         assert x["mpc_guess_shifted"] >= x["mpc_solves"] - calls["seed"]
 
 
+def test_solve_every_other_step_flies_the_plan_open_loop_between(tiny_problem, monkeypatch):
+    """``solve_every=2``: a step without a solve is the last accepted solve's next control from where the
+    agents are (the plan's u, read off the solver's answer here), flown at most one step after each solve;
+    the counts add up; no step exceeds v_max; the default (1) solves at every step, as ``solve_every=1``."""
+    from ergoplan.motion.mpc.nlp import TeamNLP
+
+    plans, flown = [], []
+    real_solve, real_step = TeamNLP.solve, MPCMotion._step
+
+    def solve(self, *args, **kwargs):
+        out = real_solve(self, *args, **kwargs)
+        plans.append(self.decode(out[0])[0].copy())
+        return out
+
+    def step(self, ledger, positions, in_hole, target):
+        solves, walked = self.solves, self.open_loop_steps
+        new = real_step(self, ledger, positions, in_hole, target)
+        if self.open_loop_steps > walked:
+            assert self.solves == solves and flown_after[-1] == "solve"   # one open-loop step a solve
+            x0 = np.asarray(positions, float)
+            # the plan's next control, scaled back onto v_max where the solver overshot it (the guard)
+            u = np.clip(x0 + plans[-1][1], self.grid.lower, self.grid.upper) - x0
+            norm = np.linalg.norm(u, axis=1, keepdims=True)
+            u = np.where(norm > self.v_max, u * self.v_max / np.maximum(norm, 1e-300), u)
+            np.testing.assert_allclose(new, x0 + u, rtol=0, atol=1e-9 * self.v_max)
+            flown_after.append("open")
+        elif self.solves > solves:
+            flown_after.append("solve")
+        else:
+            flown_after.append("other")
+        flown.append(self.open_loop_steps - walked)
+        return new
+
+    flown_after = ["start"]
+    monkeypatch.setattr(TeamNLP, "solve", solve)
+    monkeypatch.setattr(MPCMotion, "_step", step)
+    problem = _with_mpc(tiny_problem, horizon=3)
+    trace = simulate(problem, schedule="greedy", motion="mpc", steps=150, agents=2, progress=False,
+                     motion_options={"solve_every": 2})
+    x = trace.extra
+    assert x["mpc_open_loop_steps"] == sum(flown) == flown_after.count("open") > 40
+    assert flown_after.count("solve") + x["mpc_open_loop_steps"] + flown_after.count("other") == 150
+    assert x["mpc_solves"] == flown_after.count("solve")
+    steps = np.linalg.norm(np.diff(trace.positions, axis=0), axis=2)
+    assert steps.max() <= problem.agents.v_max * (1 + 1e-12)
+    default = simulate(problem, schedule="greedy", motion="mpc", steps=60, agents=2, progress=False)
+    once = simulate(problem, schedule="greedy", motion="mpc", steps=60, agents=2, progress=False,
+                    motion_options={"solve_every": 1})
+    assert default.extra["mpc_open_loop_steps"] == 0 and np.array_equal(default.positions, once.positions)
+
+
+@pytest.mark.parametrize("every", [0, 4])
+def test_solve_every_outside_one_to_the_horizon_is_refused(tiny_problem, every):
+    problem = _with_mpc(tiny_problem, horizon=3)
+    with pytest.raises(ValueError, match="solve_every"):
+        simulate(problem, schedule="greedy", motion="mpc", steps=5, agents=2, progress=False,
+                 motion_options={"solve_every": every})
+
+
 def test_lookahead_counts_follow_the_holes_measured_absence(tiny_problem, monkeypatch):
     """The look-ahead values deposits at M_t, M_t + NT/2, M_t + NT with T the hole's last absence, read
     here independently off the trace's target switches."""

@@ -22,7 +22,9 @@ class MPCConfig:
     best_every_step: try the best single step (see ``MPCMotion._initial_guess``) at every solve; off, only
     where the shifted previous solution is not there or the seed is tried (the shifted plan deposits into
     surplus, or every ``seed_every`` steps); seed_every:
-    try the deficit seed at least every this many steps (0 = only when the plan needs it); shortcut: skip
+    try the deficit seed at least every this many solves (0 = only when the plan needs it); solve_every:
+    steps per solve — after an accepted solve the next ``solve_every − 1`` steps fly that plan's next
+    controls open loop (1, the default: a solve at every step; see ``MPCMotion._open_loop``); shortcut: skip
     the solver in far transit; lookahead: value deposits over their memory until the hole's next visit
     (see ``MPCMotion._counts``), not only at the horizon's counts. zone_slots: half-plane constraints
     per agent and stage against that many nearest convex pieces of the no-go zones (0 = none: a
@@ -44,6 +46,7 @@ class MPCConfig:
     polish: bool = False
     best_every_step: bool = True
     seed_every: int = 10
+    solve_every: int = 1
     shortcut: bool = True
     lookahead: bool = True
     zone_slots: int = 0
@@ -67,6 +70,8 @@ class MPCConfig:
             raise ValueError(f"warm_iter must be in [1, max_iter], got {self.warm_iter}")
         if self.seed_every < 0:
             raise ValueError(f"seed_every must be >= 0, got {self.seed_every}")
+        if not 1 <= self.solve_every <= self.horizon:
+            raise ValueError(f"solve_every must be in [1, horizon = {self.horizon}], got {self.solve_every}")
         if self.zone_slots < 0:
             raise ValueError(f"zone_slots must be >= 0, got {self.zone_slots}")
         if self.objective not in MPC_OBJECTIVES:

@@ -43,7 +43,8 @@ class MPCMotion:
     max_iter and on), best_every_step (default on; off, the best single step only where the seed is tried or
     there is no shifted plan: about half the time, Σ V +0.7 % for greedy + MPC, docs/mpc.md), trust_radius
     (grid units, default 2σ of Σ^R),
-    seed_every, shortcut (see MPCConfig); ``v_max`` (n_agents,): the agents' own speed limits (a split
+    seed_every, solve_every (default 1; 2: a solve every other step, the plan flown open loop between —
+    about a third less time, Σ V +0.8 % for greedy + MPC, docs/mpc.md), shortcut (see MPCConfig); ``v_max`` (n_agents,): the agents' own speed limits (a split
     group of a mixed team), default the first n_agents starts'.
     """
 
@@ -53,7 +54,7 @@ class MPCMotion:
     def __init__(self, problem, grid, n_agents: int, law: str = "combined", *, solver: str = "sqp",
                  max_iter: int | None = None, warm_iter: int | None = None, polish: bool | None = None,
                  best_every_step: bool = True, trust_radius: float | None = None, seed_every: int = 10,
-                 shortcut: bool = True, lookahead: bool = True, nlps: dict | None = None, v_max=None,
+                 solve_every: int = 1, shortcut: bool = True, lookahead: bool = True, nlps: dict | None = None, v_max=None,
                  hole_edge: bool = False):
         s = problem.mpc
         self.grid = grid
@@ -88,7 +89,7 @@ class MPCMotion:
                              trust_radius=2.0 * sigma if trust_radius is None else float(trust_radius),
                              seed_radius=s.window, solver=solver, max_iter=int(max_iter),
                              warm_iter=int(warm_iter), polish=bool(polish), best_every_step=bool(best_every_step),
-                             seed_every=int(seed_every), shortcut=bool(shortcut), lookahead=bool(lookahead),
+                             seed_every=int(seed_every), solve_every=int(solve_every), shortcut=bool(shortcut), lookahead=bool(lookahead),
                              objective=s.objective, **zone)
         self.fallback = PaperMotion(grid, self.v_max if self.v_maxes is None else self.v_maxes[:, 0], law)
         if self.cfg.objective == "pos":
@@ -116,6 +117,9 @@ class MPCMotion:
         self._nlp: TeamNLP | None = None
         self._nlps = nlps          # built TeamNLPs by team size, shared with motions of the same settings
         self._warm = None          # (w, lam_x, lam_g) of the last accepted solve
+        #: the last solve's plan while it is flown open loop (``_open_loop``): (u (H, N, 2), the stage
+        #: next, the target, the in-hole mask, the positions the last step left) or None
+        self._open = None
         self._warm_target = 0
         self._target = 0
         self._left: dict[int, int] = {}       # step at which the team last left each hole
@@ -133,6 +137,7 @@ class MPCMotion:
         self._n2_0 = 1.0 / (2.0 * math.pi * math.sqrt(np.linalg.det(2.0 * self.mass_cov)))
         self.guesses = [0, 0, 0]     # chosen initial guesses: shifted, best step, seed
         self.builds = self.solves = self.resolves = self.fallbacks = self.transit_steps = 0
+        self.open_loop_steps = 0              # steps flown on the last solve's plan (``solve_every`` > 1)
         self.clipped = 0
         self.zone_clips = 0                   # agent-steps in the hole that still end in or cross a zone
         self.fallback_steps: list[int] = []   # ledger step k of each fallback (its move is positions[k+1])
@@ -164,6 +169,10 @@ class MPCMotion:
             if target in self._left:
                 self._absence[target] = ledger.k - self._left[target]
             self._target = target
+        if self._open is not None:
+            new = self._open_loop(x0, in_hole, target)
+            if new is not None:
+                return new
         if self.cfg.shortcut and self._far_transit(x0, mean):
             self.transit_steps += 1
             self._warm = None
@@ -187,18 +196,39 @@ class MPCMotion:
         if good and violation <= _VIOLATION_TOL:
             self._warm, self._warm_target = (w, lam_x, lam_g), target
             u, _ = nlp.decode(w)
-            return self._guard(x0, x0 + u[0])
+            new = self._guard(x0, x0 + u[0])
+            if self.cfg.solve_every > 1:
+                self._open = (u, 1, target, np.array(in_hole, dtype=bool), new)
+            return new
         self.fallbacks += 1
         self.fallback_steps.append(ledger.k)
         self._warm = None
         return self._guard(x0, self.fallback.step(ledger, x0, in_hole, target))
+
+    def _open_loop(self, x0: np.ndarray, in_hole: np.ndarray, target: int) -> np.ndarray | None:
+        """The next step on the last solve's plan, open loop (``MPCConfig.solve_every``): x0 + its next
+        control, through the guard; the warm start shifted with it, so the next solve starts from the plan's
+        stage it has reached. None — solve now — once ``solve_every`` steps have flown since the solve, or
+        when the target, the agents in the hole or the warm start (gone after a walk back round a zone)
+        changed, or the agents are not where the last step left them."""
+        u, stage, planned_for, held, left = self._open
+        self._open = None
+        if (stage >= self.cfg.solve_every or target != planned_for or self._warm is None
+                or self._warm_target != target or not np.array_equal(held, np.asarray(in_hole, dtype=bool))
+                or not np.array_equal(x0, left)):
+            return None
+        new = self._guard(x0, x0 + u[stage])
+        self._warm = self._nlp.shift(*self._warm)
+        self.open_loop_steps += 1
+        self._open = (u, stage + 1, target, held, new)
+        return new
 
     def stats(self) -> dict:
         ms = np.array(self.solve_ms)   # no solve at all (a run of transit steps only): null in summary.json
         out = {"mpc_solve_ms_median": float(np.median(ms)) if ms.size else None,
                "mpc_solve_ms_p95": float(np.percentile(ms, 95)) if ms.size else None,
                "mpc_fallbacks": self.fallbacks, "mpc_builds": self.builds, "mpc_solves": self.solves,
-               "mpc_resolves": self.resolves,
+               "mpc_resolves": self.resolves, "mpc_open_loop_steps": self.open_loop_steps,
                "mpc_transit_steps": self.transit_steps, "mpc_guess_shifted": self.guesses[0],
                "mpc_guess_best_step": self.guesses[1], "mpc_guess_seed": self.guesses[2],
                "mpc_clipped": self.clipped, "mpc_horizon": self.cfg.horizon, "mpc_solver": self.cfg.solver,

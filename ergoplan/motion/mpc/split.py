@@ -23,7 +23,7 @@ from ...density.ledger import KernelView
 from .motion import MPCMotion
 
 #: the counters of one group's MPCMotion that ``stats`` sums over the groups
-_COUNTS = ("fallbacks", "builds", "solves", "resolves", "transit_steps", "clipped", "zone_clips", "leash_walks",
+_COUNTS = ("fallbacks", "builds", "solves", "resolves", "open_loop_steps", "transit_steps", "clipped", "zone_clips", "leash_walks",
            "leash_steps")
 
 
