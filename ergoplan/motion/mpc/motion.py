@@ -44,8 +44,9 @@ class MPCMotion:
     there is no shifted plan: about half the time, Σ V +0.7 % for greedy + MPC, docs/mpc.md), trust_radius
     (grid units, default 2σ of Σ^R),
     seed_every, solve_every (default 1; 2: a solve every other step, the plan flown open loop between —
-    about a third less time, Σ V +0.8 % for greedy + MPC, docs/mpc.md), shortcut (see MPCConfig); ``v_max`` (n_agents,): the agents' own speed limits (a split
-    group of a mixed team), default the first n_agents starts'.
+    about 40 % less time, Σ V +0.5 % for greedy + MPC, docs/mpc.md), shortcut (see MPCConfig); ``v_max``
+    (n_agents,): the agents' own speed limits (a split group of a mixed team), default the first n_agents
+    starts'.
     """
 
     name = "mpc"
@@ -54,8 +55,8 @@ class MPCMotion:
     def __init__(self, problem, grid, n_agents: int, law: str = "combined", *, solver: str = "sqp",
                  max_iter: int | None = None, warm_iter: int | None = None, polish: bool | None = None,
                  best_every_step: bool = True, trust_radius: float | None = None, seed_every: int = 10,
-                 solve_every: int = 1, shortcut: bool = True, lookahead: bool = True, nlps: dict | None = None, v_max=None,
-                 hole_edge: bool = False):
+                 solve_every: int = 1, shortcut: bool = True, lookahead: bool = True, nlps: dict | None = None,
+                 v_max=None, hole_edge: bool = False):
         s = problem.mpc
         self.grid = grid
         self.N = int(n_agents)
@@ -89,8 +90,8 @@ class MPCMotion:
                              trust_radius=2.0 * sigma if trust_radius is None else float(trust_radius),
                              seed_radius=s.window, solver=solver, max_iter=int(max_iter),
                              warm_iter=int(warm_iter), polish=bool(polish), best_every_step=bool(best_every_step),
-                             seed_every=int(seed_every), solve_every=int(solve_every), shortcut=bool(shortcut), lookahead=bool(lookahead),
-                             objective=s.objective, **zone)
+                             seed_every=int(seed_every), solve_every=int(solve_every), shortcut=bool(shortcut),
+                             lookahead=bool(lookahead), objective=s.objective, **zone)
         self.fallback = PaperMotion(grid, self.v_max if self.v_maxes is None else self.v_maxes[:, 0], law)
         if self.cfg.objective == "pos":
             # one full-speed sweep's area, W·v_max (the first start's W and the team's v_max: like the

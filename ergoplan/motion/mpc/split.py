@@ -23,8 +23,8 @@ from ...density.ledger import KernelView
 from .motion import MPCMotion
 
 #: the counters of one group's MPCMotion that ``stats`` sums over the groups
-_COUNTS = ("fallbacks", "builds", "solves", "resolves", "open_loop_steps", "transit_steps", "clipped", "zone_clips", "leash_walks",
-           "leash_steps")
+_COUNTS = ("fallbacks", "builds", "solves", "resolves", "open_loop_steps", "transit_steps", "clipped", "zone_clips",
+           "leash_walks", "leash_steps")
 
 
 class SplitMPCMotion:
