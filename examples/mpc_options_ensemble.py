@@ -1,0 +1,83 @@
+"""Paired ensemble of MPC options: the same start sets run with the default MPC and with given
+``motion_options`` (``MPCMotion``'s: ``solve_every``, ``best_every_step``, …), per method the paired ratio
+of V_integral (option / default) with its bootstrap interval, the Wilcoxon p and the runs' summed wall time.
+
+    .venv/bin/python examples/mpc_options_ensemble.py [--problem problems/paper_4holes.toml] [--steps 3000]
+        [--sets 20] [--methods greedy-mpc,planned-theorem1-mpc] [--workers 2] --option solve_every=2
+        [--option best_every_step=False ...]
+
+The start sets are the ensemble's (``compare.draw_ensemble``: the problem's [ensemble] table and run.seed),
+so ``ergoplan compare … --ensemble M`` draws the same ones. Each run is one forked process's job, two at a
+time by default. Printed: one line per method (docs/results.md, "Issue 33: a solve every other step").
+"""
+from __future__ import annotations
+
+import argparse
+import ast
+import multiprocessing
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from ergoplan.compare import draw_ensemble, method_specs, with_starts  # noqa: E402
+from ergoplan.ensemble import paired_ratio  # noqa: E402
+from ergoplan.problem import load_problem  # noqa: E402
+from ergoplan.sim import run  # noqa: E402
+
+_JOB: dict = {}   # the forked workers' problem, start sets, specs and the two option sets
+
+
+def _option(text: str) -> tuple[str, object]:
+    key, sep, value = text.partition("=")
+    if not sep or not key:
+        raise argparse.ArgumentTypeError(f"expected key=value, got {text!r}")
+    try:
+        return key, ast.literal_eval(value)
+    except (ValueError, SyntaxError):
+        raise argparse.ArgumentTypeError(f"{key}: expected a Python literal, got {value!r}") from None
+
+
+def _run(job: tuple[int, int, int]) -> tuple[int, int, int, float, float]:
+    variant, index, method = job
+    t0 = time.perf_counter()
+    trace = run(with_starts(_JOB["problem"], _JOB["sets"][index]), _JOB["specs"][method],
+                motion_options=_JOB["options"][variant])
+    return variant, index, method, float(trace.V.sum()), time.perf_counter() - t0
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--problem", default=str(ROOT / "problems" / "paper_4holes.toml"))
+    ap.add_argument("--steps", type=int, default=3000)
+    ap.add_argument("--sets", type=int, default=20)
+    ap.add_argument("--methods", default="greedy-mpc,planned-theorem1-mpc")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--option", type=_option, action="append", required=True, metavar="KEY=VALUE",
+                    help="an MPCMotion option of the second arm (repeatable)")
+    args = ap.parse_args(argv)
+    problem = load_problem(args.problem)
+    sets = draw_ensemble(problem, args.sets)
+    known = method_specs()
+    specs = [known[name].with_team(sets.shape[1], args.steps) for name in args.methods.split(",")]
+    _JOB.update(problem=problem, sets=sets, specs=specs, options=({}, dict(args.option)))
+    jobs = [(v, i, m) for i in range(len(sets)) for m in range(len(specs)) for v in (0, 1)]
+    with multiprocessing.get_context("fork").Pool(args.workers) as pool:
+        results = {(v, i, m): (V, wall) for v, i, m, V, wall in pool.map(_run, jobs, chunksize=1)}
+    print(f"{args.problem}: K = {args.steps}, {len(sets)} start sets, option {dict(args.option)} against the default")
+    for m, spec in enumerate(specs):
+        before = np.array([results[(0, i, m)][0] for i in range(len(sets))])
+        after = np.array([results[(1, i, m)][0] for i in range(len(sets))])
+        wall = [sum(results[(v, i, m)][1] for i in range(len(sets))) for v in (0, 1)]
+        r = paired_ratio(after, before, baseline="default")
+        print(f"  {spec.method}: Σ V mean {before.mean():,.1f} -> {after.mean():,.1f}; ratio {r['mean']:.4f} "
+              f"[{r['ci_low']:.4f}, {r['ci_high']:.4f}] ({r['ci_method']}); lower on {r['n_beats']} of {len(sets)}; "
+              f"Wilcoxon p {r['wilcoxon_p']:.2g}; the runs' wall {wall[0]:.0f} -> {wall[1]:.0f} s")
+
+
+if __name__ == "__main__":
+    main()
