@@ -118,8 +118,8 @@ class MPCMotion:
         self._nlp: TeamNLP | None = None
         self._nlps = nlps          # built TeamNLPs by team size, shared with motions of the same settings
         self._warm = None          # (w, lam_x, lam_g) of the last accepted solve
-        #: the last solve's plan while it is flown open loop (``_open_loop``): (u (H, N, 2), the stage
-        #: next, the target, the in-hole mask, the positions the last step left) or None
+        #: the last solve's plan while it is flown open loop (``_open_loop``; its target is ``_warm_target``):
+        #: (u (H, N, 2), the stage next, the in-hole mask, the positions the last step left) or None
         self._open = None
         self._warm_target = 0
         self._target = 0
@@ -199,7 +199,7 @@ class MPCMotion:
             u, _ = nlp.decode(w)
             new = self._guard(x0, x0 + u[0])
             if self.cfg.solve_every > 1:
-                self._open = (u, 1, target, np.array(in_hole, dtype=bool), new)
+                self._open = (u, 1, np.array(in_hole, dtype=bool), new)
             return new
         self.fallbacks += 1
         self.fallback_steps.append(ledger.k)
@@ -212,16 +212,16 @@ class MPCMotion:
         stage it has reached. None — solve now — once ``solve_every`` steps have flown since the solve, or
         when the target, the agents in the hole or the warm start (gone after a walk back round a zone)
         changed, or the agents are not where the last step left them."""
-        u, stage, planned_for, held, left = self._open
+        u, stage, held, left = self._open
         self._open = None
-        if (stage >= self.cfg.solve_every or target != planned_for or self._warm is None
-                or self._warm_target != target or not np.array_equal(held, np.asarray(in_hole, dtype=bool))
-                or not np.array_equal(x0, left)):
+        # the plan's target is the warm start's: both are set by the accepted solve that set ``_open``
+        if (stage >= self.cfg.solve_every or self._warm is None or self._warm_target != target
+                or not np.array_equal(held, np.asarray(in_hole, dtype=bool)) or not np.array_equal(x0, left)):
             return None
         new = self._guard(x0, x0 + u[stage])
         self._warm = self._nlp.shift(*self._warm)
         self.open_loop_steps += 1
-        self._open = (u, stage + 1, target, held, new)
+        self._open = (u, stage + 1, held, new)
         return new
 
     def stats(self) -> dict:
