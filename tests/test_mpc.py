@@ -15,7 +15,7 @@ from ergoplan.motion.mpc import nlp as team_nlp
 from ergoplan.motion.mpc.cost import LocalModels, classify, cost_window, deposit_peak
 from ergoplan.problem import parse_problem
 from ergoplan.sim import simulate
-from conftest import ONE_HOLE_TOML  # noqa: E402
+from conftest import ONE_HOLE_TOML, TINY_TOML  # noqa: E402
 
 ONE_HOLE = ONE_HOLE_TOML
 
@@ -453,6 +453,40 @@ def test_solve_every_outside_one_to_the_horizon_is_refused(tiny_problem, every):
     with pytest.raises(ValueError, match="solve_every"):
         simulate(problem, schedule="greedy", motion="mpc", steps=5, agents=2, progress=False,
                  motion_options={"solve_every": every})
+
+
+def test_the_planned_whole_team_solves_every_other_step_where_that_was_measured(tiny_problem):
+    """The loop's MPC settings (``sim.loop.PLANNED_WHOLE_TEAM_MPC``, measured on paired start sets): the planned
+    schedule's whole team on a mixture without zones or sorties, with the ergodic objective, solves every other
+    step and tries the best step only with the seed; an option given is kept. Greedy, the planned split, the
+    POS objective, a horizon of 1 and a problem with a no-go zone keep the MPC's own defaults. A run's
+    summary says which it flew, and the steps it flew open loop are there."""
+    from ergoplan.sim.loop import PLANNED_WHOLE_TEAM_MPC, make_schedule, motion_options_for
+
+    assert PLANNED_WHOLE_TEAM_MPC == {"solve_every": 2, "best_every_step": False}
+    grid = Grid.from_problem(tiny_problem)
+
+    def options(problem, name="planned", split=False, given=None):
+        sched = make_schedule(name, problem, Grid.from_problem(problem), 2, 100, split=split)
+        return motion_options_for("mpc", sched, problem, given)
+
+    assert options(tiny_problem) == {"solve_every": 2, "best_every_step": False}
+    assert options(tiny_problem, given={"solve_every": 1}) == {"solve_every": 1, "best_every_step": False}
+    planned = make_schedule("planned", tiny_problem, grid, 2, 100)
+    assert motion_options_for("paper", planned, tiny_problem) == {}
+    assert options(tiny_problem, "greedy") == {}
+    assert options(tiny_problem, split=True) == {}
+    assert options(_with_mpc(tiny_problem, objective="pos")) == {}
+    assert options(_with_mpc(tiny_problem, horizon=1)) == {}
+    walled = parse_problem(TINY_TOML.replace("[agents]", "[[nogo]]\npoints = [[28.0, 0.0], [32.0, 0.0], "
+                                                          "[32.0, 12.0], [28.0, 12.0]]\n[agents]"), "walled.toml")
+    assert walled.nogo and options(walled) == {}
+
+    problem = _with_mpc(tiny_problem, horizon=3)
+    fast = simulate(problem, schedule="planned", motion="mpc", steps=120, agents=2, progress=False).extra
+    own = simulate(problem, schedule="greedy", motion="mpc", steps=120, agents=2, progress=False).extra
+    assert (fast["mpc_solve_every"], fast["mpc_best_every_step"]) == (2, False) and fast["mpc_open_loop_steps"] > 0
+    assert (own["mpc_solve_every"], own["mpc_best_every_step"]) == (1, True) and own["mpc_open_loop_steps"] == 0
 
 
 def test_lookahead_counts_follow_the_holes_measured_absence(tiny_problem, monkeypatch):

@@ -76,13 +76,31 @@ def schedule_options_for(schedule: str, motion: str, split: bool, problem: Probl
     return out
 
 
+#: The MPC's settings under the planned schedule's whole team on a mixture without zones or sorties: a
+#: solve every other step, the plan flown open loop between, and the best single step only where the seed
+#: is tried. Measured on paired start sets of the paper scenario (docs/mpc.md): Σ V no worse — theorem1
+#: 1.0000 × [0.9945, 1.0060] (K = 10,000, 30 sets), free 1.0000 × [0.9868, 1.0139] (K = 3,000, 20 sets) —
+#: in 0.40–0.46 of the time. Not under greedy (Σ V +2.5 %), the split (+2.3 %) or where nothing was measured.
+PLANNED_WHOLE_TEAM_MPC = {"solve_every": 2, "best_every_step": False}
+
+
 def motion_options_for(motion: str, sched, problem: Problem, options: dict | None = None) -> dict:
-    """The motion's options for a run of schedule ``sched``: ``options``, and for the MPC under a schedule
-    that sweeps Ω1 (the planned split on a map, no sorties) ``hole_edge`` — its agents keep to their
-    holes' cells, Ω1 being swept (``motion.mpc.motion``)."""
+    """The motion's options for a run of schedule ``sched``: ``options``, and for the MPC
+    - under a schedule that sweeps Ω1 (the planned split on a map, no sorties) ``hole_edge`` — its agents
+      keep to their holes' cells, Ω1 being swept (``motion.mpc.motion``);
+    - under the planned schedule's whole team, on a mixture (no raster map) without no-go zones or sorties,
+      with the ergodic objective and a horizon of at least 2, ``PLANNED_WHOLE_TEAM_MPC``.
+    An option given in ``options`` is kept as given."""
     out = dict(options or {})
-    if motion == "mpc" and getattr(sched, "sweeper", None) is not None and getattr(problem, "sorties", None) is None:
+    if motion != "mpc":
+        return out
+    if getattr(sched, "sweeper", None) is not None and getattr(problem, "sorties", None) is None:
         out.setdefault("hole_edge", True)
+    from ..schedule.planned import PlannedSchedule
+    if (isinstance(sched, PlannedSchedule) and problem.map is None and not problem.nogo and problem.sorties is None
+            and problem.mpc.objective == "ergodic" and problem.mpc.horizon >= 2):
+        for key, value in PLANNED_WHOLE_TEAM_MPC.items():
+            out.setdefault(key, value)
     return out
 
 

@@ -44,7 +44,8 @@ class MPCMotion:
     there is no shifted plan: about half the time, Σ V +0.7 % for greedy + MPC, docs/mpc.md), trust_radius
     (grid units, default 2σ of Σ^R),
     seed_every, solve_every (default 1; 2: a solve every other step, the plan flown open loop between —
-    about 40 % less time, Σ V +0.5 % for greedy + MPC, docs/mpc.md), shortcut (see MPCConfig); ``v_max``
+    about 40 % less time, Σ V +0.5 % for greedy + MPC, docs/mpc.md; the loop sets both for the planned
+    schedule's whole team, ``sim.loop.PLANNED_WHOLE_TEAM_MPC``), shortcut (see MPCConfig); ``v_max``
     (n_agents,): the agents' own speed limits (a split group of a mixed team), default the first n_agents
     starts'.
     """
@@ -233,7 +234,8 @@ class MPCMotion:
                "mpc_transit_steps": self.transit_steps, "mpc_guess_shifted": self.guesses[0],
                "mpc_guess_best_step": self.guesses[1], "mpc_guess_seed": self.guesses[2],
                "mpc_clipped": self.clipped, "mpc_horizon": self.cfg.horizon, "mpc_solver": self.cfg.solver,
-               "mpc_objective": self.cfg.objective,
+               "mpc_objective": self.cfg.objective, "mpc_solve_every": self.cfg.solve_every,
+               "mpc_best_every_step": self.cfg.best_every_step,
                "mpc_statuses": dict(self.statuses),
                # "compiled" or "loaded" (from the cache), or "interpreted: <why>"; None: no solve built
                "mpc_jit": None if self._nlp is None else self._nlp.jit}
