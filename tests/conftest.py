@@ -267,6 +267,15 @@ def assert_one_line_error(code: int, err: str, *needles: str, exit_code: int = 2
     return lines[0]
 
 
+def pytest_collection_modifyitems(config, items):
+    """The long cases (marked ``early``) first, the rest in collection order: pytest-xdist hands the tests
+    out in this order, so the workers do not end with one of them running a long case alone (measured:
+    docs/results.md, session 30). ``ERGOPLAN_TEST_NO_EARLY=1`` keeps the collection order, to measure it."""
+    if os.environ.get("ERGOPLAN_TEST_NO_EARLY"):
+        return
+    items.sort(key=lambda item: item.get_closest_marker("early") is None)
+
+
 def pytest_terminal_summary(terminalreporter):
     """Two lines for whoever compares machines (not a test: nothing here can fail the run): whether this
     CPU's numpy exp differs from the C library's (it does where numpy runs SVML, on AVX-512), and the paper

@@ -242,6 +242,7 @@ def test_a_long_unknown_key_is_cut_short(problem_file):
     assert len(line) < 400 and "…" in line
 
 
+@pytest.mark.early
 def test_a_scheduler_that_is_not_dask_is_refused_in_bounded_time(tmp_path, problem_file):
     import socket
     import threading
@@ -361,11 +362,13 @@ def _signal_case(tmp_path, case, sig, group=False):
     assert left == [] or (kind == "folder" and left == ["out"] and not any(out.iterdir())), left
 
 
+@pytest.mark.early
 @pytest.mark.parametrize("case", sorted(SIGNALLED))
 def test_sigterm_is_exit_130_and_leaves_nothing(case, tmp_path):
     _signal_case(tmp_path, case, signal.SIGTERM)
 
 
+@pytest.mark.early
 @pytest.mark.parametrize("case", ["compare", "report", "sweep"])
 def test_ctrl_c_to_the_process_group_is_exit_130_and_leaves_nothing(case, tmp_path):
     _signal_case(tmp_path, case, signal.SIGINT, group=True)

@@ -210,6 +210,7 @@ def test_a_failing_run_is_a_row_with_its_error_and_left_out(tmp_path, monkeypatc
     assert summarize_ensemble(rows, seed=0) == doc["summary"]
 
 
+@pytest.mark.early
 def test_report_ensemble_page(tmp_path):
     pypdf = pytest.importorskip("pypdf")
     from ergoplan.report import build_report

@@ -346,6 +346,7 @@ def test_sigint_exits_130_and_leaves_no_partial_output(signum, tmp_path):
     assert not out.exists() or not any(out.iterdir())
 
 
+@pytest.mark.early
 def test_a_command_started_under_nohup_ignores_the_hangup(tmp_path):
     """``nohup ergoplan run …`` ignores SIGHUP before ergoplan starts: the policy leaves it ignored, and
     the run ends as if nothing had come."""

@@ -94,6 +94,7 @@ print(json.dumps(out))
 """
 
 
+@pytest.mark.early
 def test_a_runs_numbers_do_not_read_numpys_transcendental_functions():
     """Another CPU's numpy rounds exp & co. differently in the last bit; the runs are chaotic in such bits
     (one ulp in ρ*'s exp moves the paper greedy V_integral by 2.4 %). With numpy's functions nudged by an

@@ -276,6 +276,7 @@ def test_too_fine_a_map_grid_is_refused_before_the_raster_is_read(tmp_path, caps
     assert code == 2 and "domain.resolution" in err and "reference.file" not in err, err
 
 
+@pytest.mark.early
 def test_every_run_of_a_map_report_stays_clear_of_the_zones(tmp_path):
     """The report on a map with a wall (every method it runs: greedy, planned, MPC, SMC, lawnmower, Fig. 4's teams):
     each run's trace, read back from the report's runs folder, has no step ending in or crossing a zone."""

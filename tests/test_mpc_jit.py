@@ -54,6 +54,7 @@ def runs(tmp_path_factory):
     return interpreted, compiled, loaded, libs, {p.name: p.stat().st_mtime_ns for p in cache.glob("*.so")}, tmp
 
 
+@pytest.mark.early
 def test_compiled_run_is_the_interpreted_run_bit_for_bit(runs):
     (how_i, solves, ref), (how_c, solves_c, got), *_ = runs
     assert how_i == "interpreted: ERGOPLAN_NO_JIT is set" and how_c == "compiled"

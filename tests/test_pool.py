@@ -59,6 +59,7 @@ CODE = textwrap.dedent("""
 """)
 
 
+@pytest.mark.early
 @pytest.mark.parametrize("blas_threads, workers", [("1", "2"), ("2", "1")])
 def test_look_ahead_on_forked_workers_with_other_threads_alive_does_not_hang(blas_threads, workers):
     """With one BLAS thread (as the executable runs) the look-ahead forks its 2 workers beside the other

@@ -91,6 +91,7 @@ def test_shell_blocks_parser():
     assert ergoplan_commands(text) == [[["run", "p.toml", "--out", "o"]], [["check", "q.toml"]]]
 
 
+@pytest.mark.early
 def test_readme_commands_exit_0(tmp_path):
     blocks = ergoplan_commands(README.read_text(encoding="utf-8"))
     assert sum(map(len, blocks)) >= 8, "the README's walk-throughs should hold their commands in ```sh blocks"

@@ -96,6 +96,7 @@ def test_the_team_model_runs_on_the_airborne_clock(monkeypatch):
         assert inp.horizon - inp.k0 <= air + 1e-9            # only airborne steps are planned
 
 
+@pytest.mark.early
 def test_a_return_resumes_the_near_heavy_hole_when_that_is_lower():
     import ergoplan.schedule.rollout as rollout
 
