@@ -79,8 +79,9 @@ def schedule_options_for(schedule: str, motion: str, split: bool, problem: Probl
 #: The MPC's settings under the planned schedule's whole team on a mixture without zones or sorties: a
 #: solve every other step, the plan flown open loop between, and the best single step only where the seed
 #: is tried. Measured on paired start sets of the paper scenario (docs/mpc.md): Σ V no worse — theorem1
-#: 1.0000 × [0.9945, 1.0060] (K = 10,000, 30 sets), free 1.0000 × [0.9868, 1.0139] (K = 3,000, 20 sets) —
-#: in 0.40–0.46 of the time. Not under greedy (Σ V +2.5 %), the split (+2.3 %) or where nothing was measured.
+#: 1.0000 × [0.9945, 1.0060] (N = 3, K = 10,000, 30 sets) and 1.0044 × [0.9919, 1.0174] (N = 5), free
+#: 1.0000 × [0.9868, 1.0139] (N = 3, K = 3,000, 20 sets) — in 0.40–0.47 of the time. Not under greedy (Σ V
+#: +2.5 %), the split (+2.3 %; either option alone +0.7 %) or where nothing was measured.
 PLANNED_WHOLE_TEAM_MPC = {"solve_every": 2, "best_every_step": False}
 
 
