@@ -1,8 +1,9 @@
 """Paired ensemble of MPC options: the same start sets run with MPCMotion's own defaults (a solve at every
-step, the best single step at every solve — also where the loop would choose otherwise, as it does for the
-planned schedule's whole team) and with given ``motion_options`` (``solve_every``, ``best_every_step``, …) over
-them; per method the paired ratio of V_integral (option / default) with its bootstrap interval, the Wilcoxon p
-and the runs' summed wall time.
+step, the best single step at every solve, one SQP iteration after a warm start — also where the loop would
+choose otherwise, as it does for the whole team of the planned schedule and of greedy) and with given
+``motion_options`` (``solve_every``, ``best_every_step``, ``warm_iter``, …) over them; per method the paired
+ratio of V_integral (option / default) with its bootstrap interval, the Wilcoxon p and the runs' summed wall
+time.
 
     .venv/bin/python examples/mpc_options_ensemble.py [--problem problems/paper_4holes.toml] [--steps 3000]
         [--sets 20] [--methods greedy-mpc,planned-theorem1-mpc] [--workers 2] --option solve_every=2
@@ -32,7 +33,7 @@ from ergoplan.ensemble import paired_ratio  # noqa: E402
 from ergoplan.problem import load_problem  # noqa: E402
 from ergoplan.motion.mpc.motion import MPCMotion  # noqa: E402
 from ergoplan.sim import run  # noqa: E402
-from ergoplan.sim.loop import PLANNED_WHOLE_TEAM_MPC  # noqa: E402
+from ergoplan.sim.loop import GREEDY_WHOLE_TEAM_MPC, PLANNED_WHOLE_TEAM_MPC  # noqa: E402
 
 _MOTION_DEFAULTS = {name: p.default for name, p in inspect.signature(MPCMotion).parameters.items()}
 
@@ -71,9 +72,9 @@ def main(argv=None) -> None:
     sets = draw_ensemble(problem, args.sets)
     known = method_specs()
     specs = [known[name].with_team(sets.shape[1], args.steps) for name in args.methods.split(",")]
-    # both arms name every option the loop may set for a schedule (``sim.loop.PLANNED_WHOLE_TEAM_MPC``): the
-    # first at MPCMotion's own defaults, the second with the given options over them
-    base = {key: _MOTION_DEFAULTS[key] for key in PLANNED_WHOLE_TEAM_MPC}
+    # both arms name every option the loop may set for a schedule (``sim.loop.PLANNED_WHOLE_TEAM_MPC``,
+    # ``GREEDY_WHOLE_TEAM_MPC``): the first at MPCMotion's own defaults, the second with the given options over them
+    base = {key: _MOTION_DEFAULTS[key] for key in {**PLANNED_WHOLE_TEAM_MPC, **GREEDY_WHOLE_TEAM_MPC}}
     _JOB.update(problem=problem, sets=sets, specs=specs, options=(base, {**base, **dict(args.option)}))
     jobs = [(v, i, m) for i in range(len(sets)) for m in range(len(specs)) for v in (0, 1)]
     with multiprocessing.get_context("fork").Pool(args.workers) as pool:

@@ -441,8 +441,9 @@ def test_solve_every_other_step_flies_the_plan_open_loop_between(tiny_problem, m
     assert x["mpc_solves"] == flown_after.count("solve")
     steps = np.linalg.norm(np.diff(trace.positions, axis=0), axis=2)
     assert steps.max() <= problem.agents.v_max * (1 + 1e-12)
-    default = simulate(problem, schedule="greedy", motion="mpc", steps=60, agents=2, progress=False)
-    once = simulate(problem, schedule="greedy", motion="mpc", steps=60, agents=2, progress=False,
+    # MPCMotion's own default, where the loop sets nothing (greedy's split): a solve at every step
+    default = simulate(problem, schedule="greedy", motion="mpc", split=True, steps=60, agents=2, progress=False)
+    once = simulate(problem, schedule="greedy", motion="mpc", split=True, steps=60, agents=2, progress=False,
                     motion_options={"solve_every": 1})
     assert default.extra["mpc_open_loop_steps"] == 0 and np.array_equal(default.positions, once.positions)
 
@@ -455,15 +456,18 @@ def test_solve_every_outside_one_to_the_horizon_is_refused(tiny_problem, every):
                  motion_options={"solve_every": every})
 
 
-def test_the_planned_whole_team_solves_every_other_step_where_that_was_measured(tiny_problem):
-    """The loop's MPC settings (``sim.loop.PLANNED_WHOLE_TEAM_MPC``, measured on paired start sets): the planned
-    schedule's whole team on a mixture without zones or sorties, with the ergodic objective, solves every other
-    step and tries the best step only with the seed; an option given is kept. Greedy, the planned split, the
-    POS objective, a horizon of 1 and a problem with a no-go zone keep the MPC's own defaults. A run's
-    summary says which it flew, and the steps it flew open loop are there."""
-    from ergoplan.sim.loop import PLANNED_WHOLE_TEAM_MPC, make_schedule, motion_options_for
+def test_the_whole_team_solves_every_other_step_where_that_was_measured(tiny_problem):
+    """The loop's MPC settings (``sim.loop.PLANNED_WHOLE_TEAM_MPC`` and ``GREEDY_WHOLE_TEAM_MPC``, measured on
+    paired start sets): on a mixture without zones or sorties, with the ergodic objective, the planned
+    schedule's whole team solves every other step and tries the best step only with the seed, greedy's solves
+    every other step with the SQP's full iterations from the warm start (not when the solver or its cap is
+    given); an option given is kept. The splits, the POS objective, a horizon of 1 and a problem with a no-go
+    zone keep the MPC's own defaults. A run's summary says which it flew, and the steps it flew open loop are
+    there."""
+    from ergoplan.sim.loop import GREEDY_WHOLE_TEAM_MPC, PLANNED_WHOLE_TEAM_MPC, make_schedule, motion_options_for
 
     assert PLANNED_WHOLE_TEAM_MPC == {"solve_every": 2, "best_every_step": False}
+    assert GREEDY_WHOLE_TEAM_MPC == {"solve_every": 2, "warm_iter": 3}
     grid = Grid.from_problem(tiny_problem)
 
     def options(problem, name="planned", split=False, given=None):
@@ -474,19 +478,26 @@ def test_the_planned_whole_team_solves_every_other_step_where_that_was_measured(
     assert options(tiny_problem, given={"solve_every": 1}) == {"solve_every": 1, "best_every_step": False}
     planned = make_schedule("planned", tiny_problem, grid, 2, 100)
     assert motion_options_for("paper", planned, tiny_problem) == {}
-    assert options(tiny_problem, "greedy") == {}
-    assert options(tiny_problem, split=True) == {}
-    assert options(_with_mpc(tiny_problem, objective="pos")) == {}
-    assert options(_with_mpc(tiny_problem, horizon=1)) == {}
+    assert options(tiny_problem, "greedy") == {"solve_every": 2, "warm_iter": 3}
+    assert options(tiny_problem, "greedy", given={"warm_iter": 1}) == {"solve_every": 2, "warm_iter": 1}
+    assert options(tiny_problem, "greedy", given={"max_iter": 5}) == {"solve_every": 2, "max_iter": 5}
+    assert options(tiny_problem, "greedy", given={"solver": "ipopt"}) == {"solve_every": 2, "solver": "ipopt"}
+    for name in ("planned", "greedy"):
+        assert options(tiny_problem, name, split=True) == {}
+        assert options(_with_mpc(tiny_problem, objective="pos"), name) == {}
+        assert options(_with_mpc(tiny_problem, horizon=1), name) == {}
     walled = parse_problem(TINY_TOML.replace("[agents]", "[[nogo]]\npoints = [[28.0, 0.0], [32.0, 0.0], "
                                                           "[32.0, 12.0], [28.0, 12.0]]\n[agents]"), "walled.toml")
-    assert walled.nogo and options(walled) == {}
+    assert walled.nogo and options(walled) == {} and options(walled, "greedy") == {}
 
     problem = _with_mpc(tiny_problem, horizon=3)
     fast = simulate(problem, schedule="planned", motion="mpc", steps=120, agents=2, progress=False).extra
-    own = simulate(problem, schedule="greedy", motion="mpc", steps=120, agents=2, progress=False).extra
-    assert (fast["mpc_solve_every"], fast["mpc_best_every_step"]) == (2, False) and fast["mpc_open_loop_steps"] > 0
-    assert (own["mpc_solve_every"], own["mpc_best_every_step"]) == (1, True) and own["mpc_open_loop_steps"] == 0
+    greedy = simulate(problem, schedule="greedy", motion="mpc", steps=120, agents=2, progress=False).extra
+    own = simulate(problem, schedule="greedy", motion="mpc", split=True, steps=120, agents=2, progress=False).extra
+    assert (fast["mpc_solve_every"], fast["mpc_best_every_step"], fast["mpc_warm_iter"]) == (2, False, 1) and fast["mpc_open_loop_steps"] > 0
+    assert (greedy["mpc_solve_every"], greedy["mpc_best_every_step"], greedy["mpc_warm_iter"]) == (2, True, 3)
+    assert greedy["mpc_open_loop_steps"] > 0
+    assert (own["mpc_solve_every"], own["mpc_best_every_step"], own["mpc_warm_iter"]) == (1, True, 1) and own["mpc_open_loop_steps"] == 0
 
 
 def test_lookahead_counts_follow_the_holes_measured_absence(tiny_problem, monkeypatch):
@@ -543,7 +554,8 @@ def test_velocity_limit_holds_on_every_step_of_a_trace(tiny_problem):
     assert s["max_step"] <= v_max
     for key in ("mpc_solve_ms_median", "mpc_solve_ms_p95", "mpc_fallbacks", "mpc_builds", "mpc_solves"):
         assert key in s
-    assert s["mpc_solves"] > 50 and s["mpc_fallbacks"] <= 0.05 * s["mpc_solves"]
+    # the paper's law flies at most 5 % of the steps the MPC drives (a solve, or its plan flown open loop)
+    assert s["mpc_solves"] > 50 and s["mpc_fallbacks"] <= 0.05 * (s["mpc_solves"] + s["mpc_open_loop_steps"])
     assert len(trace.visits) >= 2                     # both holes visited: targets changed mid-run
 
 

@@ -84,24 +84,44 @@ def schedule_options_for(schedule: str, motion: str, split: bool, problem: Probl
 #: +2.5 %), the split (+2.3 %; either option alone +0.7 %) or where nothing was measured.
 PLANNED_WHOLE_TEAM_MPC = {"solve_every": 2, "best_every_step": False}
 
+#: The MPC's settings under greedy's whole team, on the same problems: a solve every other step, each solve
+#: running the SQP's full iterations from its warm start (``warm_iter`` = the default ``max_iter``, 3). Paired
+#: start sets (docs/mpc.md): the paper scenario 1.0004 × [0.9995, 1.0012] (N = 3, K = 10,000, 30 sets) and
+#: 1.0011 × [0.9999, 1.0031] (K = 3,000, 20 sets), eight_holes 0.9953 × [0.9881, 1.0047], fig2_3holes
+#: 1.0011 × [0.9998, 1.0024], the suite's tiny problem at H = 4 1.0026 × [0.9989, 1.0071] (K = 160, 30 sets,
+#: fewer fallbacks a run: 5.0 against 7.0) — in 0.64–0.74 of the time. With ``best_every_step`` off as well
+#: Σ V was +2.5 %, with ``warm_iter`` 2 +0.2 % (outside 1): neither is taken.
+GREEDY_WHOLE_TEAM_MPC = {"solve_every": 2, "warm_iter": 3}
+
 
 def motion_options_for(motion: str, sched, problem: Problem, options: dict | None = None) -> dict:
     """The motion's options for a run of schedule ``sched``: ``options``, and for the MPC
     - under a schedule that sweeps Ω1 (the planned split on a map, no sorties) ``hole_edge`` — its agents
       keep to their holes' cells, Ω1 being swept (``motion.mpc.motion``);
-    - under the planned schedule's whole team, on a mixture (no raster map) without no-go zones or sorties,
-      with the ergodic objective and a horizon of at least 2, ``PLANNED_WHOLE_TEAM_MPC``.
+    - on a mixture (no raster map) without no-go zones or sorties, with the ergodic objective and a horizon
+      of at least 2: under the planned schedule's whole team ``PLANNED_WHOLE_TEAM_MPC``, under greedy's
+      ``GREEDY_WHOLE_TEAM_MPC`` (its ``warm_iter`` only for the SQP solver at its own ``max_iter``).
     An option given in ``options`` is kept as given."""
     out = dict(options or {})
     if motion != "mpc":
         return out
-    if getattr(sched, "sweeper", None) is not None and getattr(problem, "sorties", None) is None:
+    if getattr(sched, "sweeper", None) is not None and problem.sorties is None:
         out.setdefault("hole_edge", True)
-    from ..schedule.planned import PlannedSchedule
-    if (isinstance(sched, PlannedSchedule) and problem.map is None and not problem.nogo and problem.sorties is None
+    if not (problem.map is None and not problem.nogo and problem.sorties is None
             and problem.mpc.objective == "ergodic" and problem.mpc.horizon >= 2):
-        for key, value in PLANNED_WHOLE_TEAM_MPC.items():
-            out.setdefault(key, value)
+        return out
+    from ..schedule.greedy import GreedySchedule
+    from ..schedule.planned import PlannedSchedule
+    if isinstance(sched, PlannedSchedule):
+        preset = PLANNED_WHOLE_TEAM_MPC
+    elif isinstance(sched, GreedySchedule):
+        preset = dict(GREEDY_WHOLE_TEAM_MPC)
+        if "max_iter" in out or out.get("solver", "sqp") != "sqp":
+            del preset["warm_iter"]      # measured at the SQP's default cap only
+    else:
+        return out
+    for key, value in preset.items():
+        out.setdefault(key, value)
     return out
 
 

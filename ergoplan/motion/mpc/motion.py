@@ -235,7 +235,8 @@ class MPCMotion:
                "mpc_guess_best_step": self.guesses[1], "mpc_guess_seed": self.guesses[2],
                "mpc_clipped": self.clipped, "mpc_horizon": self.cfg.horizon, "mpc_solver": self.cfg.solver,
                "mpc_objective": self.cfg.objective, "mpc_solve_every": self.cfg.solve_every,
-               "mpc_best_every_step": self.cfg.best_every_step,
+               "mpc_best_every_step": self.cfg.best_every_step, "mpc_max_iter": self.cfg.max_iter,
+               "mpc_warm_iter": self.cfg.warm_iter,
                "mpc_statuses": dict(self.statuses),
                # "compiled" or "loaded" (from the cache), or "interpreted: <why>"; None: no solve built
                "mpc_jit": None if self._nlp is None else self._nlp.jit}
