@@ -44,8 +44,9 @@ class MPCMotion:
     there is no shifted plan: about half the time, Σ V +0.7 % for greedy + MPC, docs/mpc.md), trust_radius
     (grid units, default 2σ of Σ^R),
     seed_every, solve_every (default 1; 2: a solve every other step, the plan flown open loop between —
-    about 40 % less time, Σ V +0.5 % for greedy + MPC, docs/mpc.md; the loop sets both for the planned
-    schedule's whole team, ``sim.loop.PLANNED_WHOLE_TEAM_MPC``), shortcut (see MPCConfig); ``v_max``
+    about 40 % less time, Σ V +0.5 % for greedy + MPC, docs/mpc.md; on a mixture the loop sets both for the
+    planned schedule's whole team, ``sim.loop.PLANNED_WHOLE_TEAM_MPC``, and solve_every with warm_iter = 3 for
+    greedy's, ``GREEDY_WHOLE_TEAM_MPC``), shortcut (see MPCConfig); ``v_max``
     (n_agents,): the agents' own speed limits (a split group of a mixed team), default the first n_agents
     starts'.
     """
