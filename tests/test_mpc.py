@@ -494,10 +494,12 @@ def test_the_whole_team_solves_every_other_step_where_that_was_measured(tiny_pro
     fast = simulate(problem, schedule="planned", motion="mpc", steps=120, agents=2, progress=False).extra
     greedy = simulate(problem, schedule="greedy", motion="mpc", steps=120, agents=2, progress=False).extra
     own = simulate(problem, schedule="greedy", motion="mpc", split=True, steps=120, agents=2, progress=False).extra
-    assert (fast["mpc_solve_every"], fast["mpc_best_every_step"], fast["mpc_warm_iter"]) == (2, False, 1) and fast["mpc_open_loop_steps"] > 0
+    assert (fast["mpc_solve_every"], fast["mpc_best_every_step"], fast["mpc_warm_iter"]) == (2, False, 1)
+    assert fast["mpc_open_loop_steps"] > 0
     assert (greedy["mpc_solve_every"], greedy["mpc_best_every_step"], greedy["mpc_warm_iter"]) == (2, True, 3)
     assert greedy["mpc_open_loop_steps"] > 0
-    assert (own["mpc_solve_every"], own["mpc_best_every_step"], own["mpc_warm_iter"]) == (1, True, 1) and own["mpc_open_loop_steps"] == 0
+    assert (own["mpc_solve_every"], own["mpc_best_every_step"], own["mpc_warm_iter"]) == (1, True, 1)
+    assert own["mpc_open_loop_steps"] == 0
 
 
 def test_lookahead_counts_follow_the_holes_measured_absence(tiny_problem, monkeypatch):

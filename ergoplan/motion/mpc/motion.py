@@ -34,6 +34,8 @@ _ZONE_SLOTS = 2
 #: The POS objective's plateau: a planned stage finding less than this share of a fresh sweep at the
 #: peak density (c̃_pos above −this) calls for the seed, as a deposit into surplus does for the ergodic one.
 _POS_PLATEAU = 0.05
+#: the MPCConfig fields a run's summary reports (``MPCMotion.settings``; the split MPC: its first group's)
+_SETTINGS = ("horizon", "solver", "objective", "solve_every", "best_every_step", "max_iter", "warm_iter")
 
 
 class MPCMotion:
@@ -234,10 +236,7 @@ class MPCMotion:
                "mpc_resolves": self.resolves, "mpc_open_loop_steps": self.open_loop_steps,
                "mpc_transit_steps": self.transit_steps, "mpc_guess_shifted": self.guesses[0],
                "mpc_guess_best_step": self.guesses[1], "mpc_guess_seed": self.guesses[2],
-               "mpc_clipped": self.clipped, "mpc_horizon": self.cfg.horizon, "mpc_solver": self.cfg.solver,
-               "mpc_objective": self.cfg.objective, "mpc_solve_every": self.cfg.solve_every,
-               "mpc_best_every_step": self.cfg.best_every_step, "mpc_max_iter": self.cfg.max_iter,
-               "mpc_warm_iter": self.cfg.warm_iter,
+               "mpc_clipped": self.clipped, **self.settings(),
                "mpc_statuses": dict(self.statuses),
                # "compiled" or "loaded" (from the cache), or "interpreted: <why>"; None: no solve built
                "mpc_jit": None if self._nlp is None else self._nlp.jit}
@@ -245,6 +244,10 @@ class MPCMotion:
             out["mpc_zone_clips"] = self.zone_clips
             out["mpc_leash_walks"], out["mpc_leash_steps"] = self.leash_walks, self.leash_steps
         return out
+
+    def settings(self) -> dict:
+        """summary.json's ``mpc_<name>`` of each of the settings a run flew (``_SETTINGS``)."""
+        return {f"mpc_{name}": getattr(self.cfg, name) for name in _SETTINGS}
 
     @property
     def leash_walks(self) -> int:

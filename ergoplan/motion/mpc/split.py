@@ -115,10 +115,7 @@ class SplitMPCMotion:
             for k, v in p["statuses"].items():
                 statuses[k] = statuses.get(k, 0) + v
         out["mpc_statuses"] = statuses
-        out["mpc_horizon"], out["mpc_solver"] = parts[0]["horizon"], parts[0]["solver"]
-        out["mpc_objective"] = parts[0]["objective"]
-        out["mpc_solve_every"], out["mpc_best_every_step"] = parts[0]["solve_every"], parts[0]["best_every_step"]
-        out["mpc_max_iter"], out["mpc_warm_iter"] = parts[0]["max_iter"], parts[0]["warm_iter"]
+        out.update(parts[0]["settings"])
         # the interpreter's reason if any group's NLP ran interpreted, else how the first built one ran
         jits = [p["jit"] for p in parts if p["jit"] is not None]
         out["mpc_jit"] = next((j for j in jits if j.startswith("interpreted")), jits[0] if jits else None)
@@ -128,9 +125,7 @@ class SplitMPCMotion:
 def _figures(m: MPCMotion) -> dict:
     """One group's MPC figures, as plain values (they travel from a worker)."""
     return {**{name: getattr(m, name) for name in _COUNTS}, "solve_ms": list(m.solve_ms),
-            "statuses": dict(m.statuses), "horizon": m.cfg.horizon, "solver": m.cfg.solver,
-            "objective": m.cfg.objective, "solve_every": m.cfg.solve_every, "best_every_step": m.cfg.best_every_step,
-            "max_iter": m.cfg.max_iter, "warm_iter": m.cfg.warm_iter,
+            "statuses": dict(m.statuses), "settings": m.settings(),
             "jit": None if m._nlp is None else m._nlp.jit}
 
 
