@@ -1,4 +1,4 @@
-"""The MPC's deficit seed values its lattice's cells on demand (``motion.mpc.motion._SeedValues``): the cells
+"""The MPC's deficit seed values its lattice's cells on demand (``motion.mpc.cost.seed_plan``): the cells
 no agent reaches within the horizon score by their distance alone unless useless, so they are valued only
 when no cell of known score beats them; those within reach are valued only while their bound (the models'
 floor of c̃) could beat a valued one. The choice must be the one of valuing every cell — here against the
@@ -58,14 +58,6 @@ def test_the_seed_valued_on_demand_is_the_eager_seed(problem):
     rng = np.random.default_rng(3)
     grid = Grid.from_problem(problem)
     motion = MPCMotion(problem, grid, 2)
-    valued: list[int] = []
-    at_cells = motion.models.at_cells
-
-    def counting(ledger, cells, *a):
-        valued.append(len(cells))
-        return at_cells(ledger, cells, *a)
-
-    motion.models.at_cells = counting
     saved = fell_back = bounded = 0
     for trial in range(16):
         ledger = DensityLedger(grid, 2, max_steps=4000)
@@ -91,25 +83,28 @@ def test_the_seed_valued_on_demand_is_the_eager_seed(problem):
             ledger.deposit(p)
         in_hole = np.array([True, trial % 3 != 0])
         counts, weights = motion._counts(ledger, target)
-        valued.clear()
+        before = motion.seed_valued.copy()
         u, x = motion._seed(ledger, x0, in_hole, target, counts[0], weights)
         cells, pts = motion._seed_points(target)
-        lazy, n_cells = list(valued), len(cells)
-        assert sum(lazy) <= n_cells   # no cell valued twice
-        saved += sum(lazy) < n_cells
+        valued, rounds = motion.seed_valued - before      # cells valued, valuations made
+        n_cells = len(cells)
+        assert valued <= n_cells   # no cell valued twice
+        saved += valued < n_cells
         reached = (np.stack([np.ceil(np.linalg.norm(pts - p, axis=1) / motion.v_max - 1e-9) for p in x0])
                    < motion.cfg.horizon).any(axis=0)
-        bounded += sum(lazy) < int(reached.sum())   # cells within reach left unvalued: the floor's bound
-        fell_back += len(lazy) > 1
+        bounded += valued < int(reached.sum())   # cells within reach left unvalued: the floor's bound
+        fell_back += rounds > 1
         u0, x_0 = _eager_seed(motion, ledger, x0, in_hole, target, counts[0], weights)
         assert np.array_equal(x, x_0) and np.array_equal(u, u0), trial
     assert saved >= 4 and fell_back >= 2 and bounded >= 4   # every path taken
 
 
 def test_cells_valued_late_get_the_earlier_stays_overlaps_in_order(problem):
-    """``_SeedValues``: cells valued after agents' stays hold base c̃ + the stays' overlap terms added in the
-    order the stays came — the very numbers of valuing every cell first (bit for bit), and W untouched."""
-    from ergoplan.motion.mpc.motion import _SeedValues
+    """``seed_value_at`` and ``seed_stay``: cells valued after agents' stays hold base c̃ + the stays' overlap
+    terms added in the order the stays came, and W untouched — against the models' ``at_cells`` and numpy's
+    einsum over the same rows (those valued together: numpy sums dᵀA d pairwise on one or two rows, one
+    term after another on more, and ``overlap_quad`` follows it), bit for bit."""
+    from ergoplan.motion.mpc.cost import seed_stay, seed_value_at
 
     rng = np.random.default_rng(5)
     grid = Grid.from_problem(problem)
@@ -118,22 +113,48 @@ def test_cells_valued_late_get_the_earlier_stays_overlaps_in_order(problem):
     for p in np.clip(grid.means[0] + rng.normal(0.0, 5.0, size=(300, 2, 2)), 0.5, 79.5):
         ledger.deposit(p)
     counts, weights = motion._counts(ledger, 1)
+    Ms, w = motion.models._counts(ledger, counts[0], weights, 1)
     cells, pts = motion._seed_points(1)
-    first = rng.uniform(size=len(cells)) < 0.3
-    values = _SeedValues(motion, ledger, cells, pts, counts[0], weights, first)
-    stays = [(pts[7], 4, float(values.W[7])), (pts[20], 2, 0.37)]
-    values.stay(*stays[0])
-    values.value(rng.uniform(size=len(cells)) < 0.5)
-    values.stay(*stays[1])
-    values.value(np.ones(len(cells), dtype=bool))
-    maps = motion.models.at_cells(ledger, cells, counts[0], weights)
-    per_step, W = maps[:, 0].copy(), maps[:, 1]
-    for tgt, stay, Wi in stays:
-        dd = pts - tgt
+    P = len(cells)
+    base = motion.models.at_cells(ledger, cells, counts[0], weights)
+    per_step, W, known = np.zeros(P), np.zeros(P), np.zeros(P, dtype=bool)
+    stays = np.zeros((2, 4))
+    g, m = grid, motion.models
+    view = ledger.kernel_view()
+
+    def value(idx, n_stays):
+        idx = np.ascontiguousarray(idx, dtype=np.int64)
+        seed_value_at(idx, len(idx), cells, pts, per_step, W, known, stays, n_stays, motion._n2_inv, motion._n2_0,
+                      False, view.S, view.rho_star, Ms[0], w, m.f_max, g.shape[1], g.shape[0], g.window[0],
+                      g.window[1], m.kernel_c, m.kernel_w, g.cell_area)
+
+    def overlap(rows, tgt, stay, Wi):
+        dd = pts[rows] - tgt
         q = np.einsum("pi,ij,pj->p", dd, motion._n2_inv, dd)
-        per_step += stay * motion._n2_0 * libm.exp(-0.5 * q) * (W + Wi)
-    assert values.known.all()
-    assert np.array_equal(values.per_step, per_step) and np.array_equal(values.W, W)
+        return stay * motion._n2_0 * libm.exp(-0.5 * q) * (base[rows, 1] + Wi)
+
+    order = rng.permutation(P)
+    first, single, pair, rest = order[:40], order[40:41], order[41:43], order[43:]
+    value(first, 0)
+    stays[0] = (*pts[7], 4, base[7, 1])
+    seed_stay(pts[7, 0], pts[7, 1], 4.0, base[7, 1], pts, per_step, W, known, motion._n2_inv, motion._n2_0)
+    value(single, 1)   # one row, then two: numpy's pairwise sums
+    value(pair, 1)
+    stays[1] = (*pts[20], 2, 0.37)
+    seed_stay(pts[20, 0], pts[20, 1], 2.0, 0.37, pts, per_step, W, known, motion._n2_inv, motion._n2_0)
+    value(rest, 2)
+    expect = base[:, 0].copy()
+    expect[first] += overlap(first, pts[7], 4, base[7, 1])   # valued first: the stay on all valued rows
+    for rows in (single, pair, rest):                        # valued after it: with the rows valued together
+        expect[rows] += overlap(rows, pts[7], 4, base[7, 1])
+    held = np.concatenate([first, single, pair])
+    kept = np.zeros(P, dtype=bool)
+    kept[held] = True
+    rows = np.flatnonzero(kept)
+    expect[rows] += overlap(rows, pts[20], 2, 0.37)           # the second stay: on every row valued by then
+    expect[rest] += overlap(rest, pts[20], 2, 0.37)
+    assert known.all()
+    assert np.array_equal(W, base[:, 1]) and np.array_equal(per_step, expect)
 
 
 @pytest.mark.parametrize("objective", ["ergodic", "pos"])
@@ -161,3 +182,61 @@ def test_the_floor_bounds_every_cells_value_from_below(problem, objective):
             ledger.deposit(q)
     if objective == "ergodic":
         assert min(least) <= 0.99 * floor   # the first burst's empty ledger: a deposit wholly on deficit
+
+
+def _best_step_oracle(motion, ledger, x0, in_hole, target, counts, weights):
+    """The best single step's choice of the agents in the hole, written with numpy (as it was interpreted):
+    each agent in turn, its position and disc cells scored by c̃ (× ‖u‖²/v_max² under POS) plus the overlap
+    N(d; 0, 2Σ^R)(W + W_p) with each earlier agent's choice, the first least taken."""
+    first = motion._straight(x0, motion.grid.means[target - 1])
+    inside = np.flatnonzero(in_hole)
+    here = motion.models(ledger, x0[inside], np.broadcast_to(counts, (len(inside), len(counts))), weights)
+    count, pts, vals = motion.models.on_discs(ledger, x0[inside], motion._disc, motion.v_max, counts, weights)
+    chosen = []
+    for r, j in enumerate(inside):
+        m = count[r]
+        P = np.concatenate([x0[j][None], pts[r, :m]])
+        score = np.concatenate([[here[r, 0]], vals[r, :m, 0]])
+        W = np.concatenate([[here[r, 6]], vals[r, :m, 1]])
+        if motion.cfg.objective == "pos":
+            score *= ((P - x0[j]) ** 2).sum(axis=1) / motion.v_max ** 2
+        for p, Wp in chosen:
+            dd = P - p
+            score += motion._n2_0 * libm.exp(-0.5 * np.einsum("pi,ij,pj->p", dd, motion._n2_inv, dd)) * (W + Wp)
+        i = int(np.argmin(score))
+        first[j] = P[i]
+        chosen.append((P[i], W[i]))
+    return first
+
+
+@pytest.mark.parametrize("objective", ["ergodic", "pos"])
+@pytest.mark.parametrize("v_max", [0.6, 3.0])
+def test_the_compiled_best_step_is_numpys(problem, objective, v_max):
+    """``cost.best_steps`` (the best single step's choice, compiled) against the numpy loop it replaced, bit for
+    bit: three agents in and round the hole on ledgers of growing deposits, discs of one or two cells
+    (v_max 0.6: numpy's pairwise sums) and of dozens."""
+    import dataclasses
+
+    rng = np.random.default_rng(17)
+    p = dataclasses.replace(problem, mpc=dataclasses.replace(problem.mpc, objective=objective),
+                            agents=dataclasses.replace(problem.agents, v_max=v_max))
+    grid = Grid.from_problem(p)
+    motion = MPCMotion(p, grid, 3)
+    ledger = DensityLedger(grid, 3, max_steps=4000)
+    few = 0
+    for trial in range(12):
+        target = 1 + trial % grid.n_holes
+        mean = grid.means[target - 1]
+        for q in np.clip(mean + rng.normal(0.0, 4.0, size=(60, 3, 2)), 0.5, 79.5):
+            ledger.deposit(q)
+        x0 = np.clip(mean + rng.normal(0.0, 3.0, size=(3, 2)), 0.3, 79.7)
+        if trial % 4 == 3:
+            x0[1] = x0[0]                 # two agents on one point: their overlap at its largest
+        in_hole = np.array([True, trial % 3 != 1, True])
+        counts, weights = motion._counts(ledger, target)
+        _, x = motion._best_step(ledger, x0, in_hole, target, counts[0], weights)
+        expect = _best_step_oracle(motion, ledger, x0, in_hole, target, counts[0], weights)
+        assert np.array_equal(x[0], expect), trial
+        count = motion.models.on_discs(ledger, x0[in_hole], motion._disc, motion.v_max, counts[0], weights)[0]
+        few += int((count <= 1).any())
+    assert (few > 0) == (v_max < 1.0)   # the pairwise case taken where the disc holds a cell or two

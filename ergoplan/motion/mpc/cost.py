@@ -470,6 +470,146 @@ def seed_pick(n, travel, H, floor, per_step, known, useless, want):
     return -1, np.nan, m
 
 
+@njit(cache=True, nogil=True, inline="always")
+def overlap_quad(dx, dy, A, rows):
+    """dᵀA d of d = (dx, dy) in the order numpy's ``einsum("pi,ij,pj->p", d, A, d)`` takes on ``rows`` rows:
+    the terms (d_i·A_ij)·d_j, summed pairwise on one or two rows, one after another (i major) on more."""
+    t00 = (dx * A[0, 0]) * dx
+    t01 = (dx * A[0, 1]) * dy
+    t10 = (dy * A[1, 0]) * dx
+    t11 = (dy * A[1, 1]) * dy
+    if rows <= 2:
+        return (t00 + t01) + (t10 + t11)
+    return ((t00 + t01) + t10) + t11
+
+
+@njit(cache=True, nogil=True)
+def best_steps(x0, inside, here, count, pts, vals, n2_inv, n2_0, pos, v2, first):
+    """``MPCMotion._best_step``'s choice for the agents ``inside`` the hole, in order: agent j = inside[r] takes,
+    among its position (c̃ and W of ``here[r]``) and its disc's ``count[r]`` cells (``pts``, ``vals``), the
+    point of least c̃ (times the stage's ‖u‖²/v_max², ``v2`` = v_max², under the POS objective) plus its
+    overlap with the earlier agents' choices; ``first[j]`` gets it. numpy's arithmetic operation for
+    operation (its argmin: the first least, the first NaN if any)."""
+    n_in = inside.shape[0]
+    chosen = np.empty((n_in, 3))
+    for r in range(n_in):
+        j = inside[r]
+        m = count[r]
+        rows = m + 1
+        best, at = np.inf, -1
+        for c in range(rows):
+            if c == 0:
+                px, py, score, w = x0[j, 0], x0[j, 1], here[r, 0], here[r, 6]
+            else:
+                px, py, score, w = pts[r, c - 1, 0], pts[r, c - 1, 1], vals[r, c - 1, 0], vals[r, c - 1, 1]
+            if pos:
+                ex, ey = px - x0[j, 0], py - x0[j, 1]
+                score *= (ex * ex + ey * ey) / v2
+            for s in range(r):
+                q = overlap_quad(px - chosen[s, 0], py - chosen[s, 1], n2_inv, rows)
+                score += (n2_0 * math.exp(-0.5 * q)) * (w + chosen[s, 2])
+            if at < 0 or score < best or (score != score and best == best):
+                best, at = score, c
+                if score != score:
+                    break
+        if at == 0:
+            px, py, w = x0[j, 0], x0[j, 1], here[r, 6]
+        else:
+            px, py, w = pts[r, at - 1, 0], pts[r, at - 1, 1], vals[r, at - 1, 1]
+        first[j, 0], first[j, 1] = px, py
+        chosen[r, 0], chosen[r, 1], chosen[r, 2] = px, py, w
+    return first
+
+
+@njit(cache=True, nogil=True)
+def seed_value_at(idx, m, cells, pts, per_step, W, known, stays, n_stays, n2_inv, n2_0, search,
+                  S, rs, Ms, weights, f_max, ny, nx, wx, wy, kernel_c, kernel_w, area):
+    """Value the seed's lattice cells at positions ``idx[:m]`` (none valued yet): c̃ per step and W by the
+    models' ``at_cells`` kernel (``search``: the POS objective's, with S its remaining targets m_c), plus
+    the overlap terms of the first ``n_stays`` agents' stays ``stays`` (rows [x, y, steps, W_i]) in the
+    order they came — ``MPCMotion._seed``'s valuation, operation for operation."""
+    sub = np.empty(m, np.int64)
+    for t in range(m):
+        sub[t] = cells[idx[t]]
+    out = np.empty((m, 2))
+    if search:
+        _search_cell_values(S, sub, ny, nx, wx, wy, kernel_c, kernel_w, out)
+    else:
+        _cell_values(S, rs, Ms, weights, f_max, sub, ny, nx, wx, wy, kernel_c, kernel_w, area, out)
+    for t in range(m):
+        c = idx[t]
+        value, w = out[t, 0], out[t, 1]
+        for s in range(n_stays):
+            q = overlap_quad(pts[c, 0] - stays[s, 0], pts[c, 1] - stays[s, 1], n2_inv, m)
+            value += ((stays[s, 2] * n2_0) * math.exp(-0.5 * q)) * (w + stays[s, 3])
+        per_step[c], W[c] = value, w
+        known[c] = True
+
+
+@njit(cache=True, nogil=True)
+def seed_stay(tx, ty, steps, Wi, pts, per_step, W, known, n2_inv, n2_0):
+    """An agent stays ``steps`` steps at (tx, ty): its overlap term on every valued cell's c̃ per step."""
+    rows = 0
+    for c in range(known.shape[0]):
+        rows += known[c]
+    for c in range(known.shape[0]):
+        if known[c]:
+            q = overlap_quad(pts[c, 0] - tx, pts[c, 1] - ty, n2_inv, rows)
+            per_step[c] += ((steps * n2_0) * math.exp(-0.5 * q)) * (W[c] + Wi)
+
+
+@njit(cache=True, nogil=True)
+def seed_plan(x0, in_hole, v, H, mean, cells, pts, floor, useless, n2_inv, n2_0, search,
+              S, rs, Ms, weights, f_max, ny, nx, wx, wy, kernel_c, kernel_w, area, x, tally):
+    """``MPCMotion._seed`` in one call: each agent j (speed ``v[j]``) heads for its lattice cell of least
+    horizon cost and stays there, the cells valued on demand (``seed_pick``, ``seed_value_at``) and each
+    stay's overlap added (``seed_stay``); ``x`` (H, N, 2) gets the positions and ``tally`` (2,) int64 the
+    cells valued and the valuations made (each adds to it). The numbers of the
+    interpreted loop it replaces, operation for operation (numpy's norm of a 2-vector is
+    √(d_x² + d_y²), its ``outer`` and broadcasts elementwise products)."""
+    P, N = cells.shape[0], x0.shape[0]
+    per_step = np.zeros(P)
+    W = np.zeros(P)
+    known = np.zeros(P, np.bool_)
+    stays = np.zeros((N, 4))
+    n_stays = 0
+    n = np.empty(P)
+    want = np.empty(P, np.int64)
+    for j in range(N):
+        lattice_steps(pts, x0[j, 0], x0[j, 1], v[j], n)
+        travel = 0.0 if in_hole[j] else 1.0
+        while True:
+            i, score, m = seed_pick(n, travel, H, floor, per_step, known, useless, want)
+            if m == 0:
+                break
+            seed_value_at(want, m, cells, pts, per_step, W, known, stays, n_stays, n2_inv, n2_0, search,
+                          S, rs, Ms, weights, f_max, ny, nx, wx, wy, kernel_c, kernel_w, area)
+            tally[0] += m
+            tally[1] += 1
+        if math.isinf(score):
+            tx, ty = (x0[j, 0], x0[j, 1]) if in_hole[j] else (mean[0], mean[1])
+            stay = 0
+        else:
+            tx, ty = pts[i, 0], pts[i, 1]
+            stay = max(H - int(n[i]), 0)
+        dx, dy = tx - x0[j, 0], ty - x0[j, 1]
+        L = math.sqrt(dx * dx + dy * dy)
+        for t in range(H):
+            if L > 0:
+                f = min(v[j] * (t + 1), L) / L
+                x[t, j, 0] = x0[j, 0] + f * dx
+                x[t, j, 1] = x0[j, 1] + f * dy
+            else:
+                x[t, j, 0] = x0[j, 0] + 0.0
+                x[t, j, 1] = x0[j, 1] + 0.0
+        if stay:
+            Wi = W[i]
+            stays[n_stays, 0], stays[n_stays, 1], stays[n_stays, 2], stays[n_stays, 3] = tx, ty, stay, Wi
+            n_stays += 1
+            seed_stay(tx, ty, float(stay), Wi, pts, per_step, W, known, n2_inv, n2_0)
+    return x
+
+
 # -- the POS objective ([mpc] objective = "pos") -------------------------------------------------------
 @njit(cache=True, nogil=True)
 def _search_models(m, pts, lx, ly, res, nx, ny, wx, wy, inv_c, norm_c, inv_w, norm_w, a, value_scale,

@@ -19,12 +19,11 @@ import time
 
 import numpy as np
 
-from ... import libm
 from ...density.search import sweep_widths
 from ...options import SHAVES_BEFORE_DOUBLING
 from ..paper import PaperMotion
 from .config import MPCConfig
-from .cost import LocalModels, SearchModels, lattice_steps, seed_pick
+from .cost import LocalModels, SearchModels, best_steps, seed_plan
 from .nlp import TeamNLP, ZonePieces, zone_planes
 
 #: constraint violation accepted from the solver, relative to v_max (then clipped onto the limits).
@@ -36,6 +35,9 @@ _ZONE_SLOTS = 2
 _POS_PLATEAU = 0.05
 #: the MPCConfig fields a run's summary reports (``MPCMotion.settings``; the split MPC: its first group's)
 _SETTINGS = ("horizon", "solver", "objective", "solve_every", "best_every_step", "max_iter", "warm_iter")
+
+
+_NO_COUNTS = np.ones(1)   # the POS objective's seed: no deposit counts to value at
 
 
 class MPCMotion:
@@ -141,6 +143,7 @@ class MPCMotion:
         self._n2_inv = np.linalg.inv(2.0 * self.mass_cov)
         self._n2_0 = 1.0 / (2.0 * math.pi * math.sqrt(np.linalg.det(2.0 * self.mass_cov)))
         self.guesses = [0, 0, 0]     # chosen initial guesses: shifted, best step, seed
+        self.seed_valued = np.zeros(2, dtype=np.int64)   # the seed's lattice cells valued, its valuations
         self.builds = self.solves = self.resolves = self.fallbacks = self.transit_steps = 0
         self.open_loop_steps = 0              # steps flown on the last solve's plan (``solve_every`` > 1)
         self.clipped = 0
@@ -430,7 +433,6 @@ class MPCMotion:
         first = self._straight(x0, mean)
         inside = np.flatnonzero(in_hole)
         if len(inside):
-            n2_inv, n2_0 = self._n2_inv, self._n2_0
             here = self.models(ledger, x0[inside], np.broadcast_to(counts, (len(inside), len(counts))), weights)
             if self.v_maxes is None:
                 count, pts, vals = self.models.on_discs(ledger, x0[inside], self._disc, self.v_max, counts, weights)
@@ -440,20 +442,8 @@ class MPCMotion:
                 count = np.concatenate([q[0] for q in parts])
                 pts = np.concatenate([q[1] for q in parts])
                 vals = np.concatenate([q[2] for q in parts])
-            chosen = []
-            for r, j in enumerate(inside):
-                m = count[r]
-                P = np.concatenate([x0[j][None], pts[r, :m]])
-                score = np.concatenate([[here[r, 0]], vals[r, :m, 0]])
-                W = np.concatenate([[here[r, 6]], vals[r, :m, 1]])
-                if self.cfg.objective == "pos":            # the stage's detection times ‖u‖²/v_max², as in the NLP
-                    score *= ((P - x0[j]) ** 2).sum(axis=1) / self.v_max ** 2
-                for p, Wp in chosen:
-                    dd = P - p
-                    score += n2_0 * libm.exp(-0.5 * np.einsum("pi,ij,pj->p", dd, n2_inv, dd)) * (W + Wp)
-                i = int(np.argmin(score))
-                first[j] = P[i]
-                chosen.append((P[i], W[i]))
+            best_steps(np.ascontiguousarray(x0, dtype=float), inside, here, count, pts, vals, self._n2_inv,
+                       float(self._n2_0), self.cfg.objective == "pos", float(self.v_max ** 2), first)
         x = np.empty((H, self.N, 2))
         x[:] = first
         transit = ~np.asarray(in_hole, dtype=bool)
@@ -506,83 +496,35 @@ class MPCMotion:
         adding their overlap terms — and stays there: (u, x) of shape (H, N, 2). With no cell of c̃ < 1
         an agent holds (in the hole) or heads for the hole's mean (in transit).
 
-        Cells are valued only where they could win (``_SeedValues``), and the choice is the one of valuing
+        One compiled call (``cost.seed_plan``). Cells are valued only where they could win, and the choice is
+        the one of valuing
         every cell: a cell n < H steps away scores at least n·travel + (H − n)·floor (the models' lower
         bound of c̃; the stays' overlap terms only add), one no agent reaches within the horizon (n ≥ H from
         each) H·travel + 2(n − H) whatever its c̃, unless it is useless (no ρ* within reach: excluded).
         Each agent takes the least score, lowest index first, once it belongs to a valued cell: no cell
         unvalued can then beat or tie it before it. A hole's lattice holds up to tens of thousands of cells
-        on a map, of which an agent in the hole needs those a step or two away."""
-        H = self.cfg.horizon
+        on a map, of which an agent in the hole needs those a step or two away. A cell valued late gets the
+        earlier stays' overlap terms in the order they came, each dᵀA d summed as numpy's einsum sums it
+        over the rows valued with it (``cost.overlap_quad``: pairwise on one or two rows)."""
+        H, g = self.cfg.horizon, self.grid
         cells, pts = self._seed_points(target)
-        values = _SeedValues(self, ledger, cells, pts, counts, weights, np.zeros(len(cells), dtype=bool))
         floor = self.models.floor(weights)
+        v = (np.full(self.N, self.v_max) if self.v_maxes is None
+             else np.ascontiguousarray(self.v_maxes[:, 0], dtype=float))
         x = np.zeros((H, self.N, 2))
-        n = np.empty(len(cells))
-        want = np.empty(len(cells), dtype=np.int64)
-        for j in range(self.N):
-            v_j = self.v_max if self.v_maxes is None else float(self.v_maxes[j, 0])
-            lattice_steps(pts, float(x0[j, 0]), float(x0[j, 1]), v_j, n)
-            travel = 0.0 if in_hole[j] else 1.0
-            while True:
-                i, score, m = seed_pick(n, travel, H, floor, values.per_step, values.known, self._useless, want)
-                if m == 0:
-                    break
-                values.value_at(want[:m])
-            if np.isinf(score):
-                tgt, stay = (x0[j] if in_hole[j] else self.grid.means[target - 1]), 0
-            else:
-                tgt, stay = pts[i], max(H - int(n[i]), 0)
-            d = tgt - x0[j]
-            L = float(np.linalg.norm(d))
-            reach = np.minimum(v_j * np.arange(1, H + 1), L)
-            x[:, j] = x0[j] + (np.outer(reach / L, d) if L > 0 else 0.0)
-            if stay:                                      # the overlap terms of this agent's stay at tgt
-                values.stay(tgt, stay, values.W[i])
+        models = self.models
+        if isinstance(models, SearchModels):   # the POS objective's valuation: the remaining targets m_c
+            S = rs = models.remaining(ledger)
+            Ms, w, f_max, kernel_c, kernel_w = _NO_COUNTS, _NO_COUNTS, 0.0, models.kernel_g, models.kernel_w
+        else:
+            view = ledger.kernel_view()
+            S, rs, f_max, kernel_c, kernel_w = view.S, view.rho_star, models.f_max, models.kernel_c, models.kernel_w
+            Ms, w = LocalModels._counts(ledger, counts, weights, 1)
+            Ms = Ms[0]
+        seed_plan(np.ascontiguousarray(x0, dtype=float), np.ascontiguousarray(in_hole, dtype=np.bool_), v, H,
+                  np.ascontiguousarray(g.means[target - 1], dtype=float), cells, pts, float(floor),
+                  float(self._useless), self._n2_inv, float(self._n2_0), isinstance(models, SearchModels), S, rs,
+                  Ms, w, float(f_max), int(g.shape[1]), int(g.shape[0]), int(g.window[0]), int(g.window[1]),
+                  kernel_c, kernel_w, float(g.cell_area), x, self.seed_valued)
         u = x - np.concatenate([x0[None], x[:-1]])
         return u, x
-
-
-class _SeedValues:
-    """The seed's c̃ per step and W at its lattice ``cells`` (centres ``pts``), valued on demand: at first the
-    cells of ``first``, then whichever ``value`` is asked for.
-    A cell's values do not depend on which others are valued with it (``LocalModels.at_cells``), and the
-    earlier agents' overlap terms (``stay``) are added to a cell valued late in the order they came, so
-    every valued cell holds the numbers of valuing all of them at once."""
-
-    def __init__(self, motion, ledger, cells, pts, counts, weights, first):
-        self.motion, self.ledger, self.cells, self.pts = motion, ledger, cells, pts
-        # once in the form the kernels take (``LocalModels._counts``): each ``value`` passes them as they are
-        self.counts, self.weights = LocalModels._counts(ledger, counts, weights, 1)
-        self.per_step = np.zeros(len(cells))
-        self.W = np.zeros(len(cells))
-        self.known = np.zeros(len(cells), dtype=bool)
-        self._stays: list = []          # (target, stay, W of the chosen cell) of the agents so far
-        self.value(first)
-
-    def value(self, which) -> None:
-        """Value the cells of the mask ``which`` not yet valued."""
-        self.value_at(np.flatnonzero(which & ~self.known))
-
-    def value_at(self, idx: np.ndarray) -> None:
-        """Value the cells ``idx`` (positions in ``cells``, none of them valued yet)."""
-        if not len(idx):
-            return
-        maps = self.motion.models.at_cells(self.ledger, self.cells[idx], self.counts, self.weights)
-        per_step, W = maps[:, 0].copy(), maps[:, 1]
-        for tgt, stay, Wi in self._stays:
-            per_step += self._overlap(self.pts[idx], tgt, stay, W, Wi)
-        self.per_step[idx], self.W[idx] = per_step, W
-        self.known[idx] = True
-
-    def stay(self, tgt, stay: int, Wi: float) -> None:
-        """An agent stays ``stay`` steps at ``tgt``: its overlap terms on every cell's c̃ per step."""
-        self._stays.append((tgt, stay, Wi))
-        k = self.known
-        self.per_step[k] += self._overlap(self.pts[k], tgt, stay, self.W[k], Wi)
-
-    def _overlap(self, pts, tgt, stay: int, W, Wi: float) -> np.ndarray:
-        m = self.motion
-        dd = pts - tgt
-        q = np.einsum("pi,ij,pj->p", dd, m._n2_inv, dd)
-        return stay * m._n2_0 * libm.exp(-0.5 * q) * (W + Wi)
