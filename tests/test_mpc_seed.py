@@ -113,20 +113,19 @@ def test_cells_valued_late_get_the_earlier_stays_overlaps_in_order(problem):
     for p in np.clip(grid.means[0] + rng.normal(0.0, 5.0, size=(300, 2, 2)), 0.5, 79.5):
         ledger.deposit(p)
     counts, weights = motion._counts(ledger, 1)
-    Ms, w = motion.models._counts(ledger, counts[0], weights, 1)
+    search, S, rs, Ms, w, f_max, kernel_c, kernel_w = motion.models.valuation(ledger, counts[0], weights)
     cells, pts = motion._seed_points(1)
     P = len(cells)
     base = motion.models.at_cells(ledger, cells, counts[0], weights)
     per_step, W, known = np.zeros(P), np.zeros(P), np.zeros(P, dtype=bool)
     stays = np.zeros((2, 4))
-    g, m = grid, motion.models
-    view = ledger.kernel_view()
+    g = grid
 
     def value(idx, n_stays):
         idx = np.ascontiguousarray(idx, dtype=np.int64)
         seed_value_at(idx, len(idx), cells, pts, per_step, W, known, stays, n_stays, motion._n2_inv, motion._n2_0,
-                      False, view.S, view.rho_star, Ms[0], w, m.f_max, g.shape[1], g.shape[0], g.window[0],
-                      g.window[1], m.kernel_c, m.kernel_w, g.cell_area)
+                      search, S, rs, Ms, w, f_max, g.shape[1], g.shape[0], g.window[0], g.window[1], kernel_c,
+                      kernel_w, g.cell_area)
 
     def overlap(rows, tgt, stay, Wi):
         dd = pts[rows] - tgt

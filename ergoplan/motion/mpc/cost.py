@@ -329,12 +329,18 @@ class LocalModels:
         """(n, 2) [c̃, W] at the centres of ``cells`` (flat indices) — the same sums as ``__call__`` with the
         kernels tabulated once (no exp per cell); ``counts`` (K,) shared by all cells."""
         g = self.grid
-        counts, weights = self._counts(ledger, counts, weights, 1)
+        _, S, rs, Ms, weights, f_max, kernel_c, kernel_w = self.valuation(ledger, counts, weights)
         cells = np.ascontiguousarray(cells, dtype=np.int64)
         out = np.empty((len(cells), 2))
+        return _cell_values(S, rs, Ms, weights, f_max, cells, g.shape[1], g.shape[0], g.window[0], g.window[1],
+                            kernel_c, kernel_w, g.cell_area, out)
+
+    def valuation(self, ledger, counts=None, weights=None) -> tuple:
+        """What the cell-valuing kernels read, for ``at_cells`` and the compiled seed (``seed_value_at``):
+        (search = False, S, ρ*, counts (K,), weights (K,), f_max, kernel_c, kernel_w)."""
+        counts, weights = self._counts(ledger, counts, weights, 1)
         view = ledger.kernel_view()
-        return _cell_values(view.S, view.rho_star, counts[0], weights, self.f_max, cells, g.shape[1],
-                            g.shape[0], g.window[0], g.window[1], self.kernel_c, self.kernel_w, g.cell_area, out)
+        return False, view.S, view.rho_star, counts[0], weights, self.f_max, self.kernel_c, self.kernel_w
 
     def floor(self, weights) -> float:
         """A lower bound of c̃ at every cell centre (``at_cells``) for the count ``weights``: one deposit
@@ -496,7 +502,8 @@ def best_steps(x0, inside, here, count, pts, vals, n2_inv, n2_0, pos, v2, first)
         j = inside[r]
         m = count[r]
         rows = m + 1
-        best, at = np.inf, -1
+        best = np.inf
+        bx = by = bw = 0.0
         for c in range(rows):
             if c == 0:
                 px, py, score, w = x0[j, 0], x0[j, 1], here[r, 0], here[r, 6]
@@ -508,16 +515,12 @@ def best_steps(x0, inside, here, count, pts, vals, n2_inv, n2_0, pos, v2, first)
             for s in range(r):
                 q = overlap_quad(px - chosen[s, 0], py - chosen[s, 1], n2_inv, rows)
                 score += (n2_0 * math.exp(-0.5 * q)) * (w + chosen[s, 2])
-            if at < 0 or score < best or (score != score and best == best):
-                best, at = score, c
+            if c == 0 or score < best or (score != score and best == best):
+                best, bx, by, bw = score, px, py, w
                 if score != score:
                     break
-        if at == 0:
-            px, py, w = x0[j, 0], x0[j, 1], here[r, 6]
-        else:
-            px, py, w = pts[r, at - 1, 0], pts[r, at - 1, 1], vals[r, at - 1, 1]
-        first[j, 0], first[j, 1] = px, py
-        chosen[r, 0], chosen[r, 1], chosen[r, 2] = px, py, w
+        first[j, 0], first[j, 1] = bx, by
+        chosen[r, 0], chosen[r, 1], chosen[r, 2] = bx, by, bw
     return first
 
 
@@ -599,7 +602,7 @@ def seed_plan(x0, in_hole, v, H, mean, cells, pts, floor, useless, n2_inv, n2_0,
                 f = min(v[j] * (t + 1), L) / L
                 x[t, j, 0] = x0[j, 0] + f * dx
                 x[t, j, 1] = x0[j, 1] + f * dy
-            else:
+            else:   # numpy's x0 + 0.0 (−0.0 becomes +0.0)
                 x[t, j, 0] = x0[j, 0] + 0.0
                 x[t, j, 1] = x0[j, 1] + 0.0
         if stay:
@@ -691,6 +694,9 @@ def _search_cell_values(m, cells, ny, nx, wx, wy, kernel_g, kernel_w, out):
     return out
 
 
+_NO_COUNTS = np.ones(1)   # the POS objective's valuation: no deposit counts (its law has no memory)
+
+
 class SearchModels:
     """The POS objective's cost maps, in LocalModels' layout (``__call__`` (n, 12), ``at_cells`` and
     ``on_discs`` (·, 2)): under the random-search law a target in cell c is still missed with
@@ -759,10 +765,17 @@ class SearchModels:
     def at_cells(self, ledger, cells: np.ndarray, counts=None, weights=None) -> np.ndarray:
         """(n, 2) [c̃_pos, W_pos] at the centres of ``cells`` (flat indices)."""
         g = self.grid
+        _, m, _, _, _, _, kernel_g, kernel_w = self.valuation(ledger)
         cells = np.ascontiguousarray(cells, dtype=np.int64)
-        return _search_cell_values(self.remaining(ledger), cells, int(g.shape[1]), int(g.shape[0]),
-                                   int(g.window[0]), int(g.window[1]), self.kernel_g, self.kernel_w,
-                                   np.empty((len(cells), 2)))
+        return _search_cell_values(m, cells, int(g.shape[1]), int(g.shape[0]), int(g.window[0]), int(g.window[1]),
+                                   kernel_g, kernel_w, np.empty((len(cells), 2)))
+
+    def valuation(self, ledger, counts=None, weights=None) -> tuple:
+        """``LocalModels.valuation``'s tuple for the POS objective: (search = True, m_c, m_c, and unused counts,
+        weights and f_max, kernel_g, kernel_w) — m_c (``remaining``) in both of the ergodic kernel's S and ρ*
+        places, so both objectives pass arrays of one type."""
+        m = self.remaining(ledger)
+        return True, m, m, _NO_COUNTS, _NO_COUNTS, 0.0, self.kernel_g, self.kernel_w
 
     def floor(self, weights=None) -> float:
         """A lower bound of c̃_pos at every cell centre (``at_cells``): −Σ m_c·``kernel_g`` with m_c ≤ the grid's

@@ -37,9 +37,6 @@ _POS_PLATEAU = 0.05
 _SETTINGS = ("horizon", "solver", "objective", "solve_every", "best_every_step", "max_iter", "warm_iter")
 
 
-_NO_COUNTS = np.ones(1)   # the POS objective's seed: no deposit counts to value at
-
-
 class MPCMotion:
     """``step(ledger, positions, in_hole, target)`` by the team MPC; the paper's ``law`` when it fails.
 
@@ -512,19 +509,11 @@ class MPCMotion:
         v = (np.full(self.N, self.v_max) if self.v_maxes is None
              else np.ascontiguousarray(self.v_maxes[:, 0], dtype=float))
         x = np.zeros((H, self.N, 2))
-        models = self.models
-        if isinstance(models, SearchModels):   # the POS objective's valuation: the remaining targets m_c
-            S = rs = models.remaining(ledger)
-            Ms, w, f_max, kernel_c, kernel_w = _NO_COUNTS, _NO_COUNTS, 0.0, models.kernel_g, models.kernel_w
-        else:
-            view = ledger.kernel_view()
-            S, rs, f_max, kernel_c, kernel_w = view.S, view.rho_star, models.f_max, models.kernel_c, models.kernel_w
-            Ms, w = LocalModels._counts(ledger, counts, weights, 1)
-            Ms = Ms[0]
+        search, S, rs, Ms, w, f_max, kernel_c, kernel_w = self.models.valuation(ledger, counts, weights)
         seed_plan(np.ascontiguousarray(x0, dtype=float), np.ascontiguousarray(in_hole, dtype=np.bool_), v, H,
                   np.ascontiguousarray(g.means[target - 1], dtype=float), cells, pts, float(floor),
-                  float(self._useless), self._n2_inv, float(self._n2_0), isinstance(models, SearchModels), S, rs,
-                  Ms, w, float(f_max), int(g.shape[1]), int(g.shape[0]), int(g.window[0]), int(g.window[1]),
-                  kernel_c, kernel_w, float(g.cell_area), x, self.seed_valued)
+                  float(self._useless), self._n2_inv, float(self._n2_0), search, S, rs, Ms, w, float(f_max),
+                  int(g.shape[1]), int(g.shape[0]), int(g.window[0]), int(g.window[1]), kernel_c, kernel_w,
+                  float(g.cell_area), x, self.seed_valued)
         u = x - np.concatenate([x0[None], x[:-1]])
         return u, x
