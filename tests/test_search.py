@@ -238,3 +238,29 @@ def test_the_ergodic_metric_is_the_smc_peer_s_own(tiny):
     for k in range(steps + 1):
         C += smc.basis.sum_values(greedy.positions[k])
     assert greedy.ergodic_metric[-1] == pytest.approx(smc.basis.metric(C / (3 * (steps + 1)), smc.phi), rel=1e-10)
+
+
+@pytest.mark.parametrize("ledger_name", ["NumpyLedger", "NaiveLedger"])
+def test_the_benchmark_s_numpy_ledgers_keep_the_search_as_the_oracle_does(tiny, ledger_name):
+    """`make bench` times its numpy baselines on the same work as a run's ledger, V_k and the search
+    metrics: their POS_k and Z_k are the oracle's (the full-grid one's kernel keeps its tails, ~1e-4 of a
+    deposit, and its V_k differ by as much), the windowed one's V_k the ledger's."""
+    from ergoplan import bench
+
+    grid = Grid.from_problem(tiny)
+    rng = np.random.default_rng(5)
+    positions = np.clip(rng.uniform([5, 5], [35, 25], (1, 3, 2)) + np.cumsum(rng.normal(0, 1.5, (31, 3, 2)), 0),
+                        grid.lower, grid.upper)
+    widths = rng.uniform(0.5, 5.0, 3)
+    V, POS = bench._replay(getattr(bench, ledger_name), grid, positions, widths)
+    POS_o, _ = search_oracle(grid, positions, widths)
+    ledger = tracked(grid, 3, 31, widths)
+    V_ledger = np.array([ledger.deposit(p) for p in positions])
+    if ledger_name == "NumpyLedger":
+        np.testing.assert_allclose(POS, POS_o, rtol=1e-11, atol=1e-14)
+        np.testing.assert_allclose(V, V_ledger, rtol=0, atol=1e-12)
+    else:
+        np.testing.assert_allclose(POS, POS_o, rtol=1e-3, atol=1e-6)
+        np.testing.assert_allclose(V, V_ledger, rtol=0, atol=1e-3)
+        assert np.abs(POS - POS_o).max() > 0.0   # the tails are there: not the windowed kernel again
+    assert POS[-1] > 0.02 and np.all(np.diff(POS) >= -1e-15)
