@@ -1,13 +1,13 @@
 """Paired ensemble of MPC options: the same start sets run with MPCMotion's own defaults (a solve at every
 step, the best single step at every solve, one SQP iteration after a warm start — also where the loop would
 choose otherwise, as it does for the whole team of the planned schedule and of greedy) and with given
-``motion_options`` (``solve_every``, ``best_every_step``, ``warm_iter``, …) over them; per method the paired
+``motion_options`` (``solve_every``, ``best_every_step``, ``warm_iter``, …) over them (``--base``: options of both arms, e.g. a schedule's setting that the second arm changes); per method the paired
 ratio of V_integral (option / default) with its bootstrap interval, the Wilcoxon p and the runs' summed wall
 time.
 
     .venv/bin/python examples/mpc_options_ensemble.py [--problem problems/paper_4holes.toml] [--steps 3000]
         [--sets 20] [--methods greedy-mpc,planned-theorem1-mpc] [--workers 2] --option solve_every=2
-        [--option best_every_step=False ...]
+        [--option best_every_step=False ...] [--base solve_every=2 --base warm_iter=3 ...]
 
 The start sets are the ensemble's (``compare.draw_ensemble``: the problem's [ensemble] table and run.seed),
 so ``ergoplan compare … --ensemble M`` draws the same ones. Each run is one forked process's job, two at a
@@ -67,6 +67,9 @@ def main(argv=None) -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--option", type=_option, action="append", required=True, metavar="KEY=VALUE",
                     help="an MPCMotion option of the second arm (repeatable)")
+    ap.add_argument("--base", type=_option, action="append", default=[], metavar="KEY=VALUE",
+                    help="an MPCMotion option of both arms, over the defaults (repeatable): e.g. the loop's "
+                         "setting of a schedule, to measure a change from it")
     args = ap.parse_args(argv)
     problem = load_problem(args.problem)
     sets = draw_ensemble(problem, args.sets)
@@ -75,6 +78,7 @@ def main(argv=None) -> None:
     # both arms name every option the loop may set for a schedule (``sim.loop.PLANNED_WHOLE_TEAM_MPC``,
     # ``GREEDY_WHOLE_TEAM_MPC``): the first at MPCMotion's own defaults, the second with the given options over them
     base = {key: _MOTION_DEFAULTS[key] for key in {**PLANNED_WHOLE_TEAM_MPC, **GREEDY_WHOLE_TEAM_MPC}}
+    base.update(dict(args.base))
     _JOB.update(problem=problem, sets=sets, specs=specs, options=(base, {**base, **dict(args.option)}))
     jobs = [(v, i, m) for i in range(len(sets)) for m in range(len(specs)) for v in (0, 1)]
     with multiprocessing.get_context("fork").Pool(args.workers) as pool:
