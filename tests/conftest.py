@@ -2,6 +2,9 @@
 discretisation of DESIGN.md, and the Agg backend."""
 from __future__ import annotations
 
+import contextlib
+import fcntl
+import functools
 import math
 import os
 import re
@@ -11,6 +14,7 @@ from pathlib import Path
 import matplotlib
 import numpy as np
 import pytest
+from numba.core.caching import IndexDataCacheFile
 
 from ergoplan.io import HELD   # the signals a command takes as its interrupt
 
@@ -27,6 +31,38 @@ for _held in HELD:
 
 ROOT = Path(__file__).resolve().parent.parent
 PROBLEMS = ROOT / "problems"
+#: The suite's lock on numba's on-disk cache (a file under the ignored ``__pycache__/``): its workers compile
+#: in turn (``locked_cache_writes``, ``compiled_kernels``).
+CACHE_LOCK = ROOT / "ergoplan" / "__pycache__" / "suite-numba-cache.lock"
+
+
+@contextlib.contextmanager
+def cache_lock():
+    """Hold the suite's cache lock (an exclusive ``flock``, per open file: threads and processes alike)."""
+    CACHE_LOCK.parent.mkdir(parents=True, exist_ok=True)
+    with open(CACHE_LOCK, "a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def locked_cache_writes(save):
+    """numba's ``IndexDataCacheFile.save`` under the suite's lock. The warm-up compiles what runs use; a
+    test that calls a kernel with other argument types (read-only arrays, literal arguments) compiles it
+    then, in its worker. numba's save reads the kernel's index, picks the first free data-file name, writes
+    the index, then the data, with no lock: two workers adding two signatures of one kernel at once can
+    both take the same name, and the index can then name one signature's machine code for the other's
+    types. Under the lock each save reads the index the last one wrote (``tests/test_cache_lock.py``)."""
+    @functools.wraps(save)
+    def save_locked(self, key, data):
+        with cache_lock():
+            return save(self, key, data)
+    return save_locked
+
+
+IndexDataCacheFile.save = locked_cache_writes(IndexDataCacheFile.save)
 
 
 @pytest.fixture(scope="session", autouse=True)
@@ -35,12 +71,14 @@ def compiled_kernels():
     (``python -m ergoplan.warm``, which covers a report's kernels too: ``tests/test_warm.py``): on a fresh
     clone the first compile takes ~30 s, during which a process cannot take the Ctrl-C / SIGTERM the signal
     tests send it, and their time limits would measure numba, not ergoplan. ``--if-needed``: nothing when a
-    warm-up of these kernel sources completed already (``make install``'s), else the whole warm-up."""
+    warm-up of these kernel sources completed already (``make install``'s), else the whole warm-up — in one
+    worker at a time (the cache lock), so that the others then find it done instead of compiling beside it."""
     import subprocess
     import sys
 
-    subprocess.run([sys.executable, "-m", "ergoplan.warm", "--problems", str(PROBLEMS), "--if-needed"], check=True,
-                   capture_output=True, timeout=600)
+    with cache_lock():
+        subprocess.run([sys.executable, "-m", "ergoplan.warm", "--problems", str(PROBLEMS), "--if-needed"],
+                       check=True, capture_output=True, timeout=600)
 
 TINY_TOML = """
 name = "tiny"
