@@ -9,6 +9,7 @@ import math
 import os
 import re
 import signal
+import threading
 from pathlib import Path
 
 import matplotlib
@@ -36,15 +37,29 @@ PROBLEMS = ROOT / "problems"
 CACHE_LOCK = ROOT / "ergoplan" / "__pycache__" / "suite-numba-cache.lock"
 
 
+_HELD = threading.local()   # how deep this thread is in cache_lock: an flock taken twice by one thread waits for ever
+
+
 @contextlib.contextmanager
 def cache_lock():
-    """Hold the suite's cache lock (an exclusive ``flock``, per open file: threads and processes alike)."""
-    CACHE_LOCK.parent.mkdir(parents=True, exist_ok=True)
-    with open(CACHE_LOCK, "a") as f:
-        fcntl.flock(f, fcntl.LOCK_EX)
+    """Hold the suite's cache lock (an exclusive ``flock``, per open file: threads and processes alike),
+    re-entrant within a thread."""
+    depth = getattr(_HELD, "depth", 0)
+    if depth:
+        _HELD.depth = depth + 1
         try:
             yield
         finally:
+            _HELD.depth = depth
+        return
+    CACHE_LOCK.parent.mkdir(parents=True, exist_ok=True)
+    with open(CACHE_LOCK, "a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        _HELD.depth = 1
+        try:
+            yield
+        finally:
+            _HELD.depth = 0
             fcntl.flock(f, fcntl.LOCK_UN)
 
 
@@ -55,10 +70,14 @@ def locked_cache_writes(save):
     the index, then the data, with no lock: two workers adding two signatures of one kernel at once can
     both take the same name, and the index can then name one signature's machine code for the other's
     types. Under the lock each save reads the index the last one wrote (``tests/test_cache_lock.py``)."""
+    if getattr(save, "suite_locked", False):   # this file imported again (``from conftest import …``)
+        return save
+
     @functools.wraps(save)
     def save_locked(self, key, data):
         with cache_lock():
             return save(self, key, data)
+    save_locked.suite_locked = True
     return save_locked
 
 

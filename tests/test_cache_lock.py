@@ -51,3 +51,23 @@ def test_without_the_lock_the_same_saves_lose_one(tmp_path):
     # both took data file 1: the index keeps one key, and the data file the later writer's code (which may
     # be the other key's)
     assert found.count(None) == 1, found
+
+
+def test_the_lock_is_taken_once_per_process_and_thread():
+    """conftest.py is imported again by the tests' ``from conftest import …``: the save is wrapped once, and
+    the lock taken again inside itself (a save within a save) does not wait for itself."""
+    from conftest import cache_lock
+
+    save = IndexDataCacheFile.save
+    assert getattr(save, "suite_locked", False) and not getattr(save.__wrapped__, "suite_locked", False)
+    done = []
+
+    def nested():
+        with cache_lock():
+            with cache_lock():
+                done.append(True)
+
+    t = threading.Thread(target=nested)
+    t.start()
+    t.join(timeout=10)
+    assert done == [True] and not t.is_alive()
