@@ -489,6 +489,14 @@ def overlap_quad(dx, dy, A, rows):
     return ((t00 + t01) + t10) + t11
 
 
+@njit(cache=True, nogil=True, inline="always")
+def stay_overlap(dx, dy, steps, w, Wi, n2_inv, n2_0, rows):
+    """The overlap term a stay of ``steps`` steps at offset d = (dx, dy) adds to a point's c̃ per step:
+    steps·N(d; 0, 2Σ^R)·(W + W_i), in the old numpy loops' order ((steps·n2_0)·e^{−dᵀA d/2})·(W + W_i),
+    dᵀA d summed as ``overlap_quad`` sums it on ``rows`` rows (steps = 1.0 leaves n2_0 as it is)."""
+    return ((steps * n2_0) * math.exp(-0.5 * overlap_quad(dx, dy, n2_inv, rows))) * (w + Wi)
+
+
 @njit(cache=True, nogil=True)
 def best_steps(x0, inside, here, count, pts, vals, n2_inv, n2_0, pos, v2, first):
     """``MPCMotion._best_step``'s choice for the agents ``inside`` the hole, in order: agent j = inside[r] takes,
@@ -513,8 +521,8 @@ def best_steps(x0, inside, here, count, pts, vals, n2_inv, n2_0, pos, v2, first)
                 ex, ey = px - x0[j, 0], py - x0[j, 1]
                 score *= (ex * ex + ey * ey) / v2
             for s in range(r):
-                q = overlap_quad(px - chosen[s, 0], py - chosen[s, 1], n2_inv, rows)
-                score += (n2_0 * math.exp(-0.5 * q)) * (w + chosen[s, 2])
+                score += stay_overlap(px - chosen[s, 0], py - chosen[s, 1], 1.0, w, chosen[s, 2], n2_inv, n2_0,
+                                      rows)
             if c == 0 or score < best or (score != score and best == best):
                 best, bx, by, bw = score, px, py, w
                 if score != score:
@@ -543,8 +551,8 @@ def seed_value_at(idx, m, cells, pts, per_step, W, known, stays, n_stays, n2_inv
         c = idx[t]
         value, w = out[t, 0], out[t, 1]
         for s in range(n_stays):
-            q = overlap_quad(pts[c, 0] - stays[s, 0], pts[c, 1] - stays[s, 1], n2_inv, m)
-            value += ((stays[s, 2] * n2_0) * math.exp(-0.5 * q)) * (w + stays[s, 3])
+            value += stay_overlap(pts[c, 0] - stays[s, 0], pts[c, 1] - stays[s, 1], stays[s, 2], w, stays[s, 3],
+                                  n2_inv, n2_0, m)
         per_step[c], W[c] = value, w
         known[c] = True
 
@@ -557,8 +565,7 @@ def seed_stay(tx, ty, steps, Wi, pts, per_step, W, known, n2_inv, n2_0):
         rows += known[c]
     for c in range(known.shape[0]):
         if known[c]:
-            q = overlap_quad(pts[c, 0] - tx, pts[c, 1] - ty, n2_inv, rows)
-            per_step[c] += ((steps * n2_0) * math.exp(-0.5 * q)) * (W[c] + Wi)
+            per_step[c] += stay_overlap(pts[c, 0] - tx, pts[c, 1] - ty, steps, W[c], Wi, n2_inv, n2_0, rows)
 
 
 @njit(cache=True, nogil=True)
