@@ -458,6 +458,62 @@ def test_a_paths_walk_from_its_entry_cell_is_kept_and_the_paths_stay_those_of_a_
         assert np.array_equal(got.points[0], p)
 
 
+def _pocket_space():
+    """A free cell (5, 5) whose eight neighbours each hold a small square zone at their centre: the
+    neighbours are blocked cells, yet the point sees past them to some cells two away."""
+    squares = [[[5.4 + dx, 5.4 + dy], [5.6 + dx, 5.4 + dy], [5.6 + dx, 5.6 + dy], [5.4 + dx, 5.6 + dy]]
+               for dx in (-1, 0, 1) for dy in (-1, 0, 1) if dx or dy]
+    zones = NoGo.from_points(squares)
+    return zones, FreeSpace(zones.cell_mask((0, 0), (20, 20), (20, 20)), (0, 0), (20, 20), zones)
+
+
+@pytest.mark.parametrize("where, coarsen", [("wall", None), ("wall", 2), ("pocket", None)])
+def test_a_paths_entry_cell_is_the_cheapest_visible_cell_near_the_point(where, coarsen):
+    """The cell a path enters the graph at, against its definition by hand: of the cells within one cell
+    of the point's (clamped to the grid) that reach the target and that the point sees, the least
+    |point − centre| + graph distance, ties to the point's own cell, then to the first in x-major order;
+    if there is none, the same within two cells; else no path."""
+    zones, space = _wall_space(coarsen) if where == "wall" else _pocket_space()
+    target = np.zeros((20, 20), dtype=bool)
+    target[17, 2] = True
+    dist, _ = space.distances(target, key="h")
+    cx, cy = space.shape
+    rng = np.random.default_rng(11)
+    if where == "wall":   # anywhere, and close around the wall (the cells whose sight lines it cuts), some inside it
+        points = np.vstack([rng.random((300, 2)) * 20.0,
+                            np.column_stack([8.0 + 4.0 * rng.random(300), 17.0 * rng.random(300)])])
+    else:                 # in the pocket's cell, off the squares
+        points = 5.0 + rng.random((200, 2))
+
+    def by_hand(p, r):
+        ix, iy = (min(max(int(math.floor((p[k] - space.lower[k]) / space.cell[k])), 0), n - 1)
+                  for k, n in ((0, cx), (1, cy)))
+        best = None
+        for x in range(max(ix - r, 0), min(ix + r, cx - 1) + 1):
+            for y in range(max(iy - r, 0), min(iy + r, cy - 1) + 1):
+                c = x * cy + y
+                centre = np.minimum(space.lower + (np.array([x, y]) + 0.5) * space.cell, space.upper)
+                if not np.isfinite(dist[c]) or zones.segment_blocked(p, centre):
+                    continue
+                cost = math.hypot(*(centre - p)) + float(dist[c])
+                own = (x, y) == (ix, iy)
+                if best is None or cost < best[0] or (cost == best[0] and own):
+                    best = (cost, c)
+        return None if best is None else best[1]
+
+    kinds = {"near": 0, "far": 0, "none": 0}
+    for p in points:
+        want = by_hand(p, 1)
+        if want is None:
+            want = by_hand(p, 2)
+            kinds["none" if want is None else "far"] += 1
+        else:
+            kinds["near"] += 1
+        assert space._entry(p, dist) == want, p
+    # each outcome exercised: the wall's points near it or inside it, the pocket's past its neighbours
+    assert (kinds["near"] > 0 and kinds["none"] > 0) if where == "wall" else kinds["far"] > 100, kinds
+
+
 def test_hole_masks_are_made_once_read_only_and_not_pickled(paper_problem):
     import pickle
 

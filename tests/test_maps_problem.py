@@ -95,6 +95,39 @@ def test_sar_map_loads_holes_masses_and_zero_density_in_zones():
         assert np.all(grid.rho_star[mask] >= grid.rho_star[~(grid.hole_mask.reshape(grid.shape) != 0)].max() - 1e-15)
 
 
+@pytest.mark.parametrize("size", [1, 3, 16, 17])
+def test_in_hole_on_a_map_is_the_cell_s_bit_for_few_points_and_many(size):
+    """A team's few positions take a path of their own (Python numbers); with more points numpy's. Both
+    against the definition, by hand: a point within [lower, upper] is in the hole whose mask holds its
+    cell (edges clamped to the edge cell); one outside, NaN or infinite, in none."""
+    grid = Grid.from_problem(load_problem(PROBLEMS / "sar_map.toml"))
+    rng = np.random.default_rng(7)
+    lo, hi, res = grid.lower, grid.upper, grid.resolution
+    special = np.array([[hi[0], hi[1]], [lo[0], lo[1]], [np.nan, lo[1]], [np.inf, 1.0], [-np.inf, 1.0],
+                        [hi[0], np.nextafter(hi[1], np.inf)], [np.nextafter(lo[0], -np.inf), lo[1]]])
+    for hole in range(1, grid.n_holes + 1):
+        mask = grid.hole_mask_2d(hole)
+        cells = grid.hole_cell_indices(hole)
+        for _ in range(60):
+            c = cells[rng.integers(0, len(cells), size)]
+            # corners, edges and centres of the hole's cells, points anywhere (some outside), the specials
+            offset = rng.choice([0.0, 0.5, 1.0, 0.999999], (size, 2))
+            pts = np.stack([lo[0] + (c // grid.shape[1] + offset[:, 0]) * res,
+                            lo[1] + (c % grid.shape[1] + offset[:, 1]) * res], -1)
+            anywhere = lo - 0.05 * (hi - lo) + rng.random((size, 2)) * 1.1 * (hi - lo)
+            pts = np.where(rng.random((size, 1)) < 0.5, pts, anywhere)
+            pts[rng.random(size) < 0.2] = special[rng.integers(0, len(special))]
+            want = np.zeros(size, dtype=bool)
+            for j, (x, y) in enumerate(pts):
+                if lo[0] <= x <= hi[0] and lo[1] <= y <= hi[1]:
+                    ix = min(int(math.floor((x - lo[0]) / res)), grid.shape[0] - 1)
+                    iy = min(int(math.floor((y - lo[1]) / res)), grid.shape[1] - 1)
+                    want[j] = mask[ix, iy]
+            with np.errstate(invalid="ignore"):            # numpy's cast of a NaN cell
+                got = grid.in_hole(pts, hole)
+            assert got.dtype == bool and got.shape == (size,) and np.array_equal(got, want)
+
+
 def test_check_prints_the_map_the_holes_and_the_zones(capsys):
     code, out, _ = _check(PROBLEMS / "sar_map.toml", capsys)
     assert code == 0

@@ -57,6 +57,10 @@ def read_only(a: np.ndarray) -> np.ndarray:
     return view
 
 
+#: ``Grid.in_hole`` on a map takes at most this many points (P, 2) in Python numbers, more in numpy.
+FEW_POINTS = 16
+
+
 @dataclass(frozen=True, eq=False)
 class Grid:
     """Everything about the domain that never changes during a run (arrays are read-only)."""
@@ -258,6 +262,8 @@ class Grid:
         a mixture, in one of its cells for a map (points on the domain's edge count for the edge cell)."""
         p = np.asarray(points, dtype=float)
         if self.hole_kind == "mask":
+            if p.ndim == 2 and len(p) <= FEW_POINTS:
+                return self._in_mask_hole_few(p, hole)
             q = np.floor((p - self.lower) / self.resolution).astype(np.int64)
             inside = np.all((p >= self.lower) & (p <= self.upper), axis=-1)
             ix = np.clip(q[..., 0], 0, self.shape[0] - 1)
@@ -267,6 +273,21 @@ class Grid:
         d = p - self.means[hole - 1]
         q = (d @ self.hole_inv_cov[hole - 1]) * d
         return q.sum(axis=-1) <= self.radius * self.radius
+
+    def _in_mask_hole_few(self, p: np.ndarray, hole: int) -> np.ndarray:
+        """``in_hole`` of a map for a few points (P, 2) (a team's positions, at every step of a visit), in
+        Python numbers: numpy's calls on a (3, 2) array cost more than the arithmetic. The same operations:
+        the cell floor((p − lower) / resolution) clamped to the grid, the hole's bit, and the point within
+        [lower, upper] (a point outside, NaN included, is in no hole)."""
+        (lx, ly), (ux, uy) = self.lower.tolist(), self.upper.tolist()
+        res, (nx, ny), shift = self.resolution, self.shape, hole - 1
+        out = np.zeros(len(p), dtype=bool)
+        for j, (x, y) in enumerate(p.tolist()):
+            if lx <= x <= ux and ly <= y <= uy:
+                ix = min(max(math.floor((x - lx) / res), 0), nx - 1)
+                iy = min(max(math.floor((y - ly) / res), 0), ny - 1)
+                out[j] = (int(self.hole_mask[ix * ny + iy]) >> shift) & 1 == 1
+        return out
 
     def region_labels(self) -> np.ndarray:
         """(nx·ny,) disjoint region label per cell: 0 for Ω_1, else the lowest hole holding it."""

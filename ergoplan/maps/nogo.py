@@ -398,6 +398,7 @@ class FreeSpace:
         self.graph = self._build()
         self._cache: dict = {}
         self._tails: dict = {}   # (target key, entry cell) → the path's cell centres from that cell on
+        self._all_centres = None
 
     # -- geometry -------------------------------------------------------------------------------
     def centre(self, ix, iy) -> np.ndarray:
@@ -512,12 +513,12 @@ class FreeSpace:
             return None
         tail = self._tails.get((key, start))
         if tail is None:   # the walk down the predecessors from the entry cell: the same for every point
-            cy = self.shape[1]
+            nxt = memoryview(pred)   # its items are Python ints: a read costs a fraction of an array's
             chain = [start]
-            while pred[chain[-1]] >= 0:
-                chain.append(int(pred[chain[-1]]))
+            while nxt[chain[-1]] >= 0:
+                chain.append(nxt[chain[-1]])
             chain = np.array(chain)
-            tail = self.centre(chain // cy, chain % cy)
+            tail = self._centres()[chain]
             if self.factor > 1:
                 tail = np.vstack([tail, self._fine_target(tail[-1], chain[-1], target_mask)])
             tail.setflags(write=False)
@@ -531,9 +532,56 @@ class FreeSpace:
         return FreePath(points=pts, length=length)
 
     def _entry(self, point, dist) -> int | None:
-        """The reachable coarse cell to enter from ``point``: its own cell if free, visible and
-        reachable, else the visible reachable cell within 2 cells minimising |point − centre| + dist."""
+        """The coarse cell to enter the graph at from ``point``: of the cells within one cell of the
+        point's that reach the target and that the point sees, the one of least |point − centre| + dist
+        (ties: the point's own cell, then the first in x-major order); if there is none, the same within
+        two cells; None if none there either. On a raster map: ``_entry_squares``."""
         ix, iy = self.cell_of(point)
+        if self.nogo is None:
+            return self._entry_squares(point, dist, ix, iy)
+        # one test of the 3×3 box (its own cell's cost and sight line among them), not the own cell and
+        # then the box: the same choice, one shapely call instead of two
+        own = ix * self.shape[1] + iy
+        c, cost = self._visible(point, dist, self._box(ix, iy, 1))
+        if c.size:
+            k = int(np.argmin(cost))
+            at = np.flatnonzero(c == own)
+            if at.size and not cost[k] < cost[at[0]]:
+                return own
+            return int(c[k])
+        c, cost = self._visible(point, dist, self._box(ix, iy, 2))
+        return int(c[int(np.argmin(cost))]) if c.size else None
+
+    def _box(self, ix: int, iy: int, r: int) -> np.ndarray:
+        """Flat indices of the coarse cells within ``r`` of (ix, iy) (clamped to the grid), x-major."""
+        cx, cy = self.shape
+        xs = range(max(ix - r, 0), min(ix + r, cx - 1) + 1)
+        ys = range(max(iy - r, 0), min(iy + r, cy - 1) + 1)
+        return np.array([x * cy + y for x in xs for y in ys], dtype=np.int64)
+
+    def _visible(self, point, dist, c):
+        """The cells of ``c`` that reach a target and that ``point`` sees, and their costs
+        |point − centre| + dist."""
+        c = c[np.isfinite(dist[c])]
+        if not c.size:
+            return c, np.zeros(0)
+        centres = self._centres()[c]
+        cost = np.hypot(*(centres - point).T) + dist[c]
+        free = ~self.nogo.segments_blocked(np.repeat(point[None], len(c), 0), centres)
+        return c[free], cost[free]
+
+    def _centres(self) -> np.ndarray:
+        """(cx·cy, 2) every coarse cell's ``centre``, by flat index (computed once)."""
+        if self._all_centres is None:
+            n = np.arange(self.shape[0] * self.shape[1])
+            self._all_centres = self.centre(n // self.shape[1], n % self.shape[1])
+            self._all_centres.setflags(write=False)
+        return self._all_centres
+
+    def _entry_squares(self, point, dist, ix: int, iy: int) -> int | None:
+        """``_entry`` on a raster map (blocked cells' squares as obstacles, no exact zones): the point's own
+        cell if it reaches the target; else, from a blocked cell (a point just outside a zone's cells), the
+        cheapest of its 4-neighbours that reach it; else None."""
         cx, cy = self.shape
         best, best_cost = None, np.inf
         for r in (0, 1, 2):
@@ -545,7 +593,7 @@ class FreeSpace:
             if not ok.any():
                 continue
             c = c[ok]
-            if self.nogo is None and r > 0:
+            if r > 0:
                 # squares as obstacles: from a free cell only its own centre; from a blocked one
                 # (a point just outside a zone's cells) only the 4-neighbours, no corner cutting
                 if not self.blocked[ix, iy]:
@@ -555,9 +603,6 @@ class FreeSpace:
                     break
             centres = self.centre(c // cy, c % cy)
             cost = np.hypot(*(centres - point).T) + dist[c]
-            if self.nogo is not None:
-                free = ~self.nogo.segments_blocked(np.repeat(point[None], len(c), 0), centres)
-                c, cost = c[free], cost[free]
             if c.size:
                 k = int(np.argmin(cost))
                 if cost[k] < best_cost:

@@ -415,9 +415,12 @@ class TransitGuide:
     def _within_v_max(self, p: np.ndarray, q: np.ndarray, j: int = 0) -> np.ndarray:
         """The waypoint ``q`` from ``p``, shortened along the (free) segment by a relative 1e-15 until the step
         is at most agent j's v_max: the waypoints are v_max apart along the path only up to rounding."""
+        return np.array(self.within_v_max_xy(float(p[0]), float(p[1]), float(q[0]), float(q[1]), j))
+
+    def within_v_max_xy(self, px: float, py: float, qx: float, qy: float, j: int = 0) -> tuple[float, float]:
+        """``_within_v_max`` in Python floats: (x, y) of the waypoint (qx, qy) from (px, py)."""
         v_max = self.v_max if isinstance(self.v_max, float) else self.v_max[j]
-        px, py = float(p[0]), float(p[1])
-        dx, dy = float(q[0]) - px, float(q[1]) - py
+        dx, dy = qx - px, qy - py
         ox, oy = px + dx, py + dy
         shave, shaves = 1e-15, 0
         while True:   # the step's length: the larger of hypot's and the summary's norm's rounding (inline)
@@ -429,7 +432,7 @@ class TransitGuide:
             shaves += 1
             if shaves >= SHAVES_BEFORE_DOUBLING:   # an ulp of p may be a large share of a tiny v_max
                 shave = min(2.0 * shave, 0.5)
-        return np.array((ox, oy))
+        return ox, oy
 
 
 def transit_lengths(zones: Zones, hole_masks, starts):

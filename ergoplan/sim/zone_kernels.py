@@ -103,10 +103,12 @@ def _chain(guide, wps: np.ndarray, i: int, p: np.ndarray, j: int = 0) -> np.ndar
         row = hit[2][i - hit[1]:]
         if row[0].tobytes() == np.asarray(p, dtype=np.float64).tobytes():
             return row
-    out = [np.asarray(p, dtype=np.float64)]
-    for w in wps[i:]:
-        out.append(guide._within_v_max(out[-1], w, j))
-    row = np.array(out)
+    px, py = np.asarray(p, dtype=np.float64).tolist()
+    out = [(px, py)]
+    for qx, qy in wps[i:].tolist():   # in Python floats: numpy's 2-vectors cost more than the arithmetic
+        px, py = guide.within_v_max_xy(px, py, qx, qy, j)
+        out.append((px, py))
+    row = np.array(out, dtype=np.float64).reshape(-1, 2)
     if len(_CHAINS) >= _CACHED:
         _CHAINS.clear()
     _CHAINS[id(wps)] = (wps, i, row)
