@@ -33,6 +33,7 @@ if TYPE_CHECKING:   # annotations only: scipy.sparse is imported where a graph i
     from scipy import sparse
 
 from ..errors import ProblemError
+from ..options import SHAVES_BEFORE_DOUBLING
 
 #: Largest free-space graph built at full resolution (nodes); larger grids are coarsened (see FreeSpace).
 MAX_GRAPH_NODES = 1 << 20
@@ -665,6 +666,25 @@ def string_pull(points, obstacles=None) -> np.ndarray:
         i = int(later[np.flatnonzero(free)[-1]])
         out.append(i)
     return pts[out]
+
+
+def within_v_max_xy(px: float, py: float, qx: float, qy: float, v_max: float) -> tuple[float, float]:
+    """The waypoint (qx, qy) from (px, py), shortened along the segment by a relative 1e-15 (then by
+    doubling sizes) until the step is at most ``v_max`` as rounding measures it: (x, y), in Python floats
+    (``maps.zones.TransitGuide``'s transit steps: waypoints are v_max apart only up to rounding)."""
+    dx, dy = qx - px, qy - py
+    ox, oy = px + dx, py + dy
+    shave, shaves = 1e-15, 0
+    while True:   # the step's length: the larger of hypot's and the summary's norm's rounding (inline)
+        ex, ey = ox - px, oy - py
+        if not (math.hypot(ex, ey) > v_max or math.sqrt(ex * ex + ey * ey) > v_max):
+            break
+        dx, dy = dx * (1.0 - shave), dy * (1.0 - shave)
+        ox, oy = px + dx, py + dy
+        shaves += 1
+        if shaves >= SHAVES_BEFORE_DOUBLING:   # an ulp of p may be a large share of a tiny v_max
+            shave = min(2.0 * shave, 0.5)
+    return ox, oy
 
 
 def waypoints(path, v_max: float, obstacles=None, pull: bool = True) -> np.ndarray:

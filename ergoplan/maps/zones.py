@@ -17,9 +17,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..options import SHAVES_BEFORE_DOUBLING
 from . import compiled
-from .nogo import FreeSpace, NoGo, check_nogo, check_starts_free, string_pull, waypoints
+from .nogo import FreeSpace, NoGo, check_nogo, check_starts_free, string_pull, waypoints, within_v_max_xy
 
 #: Walks ``Zones.transit_waypoints`` keeps (a few kB each); the cache starts over when full.
 LEG_CACHE_SIZE = 4096
@@ -415,24 +414,8 @@ class TransitGuide:
     def _within_v_max(self, p: np.ndarray, q: np.ndarray, j: int = 0) -> np.ndarray:
         """The waypoint ``q`` from ``p``, shortened along the (free) segment by a relative 1e-15 until the step
         is at most agent j's v_max: the waypoints are v_max apart along the path only up to rounding."""
-        return np.array(self.within_v_max_xy(float(p[0]), float(p[1]), float(q[0]), float(q[1]), j))
-
-    def within_v_max_xy(self, px: float, py: float, qx: float, qy: float, j: int = 0) -> tuple[float, float]:
-        """``_within_v_max`` in Python floats: (x, y) of the waypoint (qx, qy) from (px, py)."""
         v_max = self.v_max if isinstance(self.v_max, float) else self.v_max[j]
-        dx, dy = qx - px, qy - py
-        ox, oy = px + dx, py + dy
-        shave, shaves = 1e-15, 0
-        while True:   # the step's length: the larger of hypot's and the summary's norm's rounding (inline)
-            ex, ey = ox - px, oy - py
-            if not (math.hypot(ex, ey) > v_max or math.sqrt(ex * ex + ey * ey) > v_max):
-                break
-            dx, dy = dx * (1.0 - shave), dy * (1.0 - shave)
-            ox, oy = px + dx, py + dy
-            shaves += 1
-            if shaves >= SHAVES_BEFORE_DOUBLING:   # an ulp of p may be a large share of a tiny v_max
-                shave = min(2.0 * shave, 0.5)
-        return ox, oy
+        return np.array(within_v_max_xy(float(p[0]), float(p[1]), float(q[0]), float(q[1]), v_max))
 
 
 def transit_lengths(zones: Zones, hole_masks, starts):

@@ -12,6 +12,7 @@ import numpy as np
 from numba import njit
 
 from ..maps.compiled import constrain_team, polygons
+from ..maps.nogo import within_v_max_xy
 from ..motion.paper import MAY_ARRIVE, RAN, STEP_BY_STEP, take_step, may_arrive, paper_step, step_room, team_deposit
 
 
@@ -105,8 +106,9 @@ def _chain(guide, wps: np.ndarray, i: int, p: np.ndarray, j: int = 0) -> np.ndar
             return row
     px, py = np.asarray(p, dtype=np.float64).tolist()
     out = [(px, py)]
+    v_max = guide.v_of(j)
     for qx, qy in wps[i:].tolist():   # in Python floats: numpy's 2-vectors cost more than the arithmetic
-        px, py = guide.within_v_max_xy(px, py, qx, qy, j)
+        px, py = within_v_max_xy(px, py, qx, qy, v_max)
         out.append((px, py))
     row = np.array(out, dtype=np.float64).reshape(-1, 2)
     if len(_CHAINS) >= _CACHED:
