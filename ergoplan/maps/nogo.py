@@ -583,13 +583,10 @@ class FreeSpace:
         """``_entry`` on a raster map (blocked cells' squares as obstacles, no exact zones): the point's own
         cell if it reaches the target; else, from a blocked cell (a point just outside a zone's cells), the
         cheapest of its 4-neighbours that reach it; else None."""
-        cx, cy = self.shape
+        cy = self.shape[1]
         best, best_cost = None, np.inf
         for r in (0, 1, 2):
-            xs = np.arange(max(ix - r, 0), min(ix + r, cx - 1) + 1)
-            ys = np.arange(max(iy - r, 0), min(iy + r, cy - 1) + 1)
-            gx, gy = np.meshgrid(xs, ys, indexing="ij")
-            c = (gx * cy + gy).ravel()
+            c = self._box(ix, iy, r)
             ok = np.isfinite(dist[c])
             if not ok.any():
                 continue
@@ -602,8 +599,7 @@ class FreeSpace:
                 c = c[np.abs(c // cy - ix) + np.abs(c % cy - iy) == 1]
                 if c.size == 0:
                     break
-            centres = self.centre(c // cy, c % cy)
-            cost = np.hypot(*(centres - point).T) + dist[c]
+            cost = np.hypot(*(self._centres()[c] - point).T) + dist[c]
             if c.size:
                 k = int(np.argmin(cost))
                 if cost[k] < best_cost:

@@ -155,7 +155,7 @@ def simulate(problem: Problem, *, schedule: str = "greedy", motion: str = "paper
     check_resources(problem, K, N, max_cells=max_cells, motion=motion)
     grid = Grid.from_problem(problem)
     ledger = ledger_class(grid, N, max_steps=K)
-    track = getattr(ledger, "track_search", None)   # the benchmark's numpy baselines keep no search
+    track = getattr(ledger, "track_search", None)   # None: a ledger without the search (the benchmark's V_k-only rows)
     search = track(sweep_widths(problem, N)) if track is not None else None
     sched = make_schedule(schedule, problem, grid, N, K, mode=mode, look_ahead=look_ahead, split=split,
                           **schedule_options_for(schedule, motion, split, problem, schedule_options))
