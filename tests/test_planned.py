@@ -884,3 +884,35 @@ def test_look_ahead_pruning_keeps_every_choice_and_the_bound_holds_on_a_trace(mo
         assert rollout.least_to_come(float(V[k]), N * (k + 1.0), N, len(V) - 1 - k) <= tail
     # and it is not empty: early on (V_k large) it bounds a real part of the tail
     assert rollout.least_to_come(float(V[10]), N * 11.0, N, len(V) - 11) > 0.0
+
+
+def test_the_options_ensemble_example_pairs_look_ahead_options_on_the_same_start_sets(capsys, monkeypatch):
+    """examples/mpc_options_ensemble.py with schedule options (docs/results.md's look-ahead ensembles): each
+    arm's printed mean Σ V is that of the ensemble's start sets run through ``simulate`` with that arm's
+    options (the oracle: independent runs), the two arms differ, and a paper-law run gets no motion options."""
+    import importlib.util
+    import re
+
+    from conftest import PROBLEMS, ROOT
+
+    from ergoplan.compare import draw_ensemble, with_starts
+    from ergoplan.problem import load_problem
+    from ergoplan.sim import simulate
+
+    spec = importlib.util.spec_from_file_location("options_ensemble", ROOT / "examples/mpc_options_ensemble.py")
+    example = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, "options_ensemble", example)   # its pool's workers find _run by name
+    spec.loader.exec_module(example)
+    example.main(["--steps", "300", "--sets", "2", "--methods", "planned-theorem1", "--workers", "1",
+                  "--schedule-base", "rollout_workers=1", "--schedule-option", "rollout=False"])
+    line = capsys.readouterr().out.strip().splitlines()[-1]
+    printed = [float(v.replace(",", "")) for v in re.search(r"mean ([\d,.]+) -> ([\d,.]+);", line).groups()]
+    problem = load_problem(PROBLEMS / "paper_4holes.toml")
+    sets = draw_ensemble(problem, 2)
+    means = []
+    for extra in ({}, {"rollout": False}):
+        means.append(np.mean([simulate(with_starts(problem, s), schedule="planned", steps=300, agents=sets.shape[1],
+                                       progress=False, schedule_options={"rollout_workers": 1, **extra}).V.sum()
+                              for s in sets]))
+    assert abs(means[0] - means[1]) > 0.5                      # the option reaches the second arm's runs
+    assert printed == pytest.approx(means, abs=0.051)          # printed to 0.1
