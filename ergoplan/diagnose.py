@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import libm
 from .density import DensityLedger, Grid
 
 
@@ -49,7 +50,7 @@ def _window(grid: Grid, p: np.ndarray, j: int = 0):
     dy = grid.lower[1] + (iy + 0.5) * res - p[1]
     inv = grid.mass_inv_cov if grid.kernel_inv_cov is None else grid.kernel_inv_cov[kernel]
     q = inv[0, 0] * dx[:, None] ** 2 + (inv[0, 1] + inv[1, 0]) * dx[:, None] * dy[None, :] + inv[1, 1] * dy[None, :] ** 2
-    w = np.exp(-0.5 * (q - q.min()))
+    w = libm.exp(-0.5 * (q - q.min()))   # the C library's exp, the same on every CPU (ergoplan.libm)
     return slice(ix[0], ix[-1] + 1), slice(iy[0], iy[-1] + 1), w / (w.sum() * res * res)
 
 

@@ -76,3 +76,35 @@ def lgamma(x) -> np.ndarray:
 def power(x, p: float) -> np.ndarray:
     """x**p elementwise for one exponent ``p``, the C library's pow."""
     return _apply(_pow, x, float(p))
+
+
+def gaussian_filter(values, sigma, *, mode: str = "reflect", cval: float = 0.0, truncate: float = 4.0,
+                    radius=None) -> np.ndarray:
+    """scipy.ndimage.gaussian_filter of order 0, the same arithmetic with the C library's exp in its kernel.
+
+    scipy builds each axis's taps e^{−x²/(2σ²)}, x = −r..r (r = ``radius`` or int(``truncate``·σ + 0.5)),
+    with numpy's exp, then normalises them to sum 1 and correlates the axes in turn (``correlate1d``);
+    an axis of σ ≤ 1e-15 is left as it is. Here the taps come from :func:`exp`, and the rest is scipy's own
+    code in the same order, so on a CPU where numpy's exp is the C library's the two agree to the bit.
+    ``sigma`` and ``radius``: one value or one per axis (cells); ``mode`` and ``cval`` as scipy's (its default
+    "reflect"). Returns a new float64 array."""
+    from scipy.ndimage import correlate1d
+
+    src = np.asarray(values, dtype=np.float64)
+    out = np.empty_like(src)
+    sigmas = np.broadcast_to(np.asarray(sigma, dtype=float), (src.ndim,))
+    radii = (None,) * src.ndim if radius is None else tuple(np.broadcast_to(np.asarray(radius), (src.ndim,)))
+    done = False
+    for axis, (s, r) in enumerate(zip(sigmas, radii)):
+        s = float(s)
+        if not s > 1e-15:
+            continue
+        lw = int(truncate * s + 0.5) if r is None else int(r)
+        x = np.arange(-lw, lw + 1)
+        taps = exp(-0.5 / (s * s) * x ** 2)
+        taps = taps / taps.sum()
+        correlate1d(src, taps[::-1], axis, out, mode, cval, 0)
+        src, done = out, True
+    if not done:
+        out[...] = src
+    return out

@@ -337,7 +337,8 @@ def pytest_terminal_summary(terminalreporter):
     """Two lines for whoever compares machines (not a test: nothing here can fail the run): whether this
     CPU's numpy exp differs from the C library's (it does where numpy runs SVML, on AVX-512), and the paper
     scenario's greedy V_integral here. ergoplan's runs use the C library's (ergoplan.libm), so the value
-    should be the same on every x86-64 machine: 4978.875972290891 on an AVX2 machine (AMD EPYC, 2026-12-22).
+    should be the same on every x86-64 machine: 4978.875972290891 on an AVX2 machine (AMD EPYC, 2026-12-22) and
+    on an AVX-512 one (AMD EPYC, 2026-12-25).
     Only after a run of the whole suite (100 tests or more), not after a few tests picked by hand."""
     if len(terminalreporter.stats.get("passed", [])) < 100:
         return

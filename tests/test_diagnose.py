@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from ergoplan import libm
 from ergoplan.density import Grid
 from ergoplan.diagnose import account, diagnose
 from ergoplan.problem import load_problem
@@ -38,7 +39,7 @@ def _raster(n=40) -> np.ndarray:
     y = n - 1 - r
     out = 0.02 * np.ones((n, n))   # a faint background: Ω_1 holds part of ρ*
     for cx, cy, s in ((10, 12, 3.0), (30, 28, 4.0), (28, 8, 2.5)):
-        out += np.exp(-0.5 * ((c - cx) ** 2 + (y - cy) ** 2) / s ** 2)
+        out += libm.exp(-0.5 * ((c - cx) ** 2 + (y - cy) ** 2) / s ** 2)
     return out
 
 
@@ -209,7 +210,7 @@ def _two_holes(n=40) -> np.ndarray:
     y = n - 1 - r
     out = 0.02 * np.ones((n, n))
     for cx, cy, a in ((10, 12, 1.0), (30, 28, 0.8)):
-        out += a * np.exp(-0.5 * ((c - cx) ** 2 + (y - cy) ** 2) / 16.0)
+        out += a * libm.exp(-0.5 * ((c - cx) ** 2 + (y - cy) ** 2) / 16.0)
     return out
 
 

@@ -9,6 +9,7 @@ import numpy as np
 import pyproj
 import pytest
 
+from ergoplan import libm
 from ergoplan.cli import main
 from ergoplan.problem import load_problem
 
@@ -45,8 +46,8 @@ def write_map(folder, *, crs="EPSG:4326", values=None):
 
     yy, xx = np.mgrid[0:ROWS, 0:COLS]
     if values is None:
-        values = (np.exp(-((xx - 30) ** 2 + (yy - 25) ** 2) / 60.0)
-                  + 0.7 * np.exp(-((xx - 65) ** 2 + (yy - 40) ** 2) / 90.0) + 0.001)
+        values = (libm.exp(-((xx - 30) ** 2 + (yy - 25) ** 2) / 60.0)
+                  + 0.7 * libm.exp(-((xx - 65) ** 2 + (yy - 40) ** 2) / 90.0) + 0.001)
     profile = dict(driver="GTiff", height=ROWS, width=COLS, count=1, dtype="float32",
                    transform=from_origin(LON0, LAT0, PIXEL, PIXEL))
     if crs is not None:

@@ -13,6 +13,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from PIL import Image
 
+from ergoplan import libm
 from ergoplan.errors import ProblemError
 from ergoplan.maps import (FreeSpace, NoGo, cells_from_raster_mask, check_nogo, find_holes, mask_density,
                            read_raster, resample, validate_polygon, waypoints)
@@ -246,8 +247,8 @@ def test_bad_smooth():
 def _two_gaussians(n=100):
     xs = np.arange(n) + 0.5
     X, Y = np.meshgrid(xs, xs, indexing="ij")
-    g1 = np.exp(-((X - 25) ** 2 + (Y - 70) ** 2) / (2 * 5.0 ** 2))
-    g2 = 0.5 * np.exp(-((X - 70) ** 2 + (Y - 30) ** 2) / (2 * 6.0 ** 2))
+    g1 = libm.exp(-((X - 25) ** 2 + (Y - 70) ** 2) / (2 * 5.0 ** 2))
+    g2 = 0.5 * libm.exp(-((X - 70) ** 2 + (Y - 30) ** 2) / (2 * 6.0 ** 2))
     rho = g1 + g2
     return rho / rho.sum()
 

@@ -12,7 +12,7 @@ import pytest
 
 from conftest import PROBLEMS, TINY_TOML, Oracle, assert_one_line_error
 from test_zones_motion import assert_clear_of
-from ergoplan import cli
+from ergoplan import cli, libm
 from ergoplan.density import Grid
 from ergoplan.errors import ProblemError
 from ergoplan.problem import load_problem, parse_problem
@@ -26,7 +26,7 @@ def _blobs(rows=40, cols=40, centres=((10, 10), (30, 28)), sigma=3.0) -> np.ndar
     y = rows - 1 - r                                  # row 0 is the top edge
     out = np.zeros((rows, cols))
     for cx, cy in centres:
-        out += np.exp(-0.5 * ((c - cx) ** 2 + (y - cy) ** 2) / sigma ** 2)
+        out += libm.exp(-0.5 * ((c - cx) ** 2 + (y - cy) ** 2) / sigma ** 2)
     return out
 
 

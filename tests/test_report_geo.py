@@ -15,6 +15,7 @@ import pytest
 pypdf = pytest.importorskip("pypdf")
 pytest.importorskip("rasterio")
 
+from ergoplan import libm  # noqa: E402
 from ergoplan.density import Grid  # noqa: E402
 from ergoplan.problem import load_problem, parse_problem  # noqa: E402
 from ergoplan.report import build_report, make_pages  # noqa: E402
@@ -56,8 +57,8 @@ def write_geo_problem(folder: Path) -> Path:
     from rasterio.transform import from_origin
 
     yy, xx = np.mgrid[0:ROWS, 0:COLS]
-    values = (np.exp(-((xx - 15) ** 2 + (yy - 12) ** 2) / 30.0)
-              + 0.7 * np.exp(-((xx - 33) ** 2 + (yy - 12) ** 2) / 40.0) + 0.001)
+    values = (libm.exp(-((xx - 15) ** 2 + (yy - 12) ** 2) / 30.0)
+              + 0.7 * libm.exp(-((xx - 33) ** 2 + (yy - 12) ** 2) / 40.0) + 0.001)
     with rasterio.open(folder / "poa.tif", "w", driver="GTiff", height=ROWS, width=COLS, count=1,
                        dtype="float32", crs="EPSG:4326", transform=from_origin(LON0, LAT0, PIXEL, PIXEL)) as dst:
         dst.write(values.astype("float32"), 1)

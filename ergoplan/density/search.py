@@ -107,7 +107,7 @@ class SearchAccumulator:
 
     def effort(self) -> np.ndarray:
         """(cells,) z_c = −ln q_c, the swept area per cell area so far."""
-        return -np.log(self.state.miss)
+        return -libm.log(self.state.miss)   # the C library's log, as every value of a run
 
 
 class StoneBound:

@@ -322,12 +322,13 @@ def resample(raster, lower, upper, shape, *, smooth: float = 0.0, extent=None,
     the Raster's own extent, else the domain box, whose aspect ratio it must then match); mass outside
     the domain box is dropped and grid cells outside the raster get none.
 
-    ``smooth``: Gaussian σ in world units (0 = none), applied on the grid (scipy.ndimage.gaussian_filter,
-    mode="constant": mass blurred across the domain edge is lost, which the renormalisation restores).
+    ``smooth``: Gaussian σ in world units (0 = none), applied on the grid (scipy.ndimage.gaussian_filter's
+    arithmetic with the C library's exp, ``libm.gaussian_filter``; mode="constant": mass blurred across the
+    domain edge is lost, which the renormalisation restores).
 
     Returns (nx, ny) float64 ρ* with Σ ρ*·dA = 1, dA = the grid cell's area.
     """
-    from scipy.ndimage import gaussian_filter
+    from .. import libm   # here: it loads numba, which a refused command never needs
 
     if isinstance(raster, Raster):
         values, extent = raster.values, (raster.extent if extent is None else extent)
@@ -364,7 +365,7 @@ def resample(raster, lower, upper, shape, *, smooth: float = 0.0, extent=None,
         # scipy's kernel reaches 4σ; with mode "constant" its taps beyond n − 1 cells meet only zeros, so a
         # wider blur is cut there (the renormalisation below absorbs its kernel's own normalisation)
         radius = [min(int(4.0 * s + 0.5), n - 1) for s, n in zip(sigma, (nx, ny))]
-        mass = gaussian_filter(mass, sigma=sigma, mode="constant", cval=0.0, radius=radius)
+        mass = libm.gaussian_filter(mass, sigma, mode="constant", cval=0.0, radius=radius)   # scipy's, the C library's exp
         np.maximum(mass, 0.0, out=mass)
     total = float(mass.sum())
     if not total > 0:

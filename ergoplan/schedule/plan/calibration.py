@@ -7,6 +7,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ... import libm
+
 
 def region_targets(grid) -> np.ndarray:
     """(m+1,) ρ* mass of Ω_1 (index 0) and of each hole's disjoint region (``Grid.region_labels``)."""
@@ -32,8 +34,6 @@ def team_kernel_area(agents, n_agents: int) -> float:
 def fill_efficiency_prior(grid, mass_cov) -> np.ndarray:
     """(m,) geometric prior of η_i: the share of a deposit N(x, Σ^R) that lands in X_i when x is drawn
     from ρ* on X_i (the best an in-hole law spreading mass like ρ* could do)."""
-    from scipy.ndimage import gaussian_filter
-
     sig = np.sqrt(np.diag(np.asarray(mass_cov, dtype=float))) / grid.resolution
     rs = grid.rho_star.ravel()
     eta = np.zeros(grid.n_holes)
@@ -41,7 +41,7 @@ def fill_efficiency_prior(grid, mass_cov) -> np.ndarray:
         ind = np.zeros(grid.n_cells)
         cells = grid.hole_cell_indices(i)
         ind[cells] = 1.0
-        blurred = gaussian_filter(ind.reshape(grid.shape), sigma=sig, mode="constant").ravel()
+        blurred = libm.gaussian_filter(ind.reshape(grid.shape), sig, mode="constant").ravel()
         w = rs[cells]
         eta[i - 1] = float((blurred[cells] * w).sum() / max(w.sum(), 1e-300))
     return np.clip(eta, 0.05, 1.0)
