@@ -94,7 +94,6 @@ def gaussian_filter(values, sigma, *, mode: str = "reflect", cval: float = 0.0, 
     out = np.empty_like(src)
     sigmas = np.broadcast_to(np.asarray(sigma, dtype=float), (src.ndim,))
     radii = (None,) * src.ndim if radius is None else tuple(np.broadcast_to(np.asarray(radius), (src.ndim,)))
-    done = False
     for axis, (s, r) in enumerate(zip(sigmas, radii)):
         s = float(s)
         if not s > 1e-15:
@@ -104,7 +103,7 @@ def gaussian_filter(values, sigma, *, mode: str = "reflect", cval: float = 0.0, 
         taps = exp(-0.5 / (s * s) * x ** 2)
         taps = taps / taps.sum()
         correlate1d(src, taps[::-1], axis, out, mode, cval, 0)
-        src, done = out, True
-    if not done:
+        src = out
+    if src is not out:   # every σ ≤ 1e-15: a copy, as scipy's
         out[...] = src
     return out

@@ -75,7 +75,8 @@ def test_gaussian_filter_of_a_point_is_the_outer_product_of_its_taps():
     assert np.array_equal(unchanged, point) and unchanged is not point
 
 
-@pytest.mark.parametrize("sigma, kw", [((2.0, 1.5), {"mode": "constant"}), (0.7, {"radius": 3}), ((3.3, 0.0), {"truncate": 2.5, "mode": "constant"}),
+@pytest.mark.parametrize("sigma, kw", [((2.0, 1.5), {"mode": "constant"}), (0.7, {"radius": 3}),
+                                       ((3.3, 0.0), {"truncate": 2.5, "mode": "constant"}),
                                        ((1.0, 2.0, 0.5), {"mode": "reflect"}), (1.2, {"mode": "nearest", "cval": 0.3})],
                          ids=["2d", "radius-reflect", "one-axis", "3d-reflect", "nearest"])
 def test_gaussian_filter_is_scipys_with_the_c_librarys_exp(sigma, kw, rng, monkeypatch):
@@ -131,7 +132,8 @@ out = {"arrays": hashlib.sha256(b"".join(np.ascontiguousarray(a).tobytes() for a
 # short runs: a value read from numpy's functions shows in every one of them (ergoplan.libm's exp and cos swapped
 # for numpy's moved all five; the arrays' hash too)
 for key, kw in [("greedy", {"steps": steps}), ("split", {"split": True, "steps": steps}),
-                ("smc", {"motion": "smc", "steps": steps}), ("planned", {"schedule": "planned", "steps": 2 * steps // 5}),
+                ("smc", {"motion": "smc", "steps": steps}),
+                ("planned", {"schedule": "planned", "steps": 2 * steps // 5}),
                 ("mpc", {"motion": "mpc", "steps": steps // 20})]:
     out[key] = float(simulate(problem, progress=False, **kw).V.sum())
 print(json.dumps(out))

@@ -365,7 +365,8 @@ def resample(raster, lower, upper, shape, *, smooth: float = 0.0, extent=None,
         # scipy's kernel reaches 4σ; with mode "constant" its taps beyond n − 1 cells meet only zeros, so a
         # wider blur is cut there (the renormalisation below absorbs its kernel's own normalisation)
         radius = [min(int(4.0 * s + 0.5), n - 1) for s, n in zip(sigma, (nx, ny))]
-        mass = libm.gaussian_filter(mass, sigma, mode="constant", cval=0.0, radius=radius)   # scipy's, the C library's exp
+        # scipy's filter with the C library's exp in its taps, the same on every CPU
+        mass = libm.gaussian_filter(mass, sigma, mode="constant", cval=0.0, radius=radius)
         np.maximum(mass, 0.0, out=mass)
     total = float(mass.sum())
     if not total > 0:

@@ -41,8 +41,9 @@ def zone_steps(n_steps, deficit_above, dep, M, positions, in_hole, hole, mean, c
     for j in range(n):
         everyone_in = everyone_in and in_hole[j]
     # the state's arrays taken out once, as in ``paper_steps``
-    S, rs, positive, key, nxt, slot, head, cal = dep.S, dep.rs, dep.positive, dep.key, dep.nxt, dep.slot, dep.head, dep.cal
-    sums, hole_S, mask, inv, wx, wy, kernel = dep.sums, dep.hole_S, dep.mask, dep.inv_cov, dep.wx, dep.wy, dep.kernel
+    S, rs, positive, key, nxt, slot = dep.S, dep.rs, dep.positive, dep.key, dep.nxt, dep.slot
+    head, cal, sums, hole_S, mask = dep.head, dep.cal, dep.sums, dep.hole_S, dep.mask
+    inv, wx, wy, kernel = dep.inv_cov, dep.wx, dep.wy, dep.kernel
     work, popped, sweep, hole_target = dep.work, dep.popped, dep.sweep, dep.hole_target
     record = record_room(dep)
     for step in range(n_steps):
