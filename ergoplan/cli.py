@@ -6,6 +6,7 @@ interrupted. Errors are one line on stderr, without a traceback, naming the file
 from __future__ import annotations
 
 import argparse
+import gc
 import math
 import os
 import re
@@ -576,9 +577,17 @@ def console() -> int:
     OPENBLAS_NUM_THREADS is set. While a solve holds SIGINT (``io.sigint_held``), a BLAS worker thread
     that does not hold it could take a Ctrl-C into OSQP's own handler, and in CasADi's sqpmethod the
     solve would then fail over to Ipopt with the Ctrl-C lost. The matrices here are small, and Dask's
-    workers already run with one BLAS thread."""
+    workers already run with one BLAS thread.
+
+    Once ``main`` has returned (its files written and closed), every object is frozen out of the cyclic
+    garbage collector (``gc.freeze``): the interpreter's exit then skips a full collection over the
+    hundreds of thousands of objects numba, CasADi and scipy made at import, 0.2–0.3 s of each process
+    (docs/results.md, session 38). Objects are still freed by their reference counts; only cycles are
+    left to the process's end."""
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")   # read when numpy or CasADi loads OpenBLAS: not yet
-    return main(final=True)
+    code = main(final=True)
+    gc.freeze()
+    return code
 
 
 def _steps_named(args, exc: Exception) -> Exception:

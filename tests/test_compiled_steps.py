@@ -220,3 +220,50 @@ def test_surely_outside_never_contradicts_grid_in_hole(paper, hole, angle, scale
         assert not grid.in_hole(p[None, :], hole)[0]
     if scale < 0.999999 or scale > 1.000001:     # away from the rim the answer is certain either way
         assert outside == (scale > 1.0)
+
+
+
+_FIRST_IN_A_FRESH_CACHE = """
+import sys
+import numpy as np
+from ergoplan.density import DensityLedger, Grid
+from ergoplan.motion.paper import PaperMotion
+from ergoplan.problem import load_problem
+
+
+def line(path):
+    grid = Grid.from_problem(load_problem(path))
+    ledger = DensityLedger(grid, 3, 400)
+    start = np.array([[100.0, 100.0], [150.0, 150.0], [300.0, 120.0]])
+    pos, made, why, V_sum = PaperMotion(grid, 1.0).steps(ledger, start, np.zeros(3, dtype=bool), 1, 300, None, 0.0)
+    return f"{pos.tobytes().hex()} {made} {why} {V_sum!r} {ledger.kernel_view().S.tobytes().hex()}"
+
+
+if __name__ == "__main__":
+    print(line(sys.argv[1]))
+"""
+
+
+@pytest.mark.early   # ~30 s: the child compiles the loop's kernels afresh
+def test_the_loop_without_reference_counts_compiles_first_in_a_fresh_cache(tmp_path):
+    """``paper_steps`` is compiled without numba's reference counts, and a kernel it calls inherits that
+    setting when compiled from it first, unless the kernel states its own: ``deposit_step`` sorts (numba's
+    sort allocates), so it states ``_nrt=True``. A fresh cache with the loop as the first thing compiled —
+    before the ledger's own deposit ever runs — must compile and make this process's steps to the bit."""
+    import os
+    import subprocess
+    import sys
+
+    script = tmp_path / "first.py"
+    script.write_text(_FIRST_IN_A_FRESH_CACHE)
+    path = str(PROBLEMS / "paper_4holes.toml")
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "numba"))
+    child = subprocess.run([sys.executable, str(script), path], env=env, capture_output=True, text=True,
+                           timeout=600)
+    assert child.returncode == 0, child.stderr[-2000:]
+    here = {"__name__": "here"}
+    exec(_FIRST_IN_A_FRESH_CACHE, here)
+    expected = here["line"](path)
+    assert child.stdout.strip() == expected
+    made = int(expected.split()[1])
+    assert made > 0                              # the loop itself made steps

@@ -193,7 +193,9 @@ def _sweep_window(miss, rs, a_scale, work, ix0, iy0, nwx, nwy, ny):
     return found
 
 
-@njit(cache=True, nogil=True)
+# ``_nrt=True`` stated: it sorts (numba's sort allocates), and compiled first from a loop without reference
+# counts (``motion.paper.paper_steps``) it would otherwise inherit their absence and fail to compile
+@njit(cache=True, nogil=True, _nrt=True)
 def deposit_step(S, rs, positive, key, nxt, slot, head, cal, sums, hole_S, mask,
                  positions, active, step, lx, ly, res, nx, ny, inv, wx, wy, kernel, M, M_last, work, popped, sweep):
     """Add one step's deposits of the agents with ``active[j]`` (all of them but those on the ground, DESIGN

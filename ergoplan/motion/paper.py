@@ -109,21 +109,25 @@ def _surely_outside(px, py, hole_kind, mean, inv_cov, radius, mask, bit, lx, ly,
     return ((mask[ix * ny + iy] >> bit) & np.uint64(1)) == 0
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def paper_steps(n_steps, deficit_above, dep, M, positions, in_hole, hole, mean, cells, law, v_max,
-                lx, ly, ux, uy, res, nx, ny, hole_kind, hole_inv_cov, radius, V_sum, V_out, pos_out):
+                lx, ly, ux, uy, res, nx, ny, hole_kind, hole_inv_cov, radius, V_sum, V_out, pos_out, new, everyone):
     """Up to ``n_steps`` whole-team steps toward or in hole ``hole`` (1-based; ``mean``, ``cells``): each
     ``paper_step`` at ρ_k then ``deposit_step`` (``dep``: the ledger's ``DepositState``, M the deposits
     so far), ``positions`` (N, 2) updated in place. Stops early, before a step, when the hole's deficit
     ∫_X (ρ* − ρ_k) dx ≤ ``deficit_above`` (mass; NaN: never) or the step would pass the ledger's horizon
     or not deposit (non-finite) or not be recorded (the search record full; all left to the step-by-step path), and after a step in which an agent
     not yet ``in_hole`` may have entered the hole (left to the tracker to classify). ``V_out``/``pos_out``
-    (empty: not kept) get V_{k+1} … and positions[k+1] … of the steps made.
-    Returns (steps made, why it stopped, M, V_k of the last step, V_sum + Σ of the V_k made)."""
+    (empty: not kept) get V_{k+1} … and positions[k+1] … of the steps made. ``new`` (N, 2) is scratch for
+    a step's positions and ``everyone`` (N,) all True, the active mask of a whole team in the air.
+    Returns (steps made, why it stopped, M, V_k of the last step, V_sum + Σ of the V_k made).
+
+    Compiled without numba's reference counts (``_nrt=False``): it allocates nothing, and the arrays it
+    is given stay its caller's, so the kernels it calls get them uncounted — no atomic count in and out
+    of each call, every step (docs/results.md, session 38). A kernel it calls that allocates states
+    ``_nrt=True`` (``deposit_step``), else it would inherit the loop's setting when compiled from it."""
     n = positions.shape[0]
     keep = V_out.shape[0] > 0
-    new = np.empty_like(positions)
-    everyone = np.ones(n, dtype=np.bool_)   # a whole team in the air: every agent deposits
     bit = np.uint64(hole - 1)
     V = np.nan
     everyone_in = True
@@ -263,7 +267,8 @@ class PaperMotion:
         made, why, M, V, V_sum = paper_steps(
             n_steps, np.nan if deficit_above is None else deficit_above, ledger.deposit_state(), ledger.M, pos,
             in_hole, target, mean, cells, self._law, self.v_of(len(pos)), lx, ly, ux, uy, res, nx, ny,
-            self._hole_kind, g.hole_inv_cov[target - 1], g.radius, V_sum, V_out, pos_out)
+            self._hole_kind, g.hole_inv_cov[target - 1], g.radius, V_sum, V_out, pos_out, np.empty_like(pos),
+            np.ones(len(pos), dtype=np.bool_))
         ledger.deposited(made, V)
         return pos, made, why, V_sum
 

@@ -21,20 +21,19 @@ from ..motion.paper import (MAY_ARRIVE, RAN, STEP_BY_STEP, clamped_V, may_arrive
 # ---------------------------------------------------------------------------------------------
 # several whole-team steps on a map with zones
 # ---------------------------------------------------------------------------------------------
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def zone_steps(n_steps, deficit_above, dep, M, positions, in_hole, hole, mean, cells, law, v_max,
                lx, ly, ux, uy, res, nx, ny, hole_kind, hole_inv_cov, radius, V_sum, V_out, pos_out,
-               chain, chain_first, chain_steps, a, b, first, bbox, margin):
+               chain, chain_first, chain_steps, a, b, first, bbox, margin, new, everyone):
     """``paper_steps`` with the zones: each step is ``paper_step``, then for agent j in transit its
     next free-path position ``chain[chain_first[j] + s + 1]`` (the guide's, for its first
     ``chain_steps[j]`` steps s from here, where it must stand at ``chain[chain_first[j] + s]``), then
     ``Zones.constrain``, then ``deposit_step``. Stops as ``paper_steps`` does, and also before a step
     the interpreted path must make (a transit agent off its chain, a collinear clip): STEP_BY_STEP.
-    Returns (steps made, why it stopped, M, V_k of the last step, V_sum + Σ of the V_k made)."""
+    Returns (steps made, why it stopped, M, V_k of the last step, V_sum + Σ of the V_k made). ``new`` and
+    ``everyone`` and the reference counts left out as in ``paper_steps``."""
     n = positions.shape[0]
     keep = V_out.shape[0] > 0
-    new = np.empty_like(positions)
-    everyone = np.ones(n, dtype=np.bool_)   # a whole team in the air: every agent deposits
     bit = np.uint64(hole - 1)
     V = np.nan
     everyone_in = True
@@ -144,7 +143,8 @@ def mission_steps(mover, guide, zones, ledger, positions: np.ndarray, tracker, n
         n_steps, np.nan if deficit_above is None else deficit_above, ledger.deposit_state(), ledger.M, pos,
         in_hole, target, mean, cells, mover._law, mover.v_of(len(pos)), lx, ly, ux, uy, res, nx, ny,
         mover._hole_kind, g.hole_inv_cov[target - 1], g.radius, V_sum, V_out, pos_out,
-        chain, first, steps, poly.a, poly.b, poly.first, poly.bbox, poly.margin)
+        chain, first, steps, poly.a, poly.b, poly.first, poly.bbox, poly.margin, np.empty_like(pos),
+        np.ones(len(pos), dtype=np.bool_))
     ledger.deposited(made, V)
     if guide is not None and made:
         for j in range(len(pos)):
