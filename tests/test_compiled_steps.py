@@ -5,7 +5,9 @@ And the promises themselves: ``steps_until_dwell``/``steps_until_theorem1`` agai
 tracker's own conditions one step at a time, and the kernel's "surely outside" against ``Grid.in_hole``."""
 from __future__ import annotations
 
+import inspect
 import math
+import re
 
 import numpy as np
 import pytest
@@ -15,7 +17,7 @@ from hypothesis import strategies as st
 from conftest import PROBLEMS
 from test_maps_problem import _blobs, _write
 from ergoplan.density import DensityLedger, Grid
-from ergoplan.motion.paper import PaperMotion, _surely_outside
+from ergoplan.motion.paper import PaperMotion, _surely_outside, paper_steps
 from ergoplan.options import FOREVER
 from ergoplan.problem import load_problem
 from ergoplan.schedule.greedy import GreedySchedule
@@ -244,7 +246,49 @@ if __name__ == "__main__":
 """
 
 
-@pytest.mark.early   # ~30 s: the child compiles the loop's kernels afresh
+#: what allocates in a numba kernel's body: numpy's constructors, copies, sorts, lists and dicts
+_ALLOCATES = re.compile(r"np\.(empty|zeros|ones|full)(_like)?\b|np\.(array|asarray|concatenate|arange|copy|sort)\b"
+                        r"|\.copy\(\)|\.sort\(\)|\[\s*\]|\blist\(|\bdict\(")
+
+
+def _kernels_called(root) -> dict:
+    """Every numba kernel ``root`` calls, directly or through others (by the names in their code), with
+    its source."""
+    from numba.core.registry import CPUDispatcher
+
+    found, todo = {}, [root]
+    while todo:
+        kernel = todo.pop()
+        if kernel in found:
+            continue
+        found[kernel] = inspect.getsource(kernel.py_func)
+        names = kernel.py_func.__globals__
+        todo += [names[n] for n in kernel.py_func.__code__.co_names if isinstance(names.get(n), CPUDispatcher)]
+    return found
+
+
+@pytest.mark.parametrize("loop", ["paper_steps", "zone_steps"])
+def test_a_loop_without_reference_counts_calls_no_kernel_that_allocates_unless_it_says_so(loop):
+    """The loops compiled without numba's reference counts allocate nothing, and every kernel they reach
+    either allocates nothing either (its body read for numpy's constructors, copies, sorts, lists and dicts,
+    the docstring left out) or states ``_nrt=True``, so that it never inherits the loop's setting (the
+    slow case below compiles it so in a fresh cache)."""
+    from ergoplan.sim import zone_kernels
+
+    root = {"paper_steps": paper_steps, "zone_steps": zone_kernels.zone_steps}[loop]
+    kernels = _kernels_called(root)
+    assert root.targetoptions.get("_nrt") is False
+    assert len(kernels) > 10                      # the walk reached the law's and the deposit's kernels
+    stated = {k.py_func.__name__ for k in kernels if k.targetoptions.get("_nrt") is True}
+    assert "deposit_step" in stated
+    for kernel, source in kernels.items():
+        body = source.split('"""')[2] if source.count('"""') >= 2 else source
+        if kernel.targetoptions.get("_nrt") is not True:
+            assert not _ALLOCATES.search(body), f"{kernel.py_func.__name__} allocates: state _nrt=True"
+    assert _ALLOCATES.search("    new = np.empty_like(positions)")   # the pattern sees what it is for
+
+
+@pytest.mark.slow   # ~30 s: the child compiles the loop's kernels afresh
 def test_the_loop_without_reference_counts_compiles_first_in_a_fresh_cache(tmp_path):
     """``paper_steps`` is compiled without numba's reference counts, and a kernel it calls inherits that
     setting when compiled from it first, unless the kernel states its own: ``deposit_step`` sorts (numba's
