@@ -625,7 +625,33 @@ def test_the_solver_is_built_once_per_run(tiny_problem, monkeypatch):
     assert len({v.hole for v in trace.visits}) == 2      # the target hole changed during the run
     assert trace.extra["mpc_builds"] == 1
     assert trace.extra["mpc_solves"] > 60
-    assert sorted(calls) == ["ipopt", "sqpmethod"]        # one NLP, its two solver objects, once
+    # one NLP, its sqp solver once; ipopt, the backup, is made only at its first solve, if any
+    assert calls.count("sqpmethod") == 1 and calls.count("ipopt") <= 1
+    assert set(calls) <= {"ipopt", "sqpmethod"}
+
+
+def test_the_backup_solver_is_made_at_its_first_solve_and_once(tiny_problem, monkeypatch):
+    """ipopt (the sqp solver's backup, or the solver) is not made with the NLP but at its first solve, and
+    once: a run with ``solver = "ipopt"`` solves at every step and makes it one time."""
+    calls = []
+    real = team_nlp.ca.nlpsol
+
+    def counting(name, plugin, *args, **kwargs):
+        calls.append(plugin)
+        return real(name, plugin, *args, **kwargs)
+
+    monkeypatch.setattr(team_nlp.ca, "nlpsol", counting)
+    problem = _with_mpc(tiny_problem, horizon=3)
+    grid = Grid.from_problem(problem)
+    motion = MPCMotion(problem, grid, 2)
+    nlp = team_nlp.TeamNLP(motion.cfg, 2, 1.0, grid.resolution, grid.lower, grid.upper, np.eye(2))
+    assert calls == ["sqpmethod"]
+    assert nlp.ipopt is nlp.ipopt and calls == ["sqpmethod", "ipopt"]
+    calls.clear()
+    trace = simulate(problem, schedule="greedy", motion="mpc", steps=40, agents=2, progress=False,
+                     motion_options={"solver": "ipopt"})
+    assert trace.extra["mpc_solves"] > 20 and trace.extra["mpc_builds"] == 1
+    assert calls == ["ipopt"]
 
 
 def test_options_are_validated(tiny_problem):

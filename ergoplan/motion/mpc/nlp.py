@@ -170,13 +170,8 @@ class TeamNLP:
         graph = ca.Function("nlp", [w, p], [J, g]).serialize()
         self.objective, how_j = compiled("mpc_objective", lambda o: ca.Function("J", [w, p], [J], o), (graph,))
         nlp = {"x": w, "p": p, "f": J, "g": g}
-        self.ipopt = ca.nlpsol("team_mpc", "ipopt", nlp, {
-            "ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes", "error_on_fail": False,
-            "ipopt.max_iter": cfg.max_iter if cfg.solver == "ipopt" else 30, "ipopt.tol": 1e-6,
-            "ipopt.acceptable_tol": 1e-4, "ipopt.acceptable_iter": 3, "ipopt.constr_viol_tol": 1e-7,
-            "ipopt.warm_start_init_point": "yes", "ipopt.mu_init": 1e-4,
-            "ipopt.warm_start_bound_push": 1e-6, "ipopt.warm_start_mult_bound_push": 1e-6,
-            "ipopt.warm_start_slack_bound_push": 1e-6})
+        self._nlp = nlp
+        self._ipopt_made = None   # ipopt, the backup, is made at its first solve (``ipopt``): a third of a build
         self.sqp = None
         self.jit = how_j
         if cfg.solver == "sqp":
@@ -210,11 +205,26 @@ class TeamNLP:
         self.ubg = np.concatenate([ubg.reshape(-1), np.full(self.n_zone_g, np.inf)])
         self._memories()
 
+    @property
+    def ipopt(self) -> ca.Function:
+        """The ipopt nlpsol of this NLP (the sqp solver's backup, or the solver), made at its first use: most
+        runs never fall back to it, and making it took about a third of a build (N = 3: 0.05 of 0.16 s)."""
+        if self._ipopt_made is None:
+            cfg = self.cfg
+            self._ipopt_made = ca.nlpsol("team_mpc", "ipopt", self._nlp, {
+                "ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes", "error_on_fail": False,
+                "ipopt.max_iter": cfg.max_iter if cfg.solver == "ipopt" else 30, "ipopt.tol": 1e-6,
+                "ipopt.acceptable_tol": 1e-4, "ipopt.acceptable_iter": 3, "ipopt.constr_viol_tol": 1e-7,
+                "ipopt.warm_start_init_point": "yes", "ipopt.mu_init": 1e-4,
+                "ipopt.warm_start_bound_push": 1e-6, "ipopt.warm_start_mult_bound_push": 1e-6,
+                "ipopt.warm_start_slack_bound_push": 1e-6})
+        return self._ipopt_made
+
     def _memories(self) -> None:
         """Fresh solver memories: a solve's result depends on the memory's earlier solves (the QP
-        solver's state), so every user of the NLP solves in its own."""
+        solver's state), so every user of the NLP solves in its own (ipopt's made with its first solve)."""
         self._objective = _InPlace(self.objective)
-        self._ipopt = _InPlace(self.ipopt)
+        self._ipopt = None
         self._sqp = None if self.sqp is None else _InPlace(self.sqp)
 
     def fork(self) -> "TeamNLP":
@@ -373,6 +383,8 @@ class TeamNLP:
                     break
             if status in ("sqp:Solve_Succeeded", "sqp:Maximum_Iterations_Exceeded"):
                 return x, lam_x, lam_g, True, status
+        if self._ipopt is None:
+            self._ipopt = _InPlace(self.ipopt)
         x, _, _, lam_x, lam_g, _ = self._ipopt(*args)   # Ipopt leaves SIGINT to Python
         status = self._ipopt.stats().get("return_status", "")
         return x, lam_x, lam_g, status in _IPOPT_OK, status
