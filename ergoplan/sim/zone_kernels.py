@@ -31,7 +31,7 @@ def zone_steps(n_steps, deficit_above, dep, M, positions, in_hole, hole, mean, c
     ``Zones.constrain``, then ``deposit_step``. Stops as ``paper_steps`` does, and also before a step
     the interpreted path must make (a transit agent off its chain, a collinear clip): STEP_BY_STEP.
     Returns (steps made, why it stopped, M, V_k of the last step, V_sum + Σ of the V_k made). ``new`` and
-    ``everyone`` and the reference counts left out as in ``paper_steps``."""
+    ``everyone`` are ``paper_steps``'s scratch, and it is compiled without reference counts as that is."""
     n = positions.shape[0]
     keep = V_out.shape[0] > 0
     bit = np.uint64(hole - 1)
