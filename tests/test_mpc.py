@@ -610,7 +610,9 @@ def test_solver_failure_falls_back_to_the_paper_law_and_is_counted(tiny_problem)
     np.testing.assert_allclose(ours.V, paper.V, atol=1e-12)
 
 
-def test_the_solver_is_built_once_per_run(tiny_problem, monkeypatch):
+@pytest.fixture
+def nlpsol_calls(monkeypatch) -> list:
+    """The plugin of every CasADi nlpsol made from here on (``ca.nlpsol`` counted, then called)."""
     calls = []
     real = team_nlp.ca.nlpsol
 
@@ -619,6 +621,11 @@ def test_the_solver_is_built_once_per_run(tiny_problem, monkeypatch):
         return real(name, plugin, *args, **kwargs)
 
     monkeypatch.setattr(team_nlp.ca, "nlpsol", counting)
+    return calls
+
+
+def test_the_solver_is_built_once_per_run(tiny_problem, nlpsol_calls):
+    calls = nlpsol_calls
     problem = _with_mpc(tiny_problem, horizon=3)
     trace = simulate(problem, schedule="greedy", motion="mpc", steps=120, agents=2, progress=False,
                      motion_options={"solver": "sqp"})
@@ -630,17 +637,10 @@ def test_the_solver_is_built_once_per_run(tiny_problem, monkeypatch):
     assert set(calls) <= {"ipopt", "sqpmethod"}
 
 
-def test_the_backup_solver_is_made_at_its_first_solve_and_once(tiny_problem, monkeypatch):
+def test_the_backup_solver_is_made_at_its_first_solve_and_once(tiny_problem, nlpsol_calls):
     """ipopt (the sqp solver's backup, or the solver) is not made with the NLP but at its first solve, and
     once: a run with ``solver = "ipopt"`` solves at every step and makes it one time."""
-    calls = []
-    real = team_nlp.ca.nlpsol
-
-    def counting(name, plugin, *args, **kwargs):
-        calls.append(plugin)
-        return real(name, plugin, *args, **kwargs)
-
-    monkeypatch.setattr(team_nlp.ca, "nlpsol", counting)
+    calls = nlpsol_calls
     problem = _with_mpc(tiny_problem, horizon=3)
     grid = Grid.from_problem(problem)
     motion = MPCMotion(problem, grid, 2)

@@ -124,8 +124,9 @@ def paper_steps(n_steps, deficit_above, dep, M, positions, in_hole, hole, mean, 
 
     Compiled without numba's reference counts (``_nrt=False``): it allocates nothing, and the arrays it
     is given stay its caller's, so the kernels it calls get them uncounted — no atomic count in and out
-    of each call, every step (docs/results.md, session 38). A kernel it calls that allocates states
-    ``_nrt=True`` (``deposit_step``), else it would inherit the loop's setting when compiled from it."""
+    of each call, every step, also of ``dep``'s twenty-odd arrays (docs/results.md, session 38). A kernel it
+    calls that allocates states ``_nrt=True`` (``deposit_step``), else it would inherit the loop's setting
+    when compiled from it."""
     n = positions.shape[0]
     keep = V_out.shape[0] > 0
     bit = np.uint64(hole - 1)
@@ -133,62 +134,49 @@ def paper_steps(n_steps, deficit_above, dep, M, positions, in_hole, hole, mean, 
     everyone_in = True
     for j in range(n):
         everyone_in = everyone_in and in_hole[j]
-    # the state's arrays taken out once: a compiled call that takes ``dep`` counts a reference to each of its
-    # twenty-odd arrays in and out (numba's atomic reference counts), at every step (docs/results.md, session 37)
-    S, rs, positive, key, nxt, slot = dep.S, dep.rs, dep.positive, dep.key, dep.nxt, dep.slot
-    head, cal, sums, hole_S, mask = dep.head, dep.cal, dep.sums, dep.hole_S, dep.mask
-    inv, wx, wy, kernel = dep.inv_cov, dep.wx, dep.wy, dep.kernel
-    work, popped, sweep, hole_target = dep.work, dep.popped, dep.sweep, dep.hole_target
-    record = record_room(dep)
     for step in range(n_steps):
-        why = step_room(hole_target, hole_S, dep.cell_area, dep.M_last, record, M, n, hole, deficit_above)
+        why = step_room(dep, M, n, hole, deficit_above)
         if why != RAN:
             return step, why, M, V, V_sum
-        paper_step(S, rs, M, positions, in_hole, mean, cells, law, v_max, lx, ly, ux, uy, res, nx, ny, new)
-        V_next = clamped_V(deposit_step(S, rs, positive, key, nxt, slot, head, cal, sums, hole_S, mask, new, everyone,
-                                        int(M + n + 0.5) // n - 1, dep.lx, dep.ly, dep.res, dep.nx, dep.ny, inv,
-                                        wx, wy, kernel, M + n, dep.M_last, work, popped, sweep), dep.cell_area, M + n)
+        paper_step(dep.S, dep.rs, M, positions, in_hole, mean, cells, law, v_max, lx, ly, ux, uy, res, nx, ny, new)
+        V_next = team_deposit(dep, new, everyone, M + n, n)
         if V_next != V_next:   # nothing was deposited
             return step, STEP_BY_STEP, M, V, V_sum
         M, V = M + n, V_next
         V_sum = take_step(positions, new, V, V_sum, step, keep, V_out, pos_out)
-        if not everyone_in and may_arrive(new, in_hole, hole_kind, mean, hole_inv_cov, radius, mask, bit,
+        if not everyone_in and may_arrive(new, in_hole, hole_kind, mean, hole_inv_cov, radius, dep.mask, bit,
                                           lx, ly, ux, uy, res, nx, ny):
             return step + 1, MAY_ARRIVE, M, V, V_sum
     return n_steps, RAN, M, V, V_sum
 
 
 @njit(cache=True, nogil=True)
-def record_room(dep):
-    """The search record's length (steps) a compiled run may fill, −1 without a search (``step_room``)."""
-    return dep.sweep.POS.shape[0] if dep.sweep.width.shape[0] > 0 else -1
-
-
-@njit(cache=True, nogil=True)
-def step_room(hole_target, hole_S, cell_area, M_last, record, M, n, hole, deficit_above):
+def step_room(dep, M, n, hole, deficit_above):
     """Before a whole-team step of a compiled run: RAN if it may be made, DEFICIT_REACHED when hole
     ``hole``'s deficit ∫_X (ρ* − ρ_k) dx ≤ ``deficit_above`` (mass; NaN: never), STEP_BY_STEP when it would
-    pass the ledger's horizon ``M_last`` or the search record of ``record`` steps is full (−1: no search;
-    the ledger's deposit grows it). The ledger's arrays and numbers from its ``DepositState``, passed one by
-    one: a call that takes the whole state counts a reference to each of its arrays in and out, every step."""
+    pass the ledger's horizon or the search record is full (the ledger's deposit grows it)."""
     if deficit_above == deficit_above:   # the same arithmetic as DensityLedger.hole_deficit
-        if hole_target[hole - 1] - hole_S[hole - 1] * cell_area / M <= deficit_above:
+        if dep.hole_target[hole - 1] - dep.hole_S[hole - 1] * dep.cell_area / M <= deficit_above:
             return DEFICIT_REACHED
     M_next = M + n
-    if M_next > M_last:
+    if M_next > dep.M_last:
         return STEP_BY_STEP
-    if record >= 0 and int(M_next + 0.5) // n > record:
+    if dep.sweep.width.shape[0] > 0 and int(M_next + 0.5) // n > dep.sweep.POS.shape[0]:
         return STEP_BY_STEP
     return RAN
 
 
 @njit(cache=True, nogil=True)
-def clamped_V(num, cell_area, M_next):
-    """V_{k+1} from ``deposit_step``'s numerator, clamped to [0, 2] as ``DensityLedger.deposit``'s
-    min(max(V, 0), 2); NaN (nothing deposited) stays NaN."""
+def team_deposit(dep, new, everyone, M_next, n):
+    """``deposit_step`` of the team at ``new`` (N, 2) bringing the deposits to ``M_next``: V_{k+1} clamped to
+    [0, 2] as ``DensityLedger.deposit``'s min(max(V, 0), 2), or NaN when nothing was deposited."""
+    num = deposit_step(dep.S, dep.rs, dep.positive, dep.key, dep.nxt, dep.slot, dep.head, dep.cal,
+                       dep.sums, dep.hole_S, dep.mask, new, everyone, int(M_next + 0.5) // n - 1,
+                       dep.lx, dep.ly, dep.res, dep.nx, dep.ny, dep.inv_cov,
+                       dep.wx, dep.wy, dep.kernel, M_next, dep.M_last, dep.work, dep.popped, dep.sweep)
     if num != num:
         return num
-    V = num * cell_area / M_next
+    V = num * dep.cell_area / M_next
     if 0.0 > V:
         V = 0.0
     if 2.0 < V:

@@ -13,9 +13,7 @@ from numba import njit
 
 from ..maps.compiled import constrain_team, polygons
 from ..maps.nogo import within_v_max_xy
-from ..density.kernels import deposit_step
-from ..motion.paper import (MAY_ARRIVE, RAN, STEP_BY_STEP, clamped_V, may_arrive, paper_step, record_room, step_room,
-                           take_step)
+from ..motion.paper import MAY_ARRIVE, RAN, STEP_BY_STEP, take_step, may_arrive, paper_step, step_room, team_deposit
 
 
 # ---------------------------------------------------------------------------------------------
@@ -39,17 +37,11 @@ def zone_steps(n_steps, deficit_above, dep, M, positions, in_hole, hole, mean, c
     everyone_in = True
     for j in range(n):
         everyone_in = everyone_in and in_hole[j]
-    # the state's arrays taken out once, as in ``paper_steps``
-    S, rs, positive, key, nxt, slot = dep.S, dep.rs, dep.positive, dep.key, dep.nxt, dep.slot
-    head, cal, sums, hole_S, mask = dep.head, dep.cal, dep.sums, dep.hole_S, dep.mask
-    inv, wx, wy, kernel = dep.inv_cov, dep.wx, dep.wy, dep.kernel
-    work, popped, sweep, hole_target = dep.work, dep.popped, dep.sweep, dep.hole_target
-    record = record_room(dep)
     for step in range(n_steps):
-        why = step_room(hole_target, hole_S, dep.cell_area, dep.M_last, record, M, n, hole, deficit_above)
+        why = step_room(dep, M, n, hole, deficit_above)
         if why != RAN:
             return step, why, M, V, V_sum
-        paper_step(S, rs, M, positions, in_hole, mean, cells, law, v_max, lx, ly, ux, uy, res, nx, ny, new)
+        paper_step(dep.S, dep.rs, M, positions, in_hole, mean, cells, law, v_max, lx, ly, ux, uy, res, nx, ny, new)
         for j in range(n):   # TransitGuide.step: the free path's next position
             if step < chain_steps[j]:
                 c = chain_first[j] + step
@@ -58,14 +50,12 @@ def zone_steps(n_steps, deficit_above, dep, M, positions, in_hole, hole, mean, c
                 new[j, 0], new[j, 1] = chain[c + 1, 0], chain[c + 1, 1]
         if not constrain_team(positions, new, a, b, first, bbox, margin):
             return step, STEP_BY_STEP, M, V, V_sum
-        V_next = clamped_V(deposit_step(S, rs, positive, key, nxt, slot, head, cal, sums, hole_S, mask, new, everyone,
-                                        int(M + n + 0.5) // n - 1, dep.lx, dep.ly, dep.res, dep.nx, dep.ny, inv,
-                                        wx, wy, kernel, M + n, dep.M_last, work, popped, sweep), dep.cell_area, M + n)
+        V_next = team_deposit(dep, new, everyone, M + n, n)
         if V_next != V_next:   # nothing was deposited
             return step, STEP_BY_STEP, M, V, V_sum
         M, V = M + n, V_next
         V_sum = take_step(positions, new, V, V_sum, step, keep, V_out, pos_out)
-        if not everyone_in and may_arrive(new, in_hole, hole_kind, mean, hole_inv_cov, radius, mask, bit,
+        if not everyone_in and may_arrive(new, in_hole, hole_kind, mean, hole_inv_cov, radius, dep.mask, bit,
                                           lx, ly, ux, uy, res, nx, ny):
             return step + 1, MAY_ARRIVE, M, V, V_sum
     return n_steps, RAN, M, V, V_sum
