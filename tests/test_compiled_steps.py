@@ -224,7 +224,6 @@ def test_surely_outside_never_contradicts_grid_in_hole(paper, hole, angle, scale
         assert outside == (scale > 1.0)
 
 
-
 _FIRST_IN_A_FRESH_CACHE = """
 import sys
 import numpy as np

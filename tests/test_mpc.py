@@ -639,14 +639,17 @@ def test_the_solver_is_built_once_per_run(tiny_problem, nlpsol_calls):
 
 def test_the_backup_solver_is_made_at_its_first_solve_and_once(tiny_problem, nlpsol_calls):
     """ipopt (the sqp solver's backup, or the solver) is not made with the NLP but at its first solve, and
-    once: a run with ``solver = "ipopt"`` solves at every step and makes it one time."""
+    once — also for the NLP's forks (a split's groups of one size), made before it: a run with
+    ``solver = "ipopt"`` solves at every step and makes it one time."""
     calls = nlpsol_calls
     problem = _with_mpc(tiny_problem, horizon=3)
     grid = Grid.from_problem(problem)
     motion = MPCMotion(problem, grid, 2)
     nlp = team_nlp.TeamNLP(motion.cfg, 2, 1.0, grid.resolution, grid.lower, grid.upper, np.eye(2))
     assert calls == ["sqpmethod"]
+    forked = nlp.fork()                               # a split group's copy, made before any ipopt solve
     assert nlp.ipopt is nlp.ipopt and calls == ["sqpmethod", "ipopt"]
+    assert forked.ipopt is nlp.ipopt and calls == ["sqpmethod", "ipopt"]   # the forks share the one made
     calls.clear()
     trace = simulate(problem, schedule="greedy", motion="mpc", steps=40, agents=2, progress=False,
                      motion_options={"solver": "ipopt"})

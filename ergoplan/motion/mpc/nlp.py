@@ -171,7 +171,9 @@ class TeamNLP:
         self.objective, how_j = compiled("mpc_objective", lambda o: ca.Function("J", [w, p], [J], o), (graph,))
         nlp = {"x": w, "p": p, "f": J, "g": g}
         self._nlp = nlp
-        self._ipopt_made = None   # ipopt, the backup, is made at its first solve (``ipopt``): a third of a build
+        # ipopt, the backup, is made at its first use (``ipopt``): a third of a build. Held in a list that
+        # ``fork``'s copies share, so that the forks of one build make it once between them
+        self._ipopt_made: list = []
         self.sqp = None
         self.jit = how_j
         if cfg.solver == "sqp":
@@ -209,16 +211,16 @@ class TeamNLP:
     def ipopt(self) -> ca.Function:
         """The ipopt nlpsol of this NLP (the sqp solver's backup, or the solver), made at its first use: most
         runs never fall back to it, and making it took about a third of a build (N = 3: 0.05 of 0.16 s)."""
-        if self._ipopt_made is None:
+        if not self._ipopt_made:
             cfg = self.cfg
-            self._ipopt_made = ca.nlpsol("team_mpc", "ipopt", self._nlp, {
+            self._ipopt_made.append(ca.nlpsol("team_mpc", "ipopt", self._nlp, {
                 "ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes", "error_on_fail": False,
                 "ipopt.max_iter": cfg.max_iter if cfg.solver == "ipopt" else 30, "ipopt.tol": 1e-6,
                 "ipopt.acceptable_tol": 1e-4, "ipopt.acceptable_iter": 3, "ipopt.constr_viol_tol": 1e-7,
                 "ipopt.warm_start_init_point": "yes", "ipopt.mu_init": 1e-4,
                 "ipopt.warm_start_bound_push": 1e-6, "ipopt.warm_start_mult_bound_push": 1e-6,
-                "ipopt.warm_start_slack_bound_push": 1e-6})
-        return self._ipopt_made
+                "ipopt.warm_start_slack_bound_push": 1e-6}))
+        return self._ipopt_made[0]
 
     def _memories(self) -> None:
         """Fresh solver memories: a solve's result depends on the memory's earlier solves (the QP
